@@ -1,0 +1,36 @@
+# One entry point. Every target creates .venv and installs the project when it is missing.
+SHELL := /bin/bash
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+export NO_ALBUMENTATIONS_UPDATE := 1
+export HF_HUB_OFFLINE := 1
+DEMO_DIR ?= runs/demo
+
+.PHONY: setup demo test lint format bench clean
+
+$(STAMP): pyproject.toml constraints.txt
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/pip install -q -c constraints.txt -e '.[all]'
+	touch $(STAMP)
+
+setup: $(STAMP) ## create .venv and install the project with all extras
+
+demo: $(STAMP) ## the main job on the embedded default (synthetic world), end to end
+	$(BIN)/python -m benchmarks.demo --out $(DEMO_DIR)
+
+test: $(STAMP) ## lint and the whole test suite
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -q
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+format: $(STAMP)
+	$(BIN)/ruff check --fix .
+	$(BIN)/ruff format .
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache

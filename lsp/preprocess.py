@@ -1,0 +1,154 @@
+"""The one crop preparation of the project.
+
+A car crop is an RGB image plus a boolean instance mask of the same size (or one RGBA image whose
+alpha is the mask). The network sees it exactly as DVM-CAR images were made: pixels outside the mask
+set to white, cropped to the mask's bounding box, letterboxed to a square with white (aspect kept),
+resized to the model's input size and normalised with the backbone's mean/std.
+
+Training (on DVM-CAR images after augmentation), export parity checks, the in-process ONNX predictor,
+the HTTP service and the FUMET client all call these functions, so train/serve skew cannot happen.
+
+This module depends on numpy and Pillow only: the serving path must run without torch.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from PIL import Image
+
+IMAGENET_MEAN: tuple[float, float, float] = (0.485, 0.456, 0.406)
+IMAGENET_STD: tuple[float, float, float] = (0.229, 0.224, 0.225)
+DEFAULT_INPUT_SIZE = 300
+WHITE = 255
+
+# A crop as callers hand it over: (RGB uint8 (H, W, 3), bool mask (H, W)) or RGBA uint8 (H, W, 4).
+Crop = tuple[np.ndarray, np.ndarray] | np.ndarray
+
+
+class CropError(ValueError):
+    """A crop that cannot be prepared; ``reason`` is a short machine-readable tag."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class CropSpec:
+    """What the network expects: square input side in pixels and per-channel mean/std in [0, 1]."""
+
+    input_size: int = DEFAULT_INPUT_SIZE
+    mean: tuple[float, float, float] = IMAGENET_MEAN
+    std: tuple[float, float, float] = IMAGENET_STD
+
+    def __post_init__(self) -> None:
+        if self.input_size < 8:
+            raise ValueError(f"input_size must be >= 8 px, got {self.input_size}")
+        if len(self.mean) != 3 or len(self.std) != 3 or min(self.std) <= 0:
+            raise ValueError(f"mean/std must be 3 values with std > 0, got {self.mean}, {self.std}")
+
+
+def split_rgba(rgba: np.ndarray, alpha_threshold: int = 128) -> tuple[np.ndarray, np.ndarray]:
+    """Split an RGBA uint8 image (H, W, 4) into RGB (H, W, 3) and a bool mask (alpha >= threshold)."""
+    if rgba.ndim != 3 or rgba.shape[2] != 4:
+        raise CropError("not_rgba", f"expected an RGBA image of shape (H, W, 4), got {rgba.shape}")
+    return np.ascontiguousarray(rgba[..., :3]), rgba[..., 3] >= alpha_threshold
+
+
+def as_image_and_mask(crop: Crop) -> tuple[np.ndarray, np.ndarray]:
+    """Validate a crop and return (RGB uint8 (H, W, 3), bool mask (H, W)).
+
+    Raises ``CropError`` naming what is wrong: wrong dtype or shape, mask of another size, empty mask.
+    """
+    if isinstance(crop, np.ndarray):
+        image, mask = split_rgba(crop)
+    else:
+        try:
+            image, mask = crop
+        except (TypeError, ValueError) as exc:
+            raise CropError("bad_crop", "a crop is (image, mask) or an RGBA array") from exc
+        image = np.asarray(image)
+        mask = np.asarray(mask)
+    if image.ndim == 2:
+        image = np.repeat(image[..., None], 3, axis=2)
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise CropError("bad_image_shape", f"image must be (H, W, 3) RGB, got shape {image.shape}")
+    if image.dtype != np.uint8:
+        raise CropError("bad_image_dtype", f"image must be uint8, got {image.dtype}")
+    if mask.ndim == 3 and mask.shape[2] == 1:
+        mask = mask[..., 0]
+    if mask.shape != image.shape[:2]:
+        raise CropError(
+            "mask_size_mismatch", f"mask is {mask.shape[::-1]} (WxH) but image is {image.shape[1::-1]}"
+        )
+    mask = mask.astype(bool, copy=False)
+    if not mask.any():
+        raise CropError("empty_mask", "mask selects no pixel")
+    return image, mask
+
+
+def mask_bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
+    """Tight bounding box of a non-empty bool mask (H, W) as (y0, y1, x0, x1), end-exclusive."""
+    rows = np.flatnonzero(mask.any(axis=1))
+    cols = np.flatnonzero(mask.any(axis=0))
+    if rows.size == 0:
+        raise CropError("empty_mask", "mask selects no pixel")
+    return int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+
+
+def whiten_and_letterbox(image: np.ndarray, mask: np.ndarray, size: int) -> np.ndarray:
+    """The DVM-CAR look: white outside the mask, cropped to its box, padded square, resized.
+
+    Args:
+        image: RGB uint8 (H, W, 3).
+        mask: bool (H, W), non-empty, same size as ``image``.
+        size: output side in pixels.
+
+    Returns:
+        RGB uint8 (size, size, 3), the masked car centred on white with its aspect ratio kept.
+    """
+    image, mask = as_image_and_mask((image, mask))
+    y0, y1, x0, x1 = mask_bbox(mask)
+    box = image[y0:y1, x0:x1]
+    box_mask = mask[y0:y1, x0:x1]
+    h, w = box_mask.shape
+    side = max(h, w)
+    square = np.full((side, side, 3), WHITE, dtype=np.uint8)
+    top, left = (side - h) // 2, (side - w) // 2
+    square[top : top + h, left : left + w] = np.where(box_mask[..., None], box, WHITE)
+    if side == size:
+        return square
+    return np.asarray(Image.fromarray(square).resize((size, size), Image.Resampling.BILINEAR))
+
+
+def normalise(image: np.ndarray, spec: CropSpec) -> np.ndarray:
+    """RGB uint8 (S, S, 3) to float32 (3, S, S), scaled to [0, 1] then standardised by ``spec``."""
+    x = image.astype(np.float32) * (1.0 / 255.0)
+    x = (x - np.asarray(spec.mean, np.float32)) / np.asarray(spec.std, np.float32)
+    return np.ascontiguousarray(x.transpose(2, 0, 1))
+
+
+def prepare_crop(image: np.ndarray, mask: np.ndarray, spec: CropSpec | None = None) -> np.ndarray:
+    """Network input for one crop: float32 (3, S, S) with S = ``spec.input_size``."""
+    spec = spec or CropSpec()
+    return normalise(whiten_and_letterbox(image, mask, spec.input_size), spec)
+
+
+def prepare_batch(crops: Sequence[Crop], spec: CropSpec | None = None) -> np.ndarray:
+    """Network input for a batch: float32 (N, 3, S, S), in the order given.
+
+    Raises ``CropError`` with ``index`` set on the first crop that cannot be prepared.
+    """
+    spec = spec or CropSpec()
+    out = np.empty((len(crops), 3, spec.input_size, spec.input_size), dtype=np.float32)
+    for i, crop in enumerate(crops):
+        try:
+            image, mask = as_image_and_mask(crop)
+            out[i] = prepare_crop(image, mask, spec)
+        except CropError as exc:
+            exc.index = i  # type: ignore[attr-defined]
+            raise
+    return out
