@@ -1,0 +1,780 @@
+"""``lsp-train``: train the learned size prior on DVM-CAR (one CPU, one GPU, or many through torchrun).
+
+The paper's recipe is the default: AdamW, learning rate 5e-4 decreasing linearly to 4e-4 after 5
+warm-up epochs, weight decay 0.05, 15 epochs, batch 32, L1 loss per dimension on standardised targets,
+300x300 input, 80/20 split grouped by advert. Each epoch ends with a validation pass (AbsRel and L1
+per dimension), a line in ``<out>/metrics.jsonl`` and atomic checkpoints ``<out>/last.pt`` and (when
+the validation mean AbsRel improves) ``<out>/best.pt``. ``--resume <out>/last.pt`` continues exactly:
+same batches, same augmentations, same optimiser and scheduler state, same RNG streams.
+
+    lsp-train --data-root /data/DVM-CAR --out runs/lsp_atto
+    torchrun --nproc_per_node 8 -m lsp.train --data-root /data/DVM-CAR --out runs/lsp_tiny \\
+        --backbone convnextv2_tiny
+    lsp-train --config runs/lsp_atto/config.json --resume runs/lsp_atto/last.pt
+
+``--batch-size`` is the global batch: under DDP each of the N processes takes batch/N samples.
+From Python: ``train(TrainConfig(data_root=..., out=...)) -> TrainResult``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import logging
+import math
+import os
+import random
+import time
+import warnings
+from collections.abc import Iterator, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader, DistributedSampler, Sampler
+from tqdm import tqdm
+
+from lsp.augment import AugmentConfig, build_augmentations
+from lsp.data.dvmcar import (
+    DIMS,
+    DvmCarDataset,
+    DvmLoadSummary,
+    TrainingView,
+    load_dvmcar,
+    split_records,
+    subset_records,
+    target_stats,
+)
+from lsp.model import ModelConfig, SizePriorNet
+from lsp.preprocess import CropSpec
+
+log = logging.getLogger("lsp.train")
+
+# Fields that do not change what is trained: ignored when comparing a resumed run's config.
+RUN_LOCAL_FIELDS: frozenset[str] = frozenset(
+    {"out", "resume", "workers", "device", "progress", "data_root", "keep_every"}
+)
+
+
+@dataclass
+class TrainConfig:
+    """The resolved configuration of one run (saved as ``<out>/config.json`` and in each checkpoint)."""
+
+    data_root: str = ""
+    out: str = "runs/lsp"
+    backbone: str = "convnextv2_atto"
+    pretrained: str | None = None
+    dims: list[str] = field(default_factory=lambda: list(DIMS))
+    image_size: int = 300
+    hidden_dim: int = 256
+    drop_path_rate: float = 0.0
+    epochs: int = 15
+    batch_size: int = 32
+    lr: float = 5e-4
+    lr_end: float = 4e-4
+    warmup_epochs: float = 5.0
+    weight_decay: float = 0.05
+    val_fraction: float = 0.2
+    workers: int = 4
+    seed: int = 0
+    max_images: int = 0
+    device: str = "auto"
+    amp: str = "auto"
+    resume: str | None = None
+    progress: bool = True
+    keep_every: int = 0
+    validate_at_start: bool = False
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.augment, dict):
+            self.augment = AugmentConfig.from_dict(self.augment)
+        self.dims = list(self.dims)
+        if not self.dims or set(self.dims) - set(DIMS):
+            raise ValueError(f"dims must be a non-empty subset of {DIMS}, got {self.dims}")
+        if self.amp not in {"auto", "none", "bf16", "fp16"}:
+            raise ValueError(f"amp must be auto, none, bf16 or fp16, got {self.amp!r}")
+        if self.epochs < 1 or self.batch_size < 1:
+            raise ValueError("epochs and batch_size must be >= 1")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["augment"] = self.augment.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        return cls(**{k: v for k, v in d.items() if k in cls.__dataclass_fields__})
+
+
+@dataclass
+class TrainResult:
+    """What ``train`` returns: where the checkpoints are and the per-epoch metrics."""
+
+    out_dir: Path
+    last_path: Path
+    best_path: Path
+    metrics: list[dict[str, Any]]
+    best_abs_rel: float
+    config_hash: str
+
+
+def config_hash(config: dict[str, Any]) -> str:
+    """First 12 hex digits of the sha256 of the canonical JSON of a config dict."""
+    canon = json.dumps(config, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(canon.encode()).hexdigest()[:12]
+
+
+# ---------------------------------------------------------------------------------------------- distributed
+
+
+@dataclass(frozen=True)
+class DistInfo:
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+    initialised_here: bool = False
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def enabled(self) -> bool:
+        return self.world_size > 1
+
+
+def init_distributed(device_kind: str) -> DistInfo:
+    """Join the torchrun process group from the environment (nccl on CUDA, gloo on CPU), if any."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return DistInfo()
+    rank, local = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
+    if dist.is_initialized():
+        return DistInfo(rank, world, local, False)
+    backend = "nccl" if device_kind == "cuda" else "gloo"
+    if device_kind == "cuda":
+        torch.cuda.set_device(local)
+    dist.init_process_group(backend=backend)
+    return DistInfo(rank, world, local, True)
+
+
+def resolve_device(name: str, info: DistInfo) -> torch.device:
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda":
+        return torch.device("cuda", info.local_rank)
+    return torch.device(name)
+
+
+def resolve_amp(amp: str, device: torch.device) -> torch.dtype | None:
+    """Autocast dtype: None (full precision) on CPU or with ``amp='none'``; bf16 where supported."""
+    if device.type != "cuda" or amp == "none":
+        return None
+    if amp == "auto":
+        return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+    return {"bf16": torch.bfloat16, "fp16": torch.float16}[amp]
+
+
+class ShardSampler(Sampler[int]):
+    """Rank ``r`` of ``n`` takes indices r, r+n, ...: each sample once over all ranks (no padding)."""
+
+    def __init__(self, length: int, rank: int, world_size: int) -> None:
+        self.indices = list(range(rank, length, world_size))
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self.indices)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+
+def _all_reduce_sum(t: torch.Tensor, info: DistInfo) -> torch.Tensor:
+    if info.enabled:
+        dist.all_reduce(t, op=dist.ReduceOp.SUM)
+    return t
+
+
+# ---------------------------------------------------------------------------------------------- data
+
+
+@dataclass
+class Datasets:
+    train: TrainingView
+    val: TrainingView
+    target_mean: list[float]
+    target_std: list[float]
+    summary: DvmLoadSummary
+
+
+def build_datasets(
+    config: TrainConfig, crop_spec_mean_std: tuple[Sequence[float], Sequence[float]]
+) -> Datasets:
+    """Load DVM-CAR, subset (``max_images``), split by advert, and wrap train (augmented) and val views.
+
+    ``crop_spec_mean_std`` is the backbone's input normalisation (mean, std); the crop size is
+    ``config.image_size``. Target statistics (metres) come from the training split only.
+    """
+    loaded = load_dvmcar(config.data_root)
+    records = subset_records(loaded.records, config.max_images, seed=config.seed)
+    train_recs, val_recs = split_records(records, config.val_fraction, seed=config.seed)
+    if not train_recs or not val_recs:
+        raise ValueError(
+            f"the split left {len(train_recs)} train / {len(val_recs)} val images; need at least two adverts"
+        )
+    mean, std = target_stats(train_recs, config.dims)
+    spec = CropSpec(config.image_size, tuple(crop_spec_mean_std[0]), tuple(crop_spec_mean_std[1]))
+    train = TrainingView(
+        DvmCarDataset(train_recs, config.dims), spec, build_augmentations(config.augment), seed=config.seed
+    )
+    val = TrainingView(DvmCarDataset(val_recs, config.dims), spec, None, seed=config.seed)
+    return Datasets(train, val, mean, std, loaded.summary)
+
+
+def build_loaders(
+    data: Datasets, config: TrainConfig, info: DistInfo, device: torch.device
+) -> tuple[DataLoader, DataLoader, DistributedSampler]:
+    """Train loader (seeded shuffling by epoch via ``DistributedSampler``, also with one process) and
+    val loader (each sample once over all ranks)."""
+    if config.batch_size % info.world_size:
+        raise ValueError(f"batch size {config.batch_size} is not divisible by world size {info.world_size}")
+    per_rank = config.batch_size // info.world_size
+    sampler = DistributedSampler(
+        data.train,
+        num_replicas=info.world_size,
+        rank=info.rank,
+        shuffle=True,
+        seed=config.seed,
+        drop_last=False,
+    )
+    common = {"num_workers": config.workers, "pin_memory": device.type == "cuda"}
+    train_loader = DataLoader(data.train, batch_size=per_rank, sampler=sampler, **common)
+    val_loader = DataLoader(
+        data.val,
+        batch_size=per_rank,
+        sampler=ShardSampler(len(data.val), info.rank, info.world_size),
+        **common,
+    )
+    return train_loader, val_loader, sampler
+
+
+# ---------------------------------------------------------------------------------------------- optimisation
+
+
+def lr_factor(step: int, warmup_steps: int, total_steps: int, end_ratio: float) -> float:
+    """Factor of the base lr at optimiser step ``step``: linear warm-up to 1, then linear to ``end_ratio``."""
+    if step < warmup_steps:
+        return (step + 1) / warmup_steps
+    frac = (step - warmup_steps) / max(1, total_steps - warmup_steps)
+    return 1.0 + (end_ratio - 1.0) * min(1.0, frac)
+
+
+def build_optimizer_and_scheduler(
+    model: nn.Module, config: TrainConfig, steps_per_epoch: int
+) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LambdaLR]:
+    """AdamW (no weight decay on biases and norm parameters, as in timm) and a per-step LambdaLR."""
+    decay, no_decay = [], []
+    for _, p in model.named_parameters():
+        if p.requires_grad:
+            (no_decay if p.ndim <= 1 else decay).append(p)
+    optimizer = torch.optim.AdamW(
+        [{"params": decay, "weight_decay": config.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+        lr=config.lr,
+    )
+    total = config.epochs * steps_per_epoch
+    warmup = round(config.warmup_epochs * steps_per_epoch)
+    end_ratio = config.lr_end / config.lr
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, warmup, total, end_ratio))
+    return optimizer, scheduler
+
+
+class _Standardised(nn.Module):
+    """Wraps the net so that ``forward(x, standardised=True)`` gives standardised outputs (DDP-safe)."""
+
+    def __init__(self, net: SizePriorNet) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, x: torch.Tensor, standardised: bool = True) -> torch.Tensor:
+        return self.net.forward_standardised(x) if standardised else self.net(x)
+
+    @property
+    def config(self) -> ModelConfig:
+        return self.net.config
+
+    def standardise(self, metres: torch.Tensor) -> torch.Tensor:
+        return self.net.standardise(metres)
+
+    def to_metres(self, z: torch.Tensor) -> torch.Tensor:
+        return self.net.to_metres(z)
+
+
+def l1_per_dim(pred_z: torch.Tensor, target_z: torch.Tensor) -> torch.Tensor:
+    """Mean absolute error per dimension of standardised targets: (N, D), (N, D) -> (D,)."""
+    return (pred_z.float() - target_z.float()).abs().mean(0)
+
+
+def _unwrap(model: nn.Module) -> _Standardised:
+    """The ``_Standardised`` wrapper inside a possible DDP wrapper."""
+    return model.module if isinstance(model, DistributedDataParallel) else model  # type: ignore[return-value]
+
+
+def train_one_epoch(
+    model: nn.Module,
+    loader: DataLoader,
+    optimizer: torch.optim.Optimizer,
+    scheduler: torch.optim.lr_scheduler.LRScheduler,
+    scaler: torch.amp.GradScaler,
+    device: torch.device,
+    amp_dtype: torch.dtype | None,
+    info: DistInfo,
+    epoch: int,
+    progress: bool = True,
+) -> dict[str, float]:
+    """One pass over the training loader; returns train loss, per-dim L1 (standardised), img/s, steps."""
+    model.train()
+    net = _unwrap(model)
+    dims = net.config.dims
+    sums = torch.zeros(len(dims) + 1, dtype=torch.float64)  # per-dim L1 sums, sample count
+    t0 = time.perf_counter()
+    steps = 0
+    bar = tqdm(
+        loader,
+        desc=f"epoch {epoch} train",
+        unit="batch",
+        disable=not (progress and info.is_main),
+        leave=False,
+    )
+    for x, y in bar:
+        x, y = x.to(device, non_blocking=True), y.to(device, non_blocking=True)
+        with torch.autocast(device.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None):
+            pred_z = model(x)
+        per_dim = l1_per_dim(pred_z, net.standardise(y))
+        loss = per_dim.mean()
+        optimizer.zero_grad(set_to_none=True)
+        scaler.scale(loss).backward()
+        scaler.step(optimizer)
+        scaler.update()
+        scheduler.step()
+        steps += 1
+        n = x.shape[0]
+        sums[:-1] += per_dim.detach().double().cpu() * n
+        sums[-1] += n
+        bar.set_postfix(loss=f"{loss.item():.4f}", lr=f"{scheduler.get_last_lr()[0]:.2e}")
+    elapsed = time.perf_counter() - t0
+    sums = _all_reduce_sum(sums, info)
+    count = max(1.0, float(sums[-1]))
+    out = {f"train_l1_{d}": float(sums[i] / count) for i, d in enumerate(dims)}
+    out["train_loss"] = float(sums[:-1].sum() / count / len(dims))
+    out["train_img_per_s"] = float(sums[-1]) / max(elapsed, 1e-9)
+    out["train_time_s"] = elapsed
+    out["steps"] = steps
+    return out
+
+
+@torch.no_grad()
+def evaluate(
+    model: nn.Module,
+    loader: DataLoader,
+    device: torch.device,
+    amp_dtype: torch.dtype | None,
+    info: DistInfo,
+    progress: bool = False,
+) -> dict[str, float]:
+    """Validation: L1 on standardised targets, AbsRel and MAE (metres) per dimension, over all ranks.
+
+    ``val_abs_rel_mean`` (mean over dims of mean |pred - gt| / gt) selects the best checkpoint.
+    """
+    model.eval()
+    net = _unwrap(model)
+    dims = net.config.dims
+    d = len(dims)
+    sums = torch.zeros(3 * d + 1, dtype=torch.float64)  # l1_z, abs_rel, mae_m per dim; count
+    for x, y in tqdm(
+        loader, desc="validate", unit="batch", disable=not (progress and info.is_main), leave=False
+    ):
+        x, y = x.to(device, non_blocking=True), y.to(device, non_blocking=True)
+        with torch.autocast(device.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None):
+            pred_z = model(x)
+        pred_z = pred_z.float()
+        pred_m = net.to_metres(pred_z)
+        err = (pred_m - y).abs()
+        sums[:d] += (pred_z - net.standardise(y)).abs().sum(0).double().cpu()
+        sums[d : 2 * d] += (err / y).sum(0).double().cpu()
+        sums[2 * d : 3 * d] += err.sum(0).double().cpu()
+        sums[-1] += x.shape[0]
+    sums = _all_reduce_sum(sums, info)
+    n = max(1.0, float(sums[-1]))
+    out: dict[str, float] = {}
+    for i, name in enumerate(dims):
+        out[f"val_l1_{name}"] = float(sums[i] / n)
+        out[f"val_abs_rel_{name}"] = float(sums[d + i] / n)
+        out[f"val_mae_m_{name}"] = float(sums[2 * d + i] / n)
+    out["val_l1"] = float(sums[:d].sum() / n / d)
+    out["val_abs_rel_mean"] = float(sums[d : 2 * d].sum() / n / d)
+    out["val_images"] = int(sums[-1])
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- checkpoints
+
+
+def capture_rng() -> dict[str, Any]:
+    """Python, numpy and torch (CPU and CUDA) RNG states of this process."""
+    state: dict[str, Any] = {
+        "python": random.getstate(),
+        "numpy": np.random.get_state(),
+        "torch": torch.get_rng_state(),
+    }
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def restore_rng(state: dict[str, Any]) -> None:
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def save_checkpoint(path: Path, checkpoint: dict[str, Any]) -> None:
+    """``torch.save`` to ``<path>.tmp`` then ``os.replace``: a reader never sees a half-written file."""
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(checkpoint, tmp)
+    os.replace(tmp, path)
+
+
+def load_for_resume(path: str | Path) -> dict[str, Any]:
+    """Read a ``last.pt``/``best.pt`` for resumption, checking it has the training state."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"--resume checkpoint not found: {path}")
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    missing = [
+        k
+        for k in ("model_config", "model", "optimizer", "scheduler", "scaler", "rng", "epoch")
+        if k not in ckpt
+    ]
+    if missing:
+        raise ValueError(f"{path} cannot be resumed: missing {missing}")
+    return ckpt
+
+
+def _gather_rng(info: DistInfo) -> list[dict[str, Any]]:
+    state = capture_rng()
+    if not info.enabled:
+        return [state]
+    states: list[Any] = [None] * info.world_size
+    dist.all_gather_object(states, state)
+    return states
+
+
+def _write_metrics(path: Path, metrics: Sequence[dict[str, Any]]) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("".join(json.dumps(m, sort_keys=True) + "\n" for m in metrics))
+    os.replace(tmp, path)
+
+
+# ---------------------------------------------------------------------------------------------- train
+
+
+def _check_resume_config(saved: dict[str, Any], current: dict[str, Any]) -> None:
+    diff = sorted(
+        k for k in set(saved) | set(current) if k not in RUN_LOCAL_FIELDS and saved.get(k) != current.get(k)
+    )
+    if diff:
+        log.warning(
+            "resuming with a config that differs from the checkpoint's in %s: it will not replay exactly",
+            diff,
+        )
+
+
+def train(config: TrainConfig) -> TrainResult:
+    """Run (or resume) one training; returns checkpoint paths and the per-epoch metrics (rank 0's view)."""
+    info = init_distributed(resolve_device(config.device, DistInfo()).type)
+    try:
+        return _train(config, info)
+    finally:
+        if info.initialised_here:
+            dist.destroy_process_group()
+
+
+def _train(config: TrainConfig, info: DistInfo) -> TrainResult:
+    device = resolve_device(config.device, info)
+    amp_dtype = resolve_amp(config.amp, device)
+    out = Path(config.out)
+    if info.is_main:
+        out.mkdir(parents=True, exist_ok=True)
+    cfg_dict = config.to_dict()
+    chash = config_hash(cfg_dict)
+
+    random.seed(config.seed)
+    np.random.seed(config.seed)
+    torch.manual_seed(config.seed)
+
+    # The net comes first: its backbone fixes the input normalisation of the datasets; the target
+    # statistics (placeholders until then) are set from the training split right after.
+    model_cfg = ModelConfig(
+        backbone=config.backbone,
+        dims=tuple(config.dims),
+        hidden_dim=config.hidden_dim,
+        input_size=config.image_size,
+        drop_path_rate=config.drop_path_rate,
+    )
+    net = SizePriorNet(model_cfg, pretrained=config.pretrained)
+    spec = net.crop_spec
+    data = build_datasets(config, (spec.mean, spec.std))
+    model_cfg.target_mean, model_cfg.target_std = data.target_mean, data.target_std
+    net.target_mean.copy_(torch.tensor(data.target_mean))
+    net.target_std.copy_(torch.tensor(data.target_std))
+    net.to(device)
+
+    train_loader, val_loader, sampler = build_loaders(data, config, info, device)
+    optimizer, scheduler = build_optimizer_and_scheduler(net, config, len(train_loader))
+    scaler = torch.amp.GradScaler(device.type, enabled=amp_dtype == torch.float16)
+
+    metrics: list[dict[str, Any]] = []
+    start_epoch, step, best = 1, 0, math.inf
+    if config.resume:
+        ckpt = load_for_resume(config.resume)
+        _check_resume_config(ckpt.get("config", {}), cfg_dict)
+        net.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        scheduler.load_state_dict(ckpt["scheduler"])
+        scaler.load_state_dict(ckpt["scaler"])
+        rng = ckpt["rng"]
+        if len(rng) != info.world_size:
+            log.warning(
+                "checkpoint has RNG states of %d processes, this run has %d", len(rng), info.world_size
+            )
+        restore_rng(rng[info.rank] if info.rank < len(rng) else rng[0])
+        start_epoch, step, best = int(ckpt["epoch"]) + 1, int(ckpt["step"]), float(ckpt["best"])
+        metrics = list(ckpt.get("metrics", []))
+        log.info("resumed from %s at epoch %d (step %d)", config.resume, start_epoch, step)
+
+    model: nn.Module = _Standardised(net)
+    if info.enabled:
+        # ConvNeXt's depthwise (C, 1, 7, 7) kernels get grads with equivalent but different strides.
+        warnings.filterwarnings("ignore", message="Grad strides do not match bucket view strides")
+        model = DistributedDataParallel(
+            model, device_ids=[device.index] if device.type == "cuda" else None, gradient_as_bucket_view=True
+        )
+
+    if info.is_main:
+        (out / "config.json").write_text(json.dumps(cfg_dict, indent=2, sort_keys=True) + "\n")
+        _write_metrics(out / "metrics.jsonl", metrics)
+        log.info(
+            "train %d / val %d images, %d steps/epoch, device %s, amp %s, world %d, config %s",
+            len(data.train),
+            len(data.val),
+            len(train_loader),
+            device,
+            amp_dtype,
+            info.world_size,
+            chash,
+        )
+
+    if config.validate_at_start and not metrics:
+        va0 = evaluate(model, val_loader, device, amp_dtype, info, config.progress)
+        metrics.append({"epoch": 0, "step": 0, **va0})
+        if info.is_main:
+            log.info("before training: val L1 %.4f  AbsRel mean %.4f", va0["val_l1"], va0["val_abs_rel_mean"])
+
+    last_path, best_path = out / "last.pt", out / "best.pt"
+    for epoch in range(start_epoch, config.epochs + 1):
+        sampler.set_epoch(epoch)
+        data.train.set_epoch(epoch)
+        tr = train_one_epoch(
+            model, train_loader, optimizer, scheduler, scaler, device, amp_dtype, info, epoch, config.progress
+        )
+        step += tr.pop("steps")
+        va = evaluate(model, val_loader, device, amp_dtype, info, config.progress)
+        row = {"epoch": epoch, "step": step, "lr": scheduler.get_last_lr()[0], **tr, **va}
+        metrics.append(row)
+        improved = va["val_abs_rel_mean"] < best
+        best = min(best, va["val_abs_rel_mean"])
+        rng_states = _gather_rng(info)
+        if info.is_main:
+            ckpt = {
+                "model_config": net.config.to_dict(),
+                "model": net.state_dict(),
+                "config": cfg_dict,
+                "config_hash": chash,
+                "epoch": epoch,
+                "step": step,
+                "optimizer": optimizer.state_dict(),
+                "scheduler": scheduler.state_dict(),
+                "scaler": scaler.state_dict(),
+                "rng": rng_states,
+                "metrics": metrics,
+                "best": best,
+            }
+            save_checkpoint(last_path, ckpt)
+            if improved:
+                save_checkpoint(best_path, ckpt)
+            if config.keep_every > 0 and epoch % config.keep_every == 0:
+                save_checkpoint(out / f"epoch_{epoch:03d}.pt", ckpt)
+            _write_metrics(out / "metrics.jsonl", metrics)
+            log.info(
+                "epoch %d/%d  train loss %.4f (%.1f img/s)  val L1 %.4f  AbsRel %s%s",
+                epoch,
+                config.epochs,
+                tr["train_loss"],
+                tr["train_img_per_s"],
+                va["val_l1"],
+                " ".join(f"{d}={va[f'val_abs_rel_{d}']:.4f}" for d in config.dims),
+                "  (best)" if improved else "",
+            )
+        if info.enabled:
+            dist.barrier()
+    return TrainResult(out, last_path, best_path, metrics, best, chash)
+
+
+# ---------------------------------------------------------------------------------------------- CLI
+
+_AUG_SWITCHES = ("color", "blur", "beam", "instance", "truncation")
+
+
+def build_parser(defaults: TrainConfig | None = None) -> argparse.ArgumentParser:
+    """The ``lsp-train`` parser; ``defaults`` (e.g. from ``--config``) replace the built-in defaults."""
+    d = defaults or TrainConfig()
+    p = argparse.ArgumentParser(
+        prog="lsp-train",
+        description="Train the learned size prior (ConvNeXt V2 -> height/width/length in metres) on DVM-CAR.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument(
+        "--config", type=Path, default=None, help="a saved config.json to replay (flags override it)"
+    )
+    p.add_argument("--data-root", default=d.data_root or None, required=not d.data_root, help="DVM-CAR root")
+    p.add_argument(
+        "--out", default=d.out, help="run directory (config.json, metrics.jsonl, last.pt, best.pt)"
+    )
+    p.add_argument("--backbone", default=d.backbone, help="timm convnextv2_* model name")
+    p.add_argument(
+        "--pretrained", default=d.pretrained, help="local backbone weights file (never downloaded)"
+    )
+    p.add_argument("--dims", default=",".join(d.dims), help="comma-separated subset of height,width,length")
+    p.add_argument("--image-size", type=int, default=d.image_size, help="network input side, px")
+    p.add_argument("--hidden-dim", type=int, default=d.hidden_dim, help="width of the head's hidden layer")
+    p.add_argument("--drop-path-rate", type=float, default=d.drop_path_rate, help="stochastic depth rate")
+    p.add_argument("--epochs", type=int, default=d.epochs, help="training epochs")
+    p.add_argument(
+        "--batch-size", type=int, default=d.batch_size, help="global batch size (split over processes)"
+    )
+    p.add_argument("--lr", type=float, default=d.lr, help="peak learning rate (after warm-up)")
+    p.add_argument(
+        "--lr-end", type=float, default=d.lr_end, help="learning rate at the last step (linear decay)"
+    )
+    p.add_argument(
+        "--warmup-epochs", type=float, default=d.warmup_epochs, help="linear warm-up length, epochs"
+    )
+    p.add_argument("--weight-decay", type=float, default=d.weight_decay, help="AdamW weight decay")
+    p.add_argument(
+        "--val-fraction", type=float, default=d.val_fraction, help="adverts held out for validation"
+    )
+    p.add_argument("--workers", type=int, default=d.workers, help="DataLoader worker processes per rank")
+    p.add_argument(
+        "--seed", type=int, default=d.seed, help="seed of init, split, shuffling and augmentations"
+    )
+    p.add_argument("--max-images", type=int, default=d.max_images, help="use a subset of N images (0 = all)")
+    p.add_argument("--device", default=d.device, help="auto, cpu, cuda")
+    p.add_argument("--amp", default=d.amp, choices=["auto", "none", "bf16", "fp16"], help="autocast on CUDA")
+    p.add_argument("--resume", default=None, help="continue exactly from a last.pt/best.pt checkpoint")
+    p.add_argument(
+        "--keep-every",
+        type=int,
+        default=d.keep_every,
+        help="also keep <out>/epoch_NNN.pt every N epochs (0 = never)",
+    )
+    p.add_argument(
+        "--validate-at-start",
+        action=argparse.BooleanOptionalAction,
+        default=d.validate_at_start,
+        help="also validate the untrained model (an epoch-0 row in metrics.jsonl)",
+    )
+    p.add_argument(
+        "--no-progress", dest="progress", action="store_false", default=d.progress, help="no tqdm bars"
+    )
+    for name in _AUG_SWITCHES:
+        p.add_argument(
+            f"--no-{name}",
+            dest=name,
+            action="store_false",
+            default=getattr(d.augment, name),
+            help=f"disable the {name} augmentation (default: enabled = %(default)s)",
+        )
+    return p
+
+
+def parse_config(argv: list[str] | None = None) -> TrainConfig:
+    """CLI -> TrainConfig: defaults, then ``--config`` file values, then explicit flags."""
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--config", type=Path, default=None)
+    known, _ = pre.parse_known_args(argv)
+    base = None
+    if known.config is not None:
+        if not known.config.is_file():
+            raise SystemExit(f"--config file not found: {known.config}")
+        base = TrainConfig.from_dict(json.loads(known.config.read_text()))
+    args = build_parser(base).parse_args(argv)
+    aug = AugmentConfig.from_dict(
+        {**(base.augment.to_dict() if base else {}), **{k: getattr(args, k) for k in _AUG_SWITCHES}}
+    )
+    return TrainConfig(
+        data_root=str(args.data_root),
+        out=str(args.out),
+        backbone=args.backbone,
+        pretrained=args.pretrained,
+        dims=[s.strip() for s in args.dims.split(",") if s.strip()],
+        image_size=args.image_size,
+        hidden_dim=args.hidden_dim,
+        drop_path_rate=args.drop_path_rate,
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        lr_end=args.lr_end,
+        warmup_epochs=args.warmup_epochs,
+        weight_decay=args.weight_decay,
+        val_fraction=args.val_fraction,
+        workers=args.workers,
+        seed=args.seed,
+        max_images=args.max_images,
+        device=args.device,
+        amp=args.amp,
+        resume=args.resume,
+        progress=args.progress,
+        keep_every=args.keep_every,
+        validate_at_start=args.validate_at_start,
+        augment=aug,
+    )
+
+
+def main(argv: list[str] | None = None) -> None:
+    rank = int(os.environ.get("RANK", "0"))
+    logging.basicConfig(
+        level=logging.INFO if rank == 0 else logging.WARNING,
+        format=f"%(asctime)s %(levelname)s [rank {rank}] %(name)s: %(message)s",
+    )
+    result = train(parse_config(argv))
+    if rank == 0:
+        last = result.metrics[-1] if result.metrics else {}
+        log.info(
+            "done: best val AbsRel %.4f, last epoch %s; checkpoints %s, %s",
+            result.best_abs_rel,
+            last.get("epoch"),
+            result.last_path,
+            result.best_path,
+        )
+
+
+if __name__ == "__main__":
+    main()

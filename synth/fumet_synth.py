@@ -1,0 +1,448 @@
+"""``fumet-synth``: driving sequences with exact ground truth in the KITTI raw layout.
+
+Layout written under ``--out DIR`` (W x H = ``--width`` x ``--height``, default 640 x 192)::
+
+    DIR/<date>/calib_cam_to_cam.txt          KITTI format; P_rect_02 holds the rendered K
+    DIR/<date>/<date>_drive_<XXXX>_sync/
+        image_02/data/<frame:010d>.jpg        rendered frames (camera 2 = the rendered camera)
+        heights_segms_with_road_<W>x<H>_02/<frame:010d>.npz
+                                              segms: uint8 (H, W), 0 background, 1..99 visible cars
+                                              (id 1 = nearest), 100 road; heights: float32 (n,) true
+                                              height in metres of car ids 1..n
+        depth_gt_02/<frame:010d>.npy          float32 (H, W) z-depth in metres, 0 where no surface
+        camera_height.txt                     camera height above the road in metres
+        cars.json                             per frame: camera pose and pitch, and each car's segms id,
+                                              track id, model, dimensions, 3-D box (bottom centre in
+                                              the camera frame, rotation_y, R_cam_car), pixel counts
+    DIR/splits/synth/{train,val,test}_files.txt   lines "<date>/<drive> <frame> l" (Monodepth2 style)
+    DIR/fumet_synth_config.json               the arguments and the rig of every sequence
+
+Each distinct camera height is one rig: its sequences share a date folder (2030_01_01, 2030_01_02,
+... in the order of ``--camera-heights``), one drive per sequence. Sequence k uses camera height
+``heights[k % len(heights)]``. The camera drives in the right lane at about 1 m per frame along a
+gently curving road (radius >= ~250 m), with a small pitch that varies slowly; cars are parked on both
+sides, oncoming cars pass and a lead car may pull away. Sequences of 10 frames or more end with a
+stretch (the last 15 %, at least 2 frames) where no car is in view: by then every parked car has been
+passed and every oncoming car has gone by, so some frames show no car. Cars farther than 100 m are
+not rendered.
+
+Splits: with 3 or more sequences the last one is test, the one before val, the rest train; with
+fewer, each sequence's frames are split 70/15/15 in order. Train and val list only frames whose
+neighbours -1 and +1 exist; test lists every frame.
+
+``--kitti-object N`` also writes N frames of a KITTI-object-format evaluation set (see
+``synth.kitti_object_synth``). Same arguments and seed give byte-identical files.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from synth.camera import Camera, kitti_intrinsics
+from synth.catalogue import catalogue, get_model
+from synth.io import rounded, save_jpeg, save_json, save_npz
+from synth.scene import (
+    LANE_HALF_M,
+    MAX_CAR_DISTANCE_M,
+    ROAD_HALF_M,
+    PlacedCar,
+    SceneRender,
+    World,
+    make_world,
+    render_scene,
+)
+
+LOG = logging.getLogger("fumet-synth")
+ROAD_ID = 100
+MAX_CARS = 99
+STEREO_BASELINE_M = 0.54
+CAM2_OFFSET_M = 0.06
+CLEAR_MIN_FRAMES = 10
+
+
+@dataclass(frozen=True)
+class CarTrack:
+    """A car's motion: at frame f it is at along-road z = z0 + v f, lateral offset d, heading offset."""
+
+    model_id: int
+    colour: str
+    z0_m: float
+    speed_m_per_frame: float
+    lateral_m: float
+    flipped: bool
+    yaw_jitter_rad: float
+    track_id: int
+
+    def at(self, world: World, frame: int) -> PlacedCar:
+        z = self.z0_m + self.speed_m_per_frame * frame
+        x, zz = world.road.point(z, self.lateral_m)
+        yaw = float(world.road.heading(z)) + (math.pi if self.flipped else 0.0) + self.yaw_jitter_rad
+        return PlacedCar(get_model(self.model_id), self.colour, x, zz, yaw, self.track_id)
+
+
+@dataclass(frozen=True)
+class SequencePlan:
+    """Everything that defines one rendered sequence (derived from the seed, identical in every worker)."""
+
+    index: int
+    date: str
+    drive: str
+    camera_height_m: float
+    frames: int
+    world: World
+    tracks: tuple[CarTrack, ...]
+    cam_speed_m_per_frame: float
+    pitch0_rad: float
+    clear_frames: tuple[int, int]  # [start, end) with no car in view; (0, 0) when none
+
+
+def _rig_dates(heights: Sequence[float]) -> dict[float, str]:
+    distinct: list[float] = []
+    for h in heights:
+        if h not in distinct:
+            distinct.append(h)
+    return {h: f"2030_01_{i + 1:02d}" for i, h in enumerate(distinct)}
+
+
+def _add_track(
+    tracks: list[CarTrack],
+    rng: np.random.Generator,
+    z0_m: float,
+    speed: float,
+    lateral_m: float,
+    flipped: bool,
+    jitter_rad: float,
+) -> None:
+    """Append a track of a random catalogue model in a random colour of its palette."""
+    models = catalogue()
+    m = models[int(rng.integers(len(models)))]
+    colour = m.palette[int(rng.integers(len(m.palette)))]
+    tracks.append(CarTrack(m.model_id, colour, z0_m, speed, lateral_m, flipped, jitter_rad, len(tracks) + 1))
+
+
+def plan_sequences(n_sequences: int, frames: int, seed: int, heights: Sequence[float]) -> list[SequencePlan]:
+    """Plan every sequence: rig, road, buildings and car tracks (pure function of the arguments)."""
+    dates = _rig_dates(heights)
+    drive_count: dict[str, int] = {}
+    plans = []
+    for k in range(n_sequences):
+        h = heights[k % len(heights)]
+        date = dates[h]
+        drive_count[date] = drive_count.get(date, 0) + 1
+        drive = f"{date}_drive_{drive_count[date]:04d}_sync"
+        rng = np.random.default_rng([seed, k])
+        speed = float(rng.uniform(0.9, 1.1))
+        z_end = speed * frames
+        world = make_world(rng, -20.0, z_end + 140.0, seed=int(rng.integers(1 << 30)))
+        if frames >= CLEAR_MIN_FRAMES:
+            n_clear = max(2, round(0.15 * frames))
+            clear = (frames - n_clear, frames)
+        else:
+            clear = (0, 0)
+        has_clear = clear[1] > clear[0]
+        tracks: list[CarTrack] = []
+
+        # Parked cars on both sides; with a clear stretch, only where the camera has passed them by then
+        # (a parked car whose centre is behind the camera is out of the field of view).
+        z_limit = speed * clear[0] - 2.5 if has_clear else z_end + MAX_CAR_DISTANCE_M
+        for side in (-1.0, 1.0):
+            z = -8.0 + float(rng.uniform(0, 6))
+            while z < z_limit:
+                gap = float(rng.uniform(5.5, 9.0))
+                if rng.random() < 0.7:
+                    d = side * (ROAD_HALF_M - float(rng.uniform(1.15, 1.45)))
+                    flipped = bool(rng.random() < (0.5 if side < 0 else 0.15))
+                    _add_track(tracks, rng, z, 0.0, d, flipped, float(rng.normal(0, 0.04)))
+                z += gap + float(rng.uniform(0, 12.0)) * (rng.random() < 0.4)
+        # Oncoming cars pass the camera at frame f_pass (and are out of view after it).
+        for _ in range(int(rng.integers(1, 4))):
+            v = float(rng.uniform(0.6, 1.3))
+            window = MAX_CAR_DISTANCE_M / (v + speed)
+            f_pass = float(rng.uniform(0, (clear[0] if has_clear else frames + window)))
+            z0 = speed * f_pass + v * f_pass
+            _add_track(tracks, rng, z0, -v, -LANE_HALF_M + float(rng.normal(0, 0.15)), True, 0.0)
+        # A lead car pulling away, if it is out of range before the clear stretch.
+        if rng.random() < 0.6:
+            gap0 = float(rng.uniform(9.0, 25.0))
+            rel = float(rng.uniform(0.25, 0.7))
+            if not has_clear or (MAX_CAR_DISTANCE_M - gap0) / rel < clear[0]:
+                _add_track(
+                    tracks, rng, gap0, speed + rel, LANE_HALF_M + float(rng.normal(0, 0.1)), False, 0.0
+                )
+        plans.append(
+            SequencePlan(
+                k,
+                date,
+                drive,
+                h,
+                frames,
+                world,
+                tuple(tracks),
+                speed,
+                float(rng.uniform(-0.01, 0.015)),
+                clear,
+            )
+        )
+    return plans
+
+
+def frame_camera(plan: SequencePlan, frame: int, K: np.ndarray, width: int, height: int) -> Camera:
+    """The camera of one frame: right lane, road heading plus a small sway, slowly varying pitch."""
+    z = plan.cam_speed_m_per_frame * frame
+    d = LANE_HALF_M + 0.15 * math.sin(frame / 23.0 + plan.index)
+    x, zz = plan.world.road.point(z, d)
+    heading = float(plan.world.road.heading(z)) + 0.01 * math.sin(frame / 17.0 + 2 * plan.index)
+    pitch = plan.pitch0_rad + 0.004 * math.sin(frame / 11.0 + plan.index)
+    return Camera.on_road(K, width, height, x, zz, plan.camera_height_m, heading, pitch)
+
+
+def car_record(car: PlacedCar, cam: Camera, seg_id: int, render: SceneRender, index: int) -> dict[str, Any]:
+    """The JSON record of one car in one frame (3-D box in the camera frame)."""
+    R_cam_car = cam.R_world_cam.T @ car.R_world_car
+    bottom = cam.to_camera(car.t_world_car[None])[0]
+    fwd = R_cam_car[:, 2]
+    rotation_y = math.atan2(-fwd[2], fwd[0])  # KITTI: length axis (cos ry, 0, -sin ry)
+    m = car.model
+    return {
+        "id": seg_id,
+        "track_id": car.track_id,
+        "model_id": m.model_id,
+        "genmodel_id": m.genmodel_id,
+        "maker": m.maker,
+        "model": m.model,
+        "body_type": m.body_type,
+        "colour": car.colour,
+        "h": m.height_m,
+        "w": m.width_m,
+        "l": m.length_m,
+        "bottom_centre_cam_m": rounded(bottom),
+        "rotation_y": round(rotation_y, 6),
+        "R_cam_car": rounded(R_cam_car),
+        "visible_px": int(render.visible[index].sum()),
+        "amodal_px": int(render.amodal[index].sum()),
+    }
+
+
+def label_cars(render: SceneRender, cam: Camera) -> list[tuple[int, int]]:
+    """(car index, segms id) of visible cars, ids 1.. by increasing camera distance (at most 99)."""
+    vis = [i for i in range(len(render.cars)) if render.visible[i].any()]
+    dist = [float(np.linalg.norm(cam.to_camera(render.cars[i].t_world_car[None])[0])) for i in vis]
+    order = [vis[j] for j in np.argsort(dist, kind="stable")][:MAX_CARS]
+    return [(i, n + 1) for n, i in enumerate(order)]
+
+
+def _render_frame(job: tuple[SequencePlan, int, str, int, int]) -> tuple[int, int, dict[str, Any]]:
+    plan, frame, out_dir, width, height = job
+    K = kitti_intrinsics(width, height)
+    cam = frame_camera(plan, frame, K, width, height)
+    cam_z = plan.cam_speed_m_per_frame * frame
+    cars = [t.at(plan.world, frame) for t in plan.tracks]
+    cars = [c for c in cars if -15.0 < c.z_m - cam_z < MAX_CAR_DISTANCE_M + 10.0]
+    render = render_scene(plan.world, cars, cam)
+    seq_dir = Path(out_dir) / plan.date / plan.drive
+    name = f"{frame:010d}"
+    save_jpeg(seq_dir / "image_02" / "data" / f"{name}.jpg", render.image)
+    segms = np.zeros((height, width), np.uint8)
+    segms[render.road_mask] = ROAD_ID
+    labelled = label_cars(render, cam)
+    records = []
+    for i, seg_id in labelled:
+        segms[render.visible[i]] = seg_id
+        records.append(car_record(render.cars[i], cam, seg_id, render, i))
+    heights = np.array([r["h"] for r in records], np.float32)
+    save_npz(
+        seq_dir / f"heights_segms_with_road_{width}x{height}_02" / f"{name}.npz", segms=segms, heights=heights
+    )
+    np.save(seq_dir / "depth_gt_02" / f"{name}.npy", render.depth)
+    frame_rec = {
+        "frame": frame,
+        "pitch_rad": round(float(np.arcsin(cam.R_world_cam[1, 2])), 6),
+        "R_world_cam": rounded(cam.R_world_cam),
+        "t_world_cam_m": rounded(cam.t_world_cam),
+        "road_px": int(render.road_mask.sum()),
+        "cars": records,
+    }
+    return plan.index, frame, frame_rec
+
+
+def calib_cam_to_cam_text(K: np.ndarray, width: int, height: int) -> str:
+    """KITTI raw ``calib_cam_to_cam.txt`` for a rig rendered with intrinsics K at width x height.
+
+    Cameras 0/1 (grey) and 2/3 (colour) share K; camera 2 is the rendered one, 6 cm left of camera 0,
+    camera 3 is 0.54 m right of camera 2 (KITTI's baseline). Rectification is the identity.
+    """
+
+    def f(a: np.ndarray) -> str:
+        return " ".join(f"{v:.6e}" for v in np.asarray(a, np.float64).ravel())
+
+    lines = ["calib_time: 01-Jan-2030 00:00:00", f"corner_dist: {f(np.array([0.0995]))}"]
+    offsets = {
+        "00": 0.0,
+        "01": -STEREO_BASELINE_M,
+        "02": CAM2_OFFSET_M,
+        "03": CAM2_OFFSET_M - STEREO_BASELINE_M,
+    }
+    for cam_id, tx in offsets.items():
+        P = np.hstack([K, np.array([[K[0, 0] * tx], [0.0], [0.0]])])
+        lines += [
+            f"S_{cam_id}: {f(np.array([width, height]))}",
+            f"K_{cam_id}: {f(K)}",
+            f"D_{cam_id}: {f(np.zeros(5))}",
+            f"R_{cam_id}: {f(np.eye(3))}",
+            f"T_{cam_id}: {f(np.array([tx, 0.0, 0.0]))}",
+            f"S_rect_{cam_id}: {f(np.array([width, height]))}",
+            f"R_rect_{cam_id}: {f(np.eye(3))}",
+            f"P_rect_{cam_id}: {f(P)}",
+        ]
+    return "\n".join(lines) + "\n"
+
+
+def split_lines(plans: Sequence[SequencePlan]) -> dict[str, list[str]]:
+    """Monodepth2-style split lines per split (see module docstring for the rule)."""
+    out: dict[str, list[str]] = {"train": [], "val": [], "test": []}
+    for p in plans:
+        F = p.frames
+        if len(plans) >= 3:
+            split = "test" if p.index == len(plans) - 1 else "val" if p.index == len(plans) - 2 else "train"
+            ranges = {split: range(F)}
+        else:
+            a, b = round(0.70 * F), round(0.85 * F)
+            ranges = {"train": range(0, a), "val": range(a, b), "test": range(b, F)}
+        for split, frames in ranges.items():
+            for f in frames:
+                if split != "test" and not (f - 1 in frames and f + 1 in frames):
+                    continue
+                out[split].append(f"{p.date}/{p.drive} {f} l")
+    return out
+
+
+def write_sequences(out: Path, plans: Sequence[SequencePlan], width: int, height: int, workers: int) -> None:
+    K = kitti_intrinsics(width, height)
+    for p in plans:
+        seq = out / p.date / p.drive
+        for sub in ("image_02/data", f"heights_segms_with_road_{width}x{height}_02", "depth_gt_02"):
+            (seq / sub).mkdir(parents=True, exist_ok=True)
+        (seq / "camera_height.txt").write_text(f"{p.camera_height_m:.6f}\n")
+        (out / p.date / "calib_cam_to_cam.txt").write_text(calib_cam_to_cam_text(K, width, height))
+    jobs = [(p, f, str(out), width, height) for p in plans for f in range(p.frames)]
+    frames: dict[int, dict[int, dict[str, Any]]] = {p.index: {} for p in plans}
+    if workers > 1:
+        with get_context("spawn").Pool(workers) as pool:
+            results = pool.imap_unordered(_render_frame, jobs, chunksize=4)
+            for k, f, rec in tqdm(results, total=len(jobs), desc="frames", unit="frame"):
+                frames[k][f] = rec
+    else:
+        for job in tqdm(jobs, desc="frames", unit="frame"):
+            k, f, rec = _render_frame(job)
+            frames[k][f] = rec
+    for p in plans:
+        doc = {
+            "date": p.date,
+            "drive": p.drive,
+            "camera_height_m": p.camera_height_m,
+            "image_size_wh": [width, height],
+            "K": rounded(K),
+            "clear_frames": list(p.clear_frames),
+            "frames": [frames[p.index][f] for f in range(p.frames)],
+        }
+        save_json(out / p.date / p.drive / "cars.json", doc)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="fumet-synth",
+        description="Render synthetic driving sequences with exact depth, masks and car sizes (KITTI raw).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    ap.add_argument("--out", type=Path, required=True, help="output root")
+    ap.add_argument("--sequences", type=int, default=3, help="number of sequences (drives)")
+    ap.add_argument("--frames", type=int, default=40, help="frames per sequence")
+    ap.add_argument("--seed", type=int, default=0, help="random seed (same seed -> identical files)")
+    ap.add_argument("--width", type=int, default=640, help="image width in pixels")
+    ap.add_argument("--height", type=int, default=192, help="image height in pixels")
+    ap.add_argument(
+        "--camera-heights",
+        type=str,
+        default="1.25,1.65,1.95",
+        help="comma-separated camera heights in metres; sequence k uses entry k mod count",
+    )
+    ap.add_argument(
+        "--kitti-object",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also write N frames of a KITTI-object-format evaluation set under kitti_object/",
+    )
+    ap.add_argument("--kitti-width", type=int, default=1242, help="KITTI-object image width")
+    ap.add_argument("--kitti-height", type=int, default=375, help="KITTI-object image height")
+    ap.add_argument("--workers", type=int, default=1, help="worker processes (output does not depend on it)")
+    return ap
+
+
+def parse_heights(text: str) -> list[float]:
+    try:
+        heights = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError as exc:
+        raise SystemExit(f"--camera-heights must be comma-separated metres, got {text!r}") from exc
+    if not heights or any(not 0.5 <= h <= 4.0 for h in heights):
+        raise SystemExit(f"--camera-heights must be values in 0.5..4.0 m, got {text!r}")
+    return heights
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    heights = parse_heights(args.camera_heights)
+    if args.sequences < 0 or args.frames < 1 or args.width < 16 or args.height < 16:
+        raise SystemExit("--sequences >= 0, --frames >= 1 and an image of at least 16 x 16 are required")
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    plans = plan_sequences(args.sequences, args.frames, args.seed, heights)
+    LOG.info(
+        "rendering %d sequences x %d frames at %dx%d into %s",
+        len(plans),
+        args.frames,
+        args.width,
+        args.height,
+        out,
+    )
+    write_sequences(out, plans, args.width, args.height, args.workers)
+    split_dir = out / "splits" / "synth"
+    split_dir.mkdir(parents=True, exist_ok=True)
+    for split, lines in split_lines(plans).items():
+        (split_dir / f"{split}_files.txt").write_text("".join(line + "\n" for line in lines))
+    config = {
+        k: (str(v) if isinstance(v, Path) else v)
+        for k, v in vars(args).items()
+        if k not in ("out", "workers")
+    }
+    config["rigs"] = [{"date": p.date, "drive": p.drive, "camera_height_m": p.camera_height_m} for p in plans]
+    if args.kitti_object > 0:
+        from synth.kitti_object_synth import write_kitti_object
+
+        write_kitti_object(
+            out / "kitti_object",
+            args.kitti_object,
+            args.seed,
+            args.kitti_width,
+            args.kitti_height,
+            args.workers,
+        )
+    (out / "fumet_synth_config.json").write_text(json.dumps(config, indent=1) + "\n")
+    LOG.info("done: %s", out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

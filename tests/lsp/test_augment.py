@@ -1,0 +1,114 @@
+"""Each robustness augmentation has the property it is named for, on a car-like (image, mask)."""
+
+from __future__ import annotations
+
+import albumentations as A
+import numpy as np
+import pytest
+
+from lsp.augment import (
+    ABLATIONS,
+    AugmentConfig,
+    BeamOcclusion,
+    InstanceOcclusion,
+    Truncation,
+    build_augmentations,
+    count_regions,
+    reseed,
+)
+
+SEEDS = range(12)
+
+
+def _car(h: int = 120, w: int = 200) -> tuple[np.ndarray, np.ndarray]:
+    """A red car-like blob (body + cabin) on white, as DVM-CAR images look; mask uint8 (H, W)."""
+    image = np.full((h, w, 3), 255, np.uint8)
+    mask = np.zeros((h, w), np.uint8)
+    mask[50:100, 15:185] = 1
+    mask[25:50, 50:150] = 1
+    image[mask.astype(bool)] = (200, 30, 30)
+    return image, mask
+
+
+def _apply(transform, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    image, mask = _car()
+    transform.set_random_seed(seed)
+    out = transform(image=image, mask=mask)
+    return image, mask.astype(bool), out["image"], out["mask"].astype(bool)
+
+
+def _touches_edge(mask: np.ndarray) -> bool:
+    return bool(mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any())
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_beam_splits_mask_into_two_or_more_regions(seed: int) -> None:
+    _, mask, image, out = _apply(BeamOcclusion(p=1.0), seed)
+    assert count_regions(mask) == 1
+    assert count_regions(out) >= 2
+    assert (out <= mask).all()
+    assert (image[mask & ~out] == 255).all()  # occluded pixels are background (white)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_instance_occlusion_shrinks_visible_area(seed: int) -> None:
+    _, mask, image, out = _apply(InstanceOcclusion(p=1.0), seed)
+    assert 0 < out.sum() < mask.sum()
+    assert (out <= mask).all()
+    assert (image[mask & ~out] == 255).all()
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_truncation_touches_frame_edge_and_loses_area(seed: int) -> None:
+    _, mask, image, out = _apply(Truncation(lost_area=(0.1, 0.5), p=1.0), seed)
+    assert not _touches_edge(mask)
+    assert _touches_edge(out)
+    lost = 1 - out.sum() / mask.sum()
+    assert 0.09 <= lost <= 0.55
+    assert (image[~out] == 255).all()  # the shifted-in border is white
+
+
+def test_probability_zero_is_identity() -> None:
+    image, mask = _car()
+    for t in (BeamOcclusion(p=0.0), InstanceOcclusion(p=0.0), Truncation(p=0.0)):
+        out = t(image=image, mask=mask)
+        assert (out["mask"] == mask).all() and (out["image"] == image).all()
+
+
+def test_invalid_parameters_are_refused() -> None:
+    with pytest.raises(ValueError):
+        BeamOcclusion(p=1.5)
+    with pytest.raises(ValueError):
+        InstanceOcclusion(person_probability=2.0)
+
+
+def test_builder_switches_and_seeded_replay() -> None:
+    assert (
+        build_augmentations(
+            AugmentConfig(color=False, blur=False, beam=False, instance=False, truncation=False)
+        )
+        is None
+    )
+    names = {k: [type(t).__name__ for t in build_augmentations(c).transforms] for k, c in ABLATIONS.items()}
+    assert names["all"] == ["ColorJitter", "GaussianBlur", "Truncation", "InstanceOcclusion", "BeamOcclusion"]
+    assert "BeamOcclusion" not in names["no_beam"] and "InstanceOcclusion" not in names["no_instance"]
+    assert "Truncation" not in names["no_truncation"] and names["none"] == ["ColorJitter", "GaussianBlur"]
+    image, mask = _car()
+    a, b = build_augmentations(AugmentConfig()), build_augmentations(AugmentConfig())
+    reseed(a, 7)
+    reseed(b, 7)
+    out_a, out_b = a(image=image, mask=mask), b(image=image, mask=mask)
+    assert (out_a["image"] == out_b["image"]).all() and (out_a["mask"] == out_b["mask"]).all()
+    assert AugmentConfig.from_dict(AugmentConfig(beam=False).to_dict()) == AugmentConfig(beam=False)
+
+
+def test_reseeded_transforms_decide_independently() -> None:
+    """One shared stream: beam and instance (each p = 0.5) are not applied in lockstep."""
+    image, mask = _car()
+    pipeline = A.Compose([BeamOcclusion(p=0.5), InstanceOcclusion(p=0.5)])
+    combos = set()
+    for seed in range(40):
+        reseed(pipeline, seed)
+        pipeline(image=image, mask=mask)
+        combos.add(tuple(bool(t.get_applied_params()) for t in pipeline.transforms))
+    assert {(True, False), (False, True)} <= combos

@@ -1,0 +1,124 @@
+"""lsp-train on ~64 generated DVM-CAR images: learning, exact resume, checkpoint contract, torchrun DDP."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from lsp.model import load_checkpoint
+from lsp.train import TrainConfig, config_hash, lr_factor, parse_config, train
+
+TIMING_KEYS = {"train_img_per_s", "train_time_s"}
+
+
+def _config(data_root: Path, out: Path, **kw) -> TrainConfig:
+    base = dict(
+        data_root=str(data_root), out=str(out), image_size=64, epochs=2, batch_size=8, lr=5e-4, lr_end=4e-4,
+        warmup_epochs=0.5, workers=0, progress=False, keep_every=1, seed=0, validate_at_start=True,
+    )  # fmt: skip
+    return TrainConfig(**{**base, **kw})
+
+
+def _replayable(row: dict) -> dict:
+    return {k: v for k, v in row.items() if k not in TIMING_KEYS}
+
+
+@pytest.fixture(scope="module")
+def two_epoch_run(train_dvm, tmp_path_factory):
+    torch.set_num_threads(1)
+    out = tmp_path_factory.mktemp("run")
+    return _config(train_dvm.root, out), train(_config(train_dvm.root, out))
+
+
+def test_two_epochs_lower_validation_loss(two_epoch_run) -> None:
+    _, result = two_epoch_run
+    m0, m1, m2 = result.metrics  # epoch 0: the untrained model
+    assert (m0["epoch"], m1["epoch"], m2["epoch"]) == (0, 1, 2)
+    assert m2["val_l1"] < 0.9 * m0["val_l1"]
+    assert m2["step"] == 2 * m1["step"] > 0
+    for d in ("height", "width", "length"):
+        assert 0 < m2[f"val_abs_rel_{d}"] < 1
+
+
+def test_run_directory_and_checkpoint_contract(two_epoch_run) -> None:
+    config, result = two_epoch_run
+    out = Path(config.out)
+    saved = json.loads((out / "config.json").read_text())
+    assert saved == config.to_dict()
+    lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [x["epoch"] for x in lines] == [0, 1, 2]
+    ckpt = torch.load(out / "last.pt", weights_only=False)
+    for key in ("model_config", "model", "config", "config_hash", "epoch", "step", "optimizer", "scheduler",
+                "scaler", "rng", "metrics", "best"):  # fmt: skip
+        assert key in ckpt, key
+    assert ckpt["config_hash"] == config_hash(ckpt["config"]) == result.config_hash
+    assert ckpt["epoch"] == 2 and ckpt["best"] == pytest.approx(result.best_abs_rel)
+    assert not list(out.glob("*.tmp"))
+    model, _ = load_checkpoint(out / "best.pt")
+    mean = torch.tensor(model.config.target_mean)
+    assert 1.4 < float(mean[0]) < 2.0 and 4.0 < float(mean[2]) < 5.0  # training-split statistics in metres
+    assert model(torch.zeros(2, 3, 64, 64)).shape == (2, 3)
+
+
+def test_resume_from_epoch_one_reproduces_epoch_two(two_epoch_run, tmp_path) -> None:
+    config, result = two_epoch_run
+    resumed = train(_config(config.data_root, tmp_path, resume=str(Path(config.out) / "epoch_001.pt")))
+    assert [m["epoch"] for m in resumed.metrics] == [0, 1, 2]
+    expected, got = _replayable(result.metrics[2]), _replayable(resumed.metrics[2])
+    assert got.keys() == expected.keys()
+    for k, v in expected.items():
+        assert got[k] == pytest.approx(v, rel=1e-6, abs=1e-7), k
+    a = torch.load(Path(config.out) / "last.pt", weights_only=False)["model"]
+    b = torch.load(tmp_path / "last.pt", weights_only=False)["model"]
+    assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
+
+
+def test_lr_schedule_warms_up_then_decays_linearly() -> None:
+    f = [lr_factor(s, warmup_steps=5, total_steps=15, end_ratio=0.8) for s in range(15)]
+    assert f[0] == pytest.approx(0.2) and f[4] == pytest.approx(1.0)
+    assert f[5] == pytest.approx(1.0) and f[-1] == pytest.approx(1.0 - 0.2 * 9 / 10)
+    assert all(a >= b for a, b in itertools.pairwise(f[4:]))
+
+
+def test_cli_flags_and_config_replay(tmp_path) -> None:
+    cfg = parse_config(["--data-root", "d", "--out", "o", "--dims", "height", "--no-beam", "--epochs", "3"])
+    assert cfg.dims == ["height"] and not cfg.augment.beam and cfg.augment.instance and cfg.epochs == 3
+    assert (cfg.lr, cfg.lr_end, cfg.weight_decay, cfg.warmup_epochs, cfg.batch_size, cfg.image_size) == (
+        5e-4, 4e-4, 0.05, 5.0, 32, 300,
+    )  # fmt: skip
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps(cfg.to_dict()))
+    replay = parse_config(["--config", str(path), "--epochs", "4"])
+    assert (
+        replay.epochs == 4
+        and replay.dims == ["height"]
+        and not replay.augment.beam
+        and replay.data_root == "d"
+    )
+
+
+def test_torchrun_two_processes_gloo(train_dvm, tmp_path) -> None:
+    out = tmp_path / "ddp"
+    cmd = [
+        sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+        "-m", "lsp.train", "--data-root", str(train_dvm.root), "--out", str(out), "--image-size", "48",
+        "--epochs", "1", "--batch-size", "8", "--workers", "0", "--no-progress", "--device", "cpu",
+        "--max-images", "32", "--warmup-epochs", "0",
+    ]  # fmt: skip
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "NO_ALBUMENTATIONS_UPDATE": "1", "HF_HUB_OFFLINE": "1"}
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert sorted(p.name for p in out.iterdir()) == ["best.pt", "config.json", "last.pt", "metrics.jsonl"]
+    lines = (out / "metrics.jsonl").read_text().splitlines()
+    assert len(lines) == 1
+    row = json.loads(lines[0])
+    ckpt = torch.load(out / "last.pt", weights_only=False)
+    assert len(ckpt["rng"]) == 2 and ckpt["epoch"] == 1
+    assert row["val_images"] > 0 and proc.stderr.count("epoch 1/1") == 1  # logged by rank 0 only
