@@ -1,0 +1,149 @@
+"""The resolved configuration of one ``fumet-train`` run (saved with the run, replayable).
+
+Defaults are the paper's (FUMET, ECCV 2024, and Monodepth2): Adam 5e-5 halved every 15 epochs,
+50 epochs, batch 8, 640x192, frames (0, -1, +1), flips and colour jitter with p 0.5, alpha 0.01,
+beta 1.0, tau_mid 20, eps 0.005, Monodepth2 ResNet-50 depth and pose networks.
+
+Camera-height modes (paper table 4):
+
+- ``online`` (default, the paper's method): train from scratch; each epoch's per-frame samples give
+  the next ``H*`` (eq. 6 moving average); L_cam and the outlier filter start once an estimate (or
+  ``initial_camera_height``) exists.
+- ``offline``: estimate ``H*`` once before training with the depth network of ``init_checkpoint``
+  (a previously trained, scale-ambiguous model) over the training frames, then train a fresh
+  network from scratch with that fixed ``H*`` (never updated). ``initial_camera_height`` instead
+  fixes ``H*`` to a known value.
+- ``fine-tune``: start from ``init_checkpoint``'s depth and pose weights, estimate ``H*`` with them
+  before the first epoch, then update it online each epoch.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+CAMERA_HEIGHT_MODES = ("online", "offline", "fine-tune")
+
+
+def parse_source(text: str) -> tuple[str, str, str]:
+    """A ``--mix`` entry ``KIND:DATA_PATH:SPLIT`` (kind kitti or cityscapes) as (kind, path, split)."""
+    parts = text.split(":")
+    if len(parts) < 3 or parts[0] not in ("kitti", "cityscapes"):
+        raise ValueError(
+            f"--mix entries are KIND:DATA_PATH:SPLIT with KIND kitti or cityscapes, got {text!r}"
+        )
+    return parts[0], ":".join(parts[1:-1]), parts[-1]
+
+
+@dataclass
+class TrainConfig:
+    """Every setting of a training run; see ``fumet-train --help`` for each field's meaning."""
+
+    data_path: str = ""
+    split: str = ""
+    out: str = ""
+    lsp: str = ""
+    dataset: str = "kitti"
+    mix: list[str] = field(default_factory=list)
+    # data
+    width: int = 640
+    height: int = 192
+    frame_offsets: list[int] = field(default_factory=lambda: [0, -1, 1])
+    mask_size: list[int] = field(default_factory=list)
+    flip_prob: float = 0.5
+    jitter_prob: float = 0.5
+    rig_mode: str = "sequence"
+    rig_map: str | None = None
+    num_workers: int = 4
+    max_frames: int | None = None
+    # LSP source
+    lsp_token: str | None = None
+    lsp_batch_size: int = 32
+    lsp_concurrency: int = 4
+    lsp_cache: str | None = None
+    # networks
+    encoder: str = "resnet50"
+    pose_encoder: str | None = None
+    pretrained: str | None = None
+    min_depth_m: float = 0.1
+    max_depth_m: float = 100.0
+    scales: list[int] = field(default_factory=lambda: [0, 1, 2, 3])
+    # optimisation
+    epochs: int = 50
+    batch_size: int = 8
+    lr: float = 5e-5
+    lr_step_epochs: int = 15
+    lr_gamma: float = 0.5
+    seed: int = 0
+    amp: bool = True
+    device: str = "auto"
+    max_steps_per_epoch: int | None = None
+    # losses
+    ssim_weight: float = 0.85
+    smoothness_weight: float = 1e-3
+    automask: bool = True
+    alpha: float = 0.01
+    beta: float = 1.0
+    tau_mid: int = 20
+    aux_eps: float = 0.005
+    aux_space: str = "height"
+    # camera height
+    camera_height_mode: str = "online"
+    initial_camera_height: str | None = None
+    init_checkpoint: str | None = None
+    min_road_fraction: float = 0.01
+    outlier_rel_tol: float = 0.2
+    # logging
+    log_every: int = 50
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the first inconsistent setting."""
+        for name in ("data_path", "split", "out", "lsp"):
+            if not getattr(self, name):
+                raise ValueError(f"--{name.replace('_', '-')} is required")
+        if self.camera_height_mode not in CAMERA_HEIGHT_MODES:
+            raise ValueError(f"camera_height_mode must be one of {CAMERA_HEIGHT_MODES}")
+        if self.camera_height_mode == "fine-tune" and not self.init_checkpoint:
+            raise ValueError("camera_height_mode fine-tune needs --init-checkpoint")
+        if self.camera_height_mode == "offline" and not (self.init_checkpoint or self.initial_camera_height):
+            raise ValueError("camera_height_mode offline needs --init-checkpoint or --initial-camera-height")
+        if self.aux_space not in ("height", "depth"):
+            raise ValueError(f"aux_space must be height or depth, got {self.aux_space!r}")
+        if self.rig_mode not in ("sequence", "rig"):
+            raise ValueError(f"rig_mode must be sequence or rig, got {self.rig_mode!r}")
+        if self.dataset not in ("kitti", "cityscapes"):
+            raise ValueError(f"dataset must be kitti or cityscapes, got {self.dataset!r}")
+        for source in self.mix:
+            parse_source(source)
+        if not self.frame_offsets or self.frame_offsets[0] != 0 or len(self.frame_offsets) < 2:
+            raise ValueError(
+                f"frame_offsets must start with 0 and name a source frame, got {self.frame_offsets}"
+            )
+        if self.mask_size and len(self.mask_size) != 2:
+            raise ValueError(f"mask_size is W H, got {self.mask_size}")
+        if self.width % 32 or self.height % 32:
+            raise ValueError(f"width and height must be multiples of 32, got {self.width}x{self.height}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> TrainConfig:
+        """Build from a dict; unknown keys raise ``ValueError`` naming them."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"unknown config keys: {unknown}")
+        return cls(**values)
+
+    @classmethod
+    def load(cls, path: Path) -> TrainConfig:
+        return cls.from_dict(json.loads(Path(path).read_text()))
+
+    def hash(self) -> str:
+        """First 12 hex of sha256 of the canonical JSON (the checkpoint's ``config_hash``)."""
+        text = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()[:12]

@@ -1,0 +1,913 @@
+"""``fumet-train``: metric self-supervised monocular depth from driving video (FUMET).
+
+A thin loop over named steps::
+
+    build_data -> car heights (LSP pre-pass or npz) -> build_models -> [estimate H* (offline /
+    fine-tune)] -> for each epoch: train_one_epoch (forward_batch, compute_losses) ->
+    end_epoch_update (bank, eq. 6) -> save_checkpoint (last.pt, atomic)
+
+Example::
+
+    fumet-train --data-path data/kitti --split eigen_zhou --lsp http://127.0.0.1:8000 --out runs/fumet
+    torchrun --nproc_per_node 4 -m fumet.train --data-path ... --lsp lsp.onnx --out runs/fumet4
+
+Outputs in ``--out``: ``config.json`` (resolved; replay with ``--config``), ``train.log``
+(readable), ``metrics.jsonl`` (one JSON line per epoch: loss terms, every rig's H*, sample and
+inlier counts, step times), ``last.pt`` (model, optimiser, scheduler, scaler, camera-height bank,
+RNG states; ``--resume`` continues exactly). Under DDP each rank also writes
+``bank_rank<r>.jsonl`` (its local samples and the H* it holds), so agreement can be checked.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import random
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+from torch import Tensor, nn
+from torch.utils.data import DataLoader, DistributedSampler
+from tqdm.auto import tqdm
+
+from fumet import geometry as G
+from fumet.config import CAMERA_HEIGHT_MODES, TrainConfig, parse_source
+from fumet.data import (
+    NO_AUGMENT,
+    AugmentConfig,
+    CityscapesPreprocessedDataset,
+    KittiRawDataset,
+    MonoFrameDataset,
+    read_rig_map,
+    resolve_split_dir,
+)
+from fumet.data.masks import ROAD_LABEL
+from fumet.data.mixed import MixedFrameDataset
+from fumet.losses import (
+    LossWeights,
+    aux_height_loss,
+    camera_height_loss,
+    edge_aware_smoothness,
+    lambda_schedule,
+    min_reprojection_loss,
+    smoothness_weight,
+)
+from fumet.lsp_client import collect_car_heights, make_predictor, official_car_heights
+from fumet.networks import DepthNet, PoseNet, create_depth_net, create_pose_net, disp_to_depth
+from fumet.scale import CameraHeightBank, FrameSamples, all_gather_samples, compute_frame_samples
+
+log = logging.getLogger("fumet.train")
+TrainData = MonoFrameDataset | MixedFrameDataset
+CHECKPOINT_NAME = "last.pt"
+# Settings a resumed run may change without breaking exactness.
+RESUME_MUTABLE = ("epochs", "num_workers", "log_every", "lsp", "lsp_token", "lsp_cache", "device")
+
+
+# --- distributed ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class DistInfo:
+    """Process-group facts: ``rank`` / ``world_size`` (1 without torchrun) and the device used."""
+
+    rank: int
+    world_size: int
+    local_rank: int
+    device: torch.device
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def setup_distributed(device: str = "auto") -> DistInfo:
+    """Join the torchrun process group when ``WORLD_SIZE`` > 1 (NCCL on CUDA, else gloo)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    dev = torch.device(device)
+    if dev.type == "cuda":
+        dev = torch.device("cuda", local if world > 1 else (dev.index or 0))
+        torch.cuda.set_device(dev)
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if dev.type == "cuda" else "gloo")
+    return DistInfo(rank, world, local, dev)
+
+
+def barrier(info: DistInfo) -> None:
+    if info.world_size > 1:
+        dist.barrier()
+
+
+# --- data -------------------------------------------------------------------------------------
+
+
+def make_source(
+    cfg: TrainConfig, kind: str, data_path: Path, split: str, part: str, augment: AugmentConfig | None
+) -> MonoFrameDataset:
+    """One dataset (KITTI-layout or Cityscapes) of a split part at the training size.
+
+    Cityscapes frames share the rig id ``cityscapes`` (one car) unless ``--rig-map`` names cities.
+    """
+    split_dir = resolve_split_dir(data_path, split)
+    rig_map = read_rig_map(Path(cfg.rig_map)) if cfg.rig_map else None
+    kwargs: dict[str, Any] = {
+        "rig_map": rig_map,
+        "size": (cfg.width, cfg.height),
+        "augment": augment,
+        "frame_offsets": tuple(cfg.frame_offsets),
+        "seed": cfg.seed,
+    }
+    if kind == "kitti":
+        mask_size = tuple(cfg.mask_size) if cfg.mask_size else None
+        dataset: MonoFrameDataset = KittiRawDataset.from_split(
+            data_path, split_dir, part, rig_mode=cfg.rig_mode, mask_size=mask_size, **kwargs
+        )
+    else:
+        dataset = CityscapesPreprocessedDataset.from_split(
+            data_path, split_dir, part, rig_mode="rig", **kwargs
+        )
+    if cfg.max_frames is not None:
+        dataset.records = dataset.records[: cfg.max_frames]
+    return dataset
+
+
+def make_dataset(cfg: TrainConfig, part: str, augment: AugmentConfig | None) -> TrainData:
+    """The training data of one split part: ``--data-path``/``--split``, plus every ``--mix`` source."""
+    primary = make_source(cfg, cfg.dataset, Path(cfg.data_path), cfg.split, part, augment)
+    if not cfg.mix:
+        return primary
+    extra = [make_source(cfg, k, Path(p), s, part, augment) for k, p, s in map(parse_source, cfg.mix)]
+    return MixedFrameDataset([primary, *extra])
+
+
+def load_car_heights(cfg: TrainConfig, dataset: TrainData, info: DistInfo) -> dict[str, Any]:
+    """Fill the dataset's car heights from the ``--lsp`` source; returns predictor statistics.
+
+    Rank 0 asks the LSP first (filling the on-disk cache); the other ranks then read the cache.
+    """
+    if cfg.lsp == "npz":
+        dataset.set_car_heights(official_car_heights(dataset))
+        return {"source": "npz"}
+    cache = Path(cfg.lsp_cache) if cfg.lsp_cache else Path(cfg.out) / "lsp_cache"
+    predictor = make_predictor(
+        cfg.lsp,
+        cache_dir=cache,
+        token=cfg.lsp_token,
+        **(
+            {"batch_size": cfg.lsp_batch_size, "max_concurrency": cfg.lsp_concurrency}
+            if cfg.lsp.startswith("http")
+            else {}
+        ),
+    )
+    assert predictor is not None
+    table: dict[str, Any] = {}
+    for turn in range(2 if info.world_size > 1 else 1):
+        if (turn == 0) == info.is_main:
+            table = collect_car_heights(dataset, predictor, show_progress=info.is_main)
+        barrier(info)
+    dataset.set_car_heights(table)
+    return {"source": cfg.lsp, "model_version": predictor.model_version, **predictor.stats.as_dict()}
+
+
+def build_data(cfg: TrainConfig, info: DistInfo) -> tuple[TrainData, DataLoader, DistributedSampler]:
+    """Training dataset (augmented), its sampler (shuffled per epoch, sharded under DDP), its loader."""
+    augment = AugmentConfig(flip_prob=cfg.flip_prob, jitter_prob=cfg.jitter_prob)
+    dataset = make_dataset(cfg, "train", augment)
+    if len(dataset) < cfg.batch_size * info.world_size:
+        raise ValueError(
+            f"{len(dataset)} training frames are fewer than one batch "
+            f"({cfg.batch_size} x {info.world_size} ranks)"
+        )
+    sampler = DistributedSampler(
+        dataset, num_replicas=info.world_size, rank=info.rank, shuffle=True, seed=cfg.seed, drop_last=True
+    )
+    loader = DataLoader(
+        dataset,
+        batch_size=cfg.batch_size,
+        sampler=sampler,
+        num_workers=cfg.num_workers,
+        pin_memory=info.device.type == "cuda",
+        drop_last=True,
+        persistent_workers=False,
+    )
+    return dataset, loader, sampler
+
+
+# --- models -----------------------------------------------------------------------------------
+
+
+@dataclass
+class Models:
+    """The trained networks (possibly DDP-wrapped) and their unwrapped modules for checkpoints."""
+
+    depth: nn.Module
+    pose: nn.Module
+    depth_module: DepthNet
+    pose_module: PoseNet
+
+    def train(self) -> None:
+        self.depth.train()
+        self.pose.train()
+
+    def parameters(self) -> list[nn.Parameter]:
+        return [*self.depth_module.parameters(), *self.pose_module.parameters()]
+
+
+def build_models(cfg: TrainConfig, info: DistInfo) -> Models:
+    """Depth and pose networks (seeded init; optional local encoder weights; DDP under torchrun)."""
+    torch.manual_seed(cfg.seed)
+    depth = create_depth_net(cfg.encoder, pretrained=cfg.pretrained, scales=tuple(cfg.scales)).to(info.device)
+    pose = create_pose_net(cfg.pose_encoder or cfg.encoder, pretrained=cfg.pretrained).to(info.device)
+    if cfg.init_checkpoint and cfg.camera_height_mode == "fine-tune":
+        ckpt = torch.load(cfg.init_checkpoint, map_location=info.device, weights_only=False)
+        depth.load_state_dict(ckpt["depth"])
+        pose.load_state_dict(ckpt["pose"])
+    if info.world_size > 1:
+        ids = [info.device.index] if info.device.type == "cuda" else None
+        return Models(
+            nn.parallel.DistributedDataParallel(depth, device_ids=ids),
+            nn.parallel.DistributedDataParallel(pose, device_ids=ids),
+            depth,
+            pose,
+        )
+    return Models(depth, pose, depth, pose)
+
+
+def build_optimizer(cfg: TrainConfig, models: Models) -> tuple[torch.optim.Optimizer, Any]:
+    """Adam (lr 5e-5 by default) with the learning rate times ``lr_gamma`` every ``lr_step_epochs``."""
+    optimizer = torch.optim.Adam(models.parameters(), lr=cfg.lr)
+    scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.lr_step_epochs, gamma=cfg.lr_gamma)
+    return optimizer, scheduler
+
+
+# --- one step ---------------------------------------------------------------------------------
+
+
+@dataclass
+class CarTensors:
+    """Masks of a batch: road (B, 1, H, W) bool, cars (B, N, H, W) bool, heights (B, N) m, valid (B, N)."""
+
+    road: Tensor
+    cars: Tensor
+    heights_m: Tensor
+    valid: Tensor
+
+
+def car_tensors(segms: Tensor, car_heights_m: Tensor) -> CarTensors:
+    """Split label maps (B, H, W) into road and per-car masks over the car ids present in the batch.
+
+    Args:
+        segms: (B, H, W) uint8, 0 background, 1..99 cars, 100 road.
+        car_heights_m: (B, 99) heights by id - 1 (NaN: no height).
+    """
+    segms = segms.long()
+    road = (segms == ROAD_LABEL).unsqueeze(1)
+    present = segms[(segms > 0) & (segms < ROAD_LABEL)]
+    ids = torch.unique(present) if present.numel() else segms.new_zeros(0)
+    cars = segms.unsqueeze(1) == ids.view(1, -1, 1, 1)
+    heights = car_heights_m[:, ids - 1] if ids.numel() else car_heights_m[:, :0]
+    valid = cars.any(dim=(2, 3)) & torch.isfinite(heights) & (heights > 0)
+    return CarTensors(road, cars, heights, valid)
+
+
+def forward_batch(batch: dict[str, Tensor], models: Models, cfg: TrainConfig) -> dict[str, Any]:
+    """Networks on one batch: disparities per scale and target->source transforms per source frame.
+
+    Returns:
+        ``{"disp": {s: (B, 1, H/2^s, W/2^s)}, "T": {j: (B, 4, 4)}}`` with j the index of a source in
+        ``cfg.frame_offsets``.
+    """
+    images = batch["image"]
+    outputs = models.depth(images[:, 0])
+    transforms = {}
+    for j, offset in enumerate(cfg.frame_offsets[1:], start=1):
+        if offset < 0:
+            axis_angle, translation = models.pose(images[:, j], images[:, 0])
+        else:
+            axis_angle, translation = models.pose(images[:, 0], images[:, j])
+        transforms[j] = G.transformation_from_parameters(
+            axis_angle.float(), translation.float(), invert=offset < 0
+        )
+    return {"disp": {s: outputs[("disp", s)] for s in cfg.scales}, "T": transforms}
+
+
+@dataclass
+class LossOutput:
+    """Total loss, its terms (floats for logs) and the batch's detached per-frame samples.
+
+    ``samples`` is None for a plain Monodepth2 run (alpha = beta = 0: no metric terms).
+    """
+
+    total: Tensor
+    terms: dict[str, float]
+    samples: FrameSamples | None
+    n_cars: int
+
+
+def compute_losses(
+    batch: dict[str, Tensor],
+    outputs: dict[str, Any],
+    camera_height_m: Tensor,
+    has_camera_height: Tensor,
+    lam_cam: float,
+    lam_aux: float,
+    cfg: TrainConfig,
+    noise_generator: torch.Generator | None = None,
+) -> LossOutput:
+    """FUMET's loss ``alpha lam_cam L_cam + beta lam_aux L_aux + L_sm + L_rec``, averaged over scales.
+
+    Geometry runs at full training resolution on each scale's upsampled depth. The per-frame
+    samples (for the bank) and the car inliers come from scale 0, with ``H*`` as the outlier
+    filter's prior where the frame's rig has one.
+
+    Args:
+        batch: a training item batch (see ``fumet.data.base``).
+        outputs: ``forward_batch``'s result.
+        camera_height_m: (B,) ``H*`` of each frame's rig, metres (0 where none).
+        has_camera_height: (B,) bool, rig has ``H*``.
+        lam_cam, lam_aux: this epoch's ``lambda_schedule``.
+    """
+    raw = batch["image_raw"]
+    K, inv_K = batch["K"], batch["inv_K"]
+    H, W = raw.shape[-2:]
+    target = raw[:, 0]
+    masks = car_tensors(batch["segms"], batch["car_heights_m"])
+    weights = LossWeights(alpha=cfg.alpha, beta=cfg.beta)
+    prior = camera_height_m.to(torch.float32)
+    use_cam = bool(has_camera_height.any()) and cfg.alpha * lam_cam > 0
+    use_aux = cfg.beta * lam_aux > 0
+    metric = cfg.alpha > 0 or cfg.beta > 0  # else plain Monodepth2: no geometry, no samples
+    rec_sum = smooth_sum = cam_sum = aux_sum = torch.zeros((), device=raw.device)
+    samples: FrameSamples | None = None
+    for s in cfg.scales:
+        disp = outputs["disp"][s].float()
+        disp_up = F.interpolate(disp, size=(H, W), mode="bilinear", align_corners=False)
+        _, depth = disp_to_depth(disp_up, cfg.min_depth_m, cfg.max_depth_m)
+        sources = [raw[:, j] for j in range(1, raw.shape[1])]
+        warped = [G.warp_image(raw[:, j], depth, K, inv_K, outputs["T"][j]) for j in range(1, raw.shape[1])]
+        rec, _ = min_reprojection_loss(
+            target, warped, sources, automask=cfg.automask, generator=noise_generator
+        )
+        target_s = target if s == 0 else F.interpolate(target, size=disp.shape[-2:], mode="area")
+        smooth = smoothness_weight(s, cfg.smoothness_weight) * edge_aware_smoothness(disp, target_s)
+        points = normals = None
+        if (metric and s == cfg.scales[0]) or use_cam:
+            points = G.backproject(depth, inv_K)
+            normals = G.surface_normals(points)
+        if metric and samples is None:
+            samples = compute_frame_samples(
+                depth, K, inv_K, masks.road, masks.cars, masks.heights_m,
+                camera_height_prior_m=prior if bool(has_camera_height.any()) else None,
+                car_valid=masks.valid, prior_valid=has_camera_height,
+                min_road_fraction=cfg.min_road_fraction, rel_tol=cfg.outlier_rel_tol,
+                points=points, normals=normals,
+            )  # fmt: skip
+        if use_cam:
+            pixel_heights = G.pixel_camera_height(points, normals)
+            assert samples is not None
+            valid = has_camera_height & samples.road_valid
+            cam = camera_height_loss(pixel_heights, masks.road, prior, valid)
+        else:
+            cam = torch.zeros((), device=raw.device)
+        if use_aux and samples is not None:
+            inliers = masks.valid & samples.inliers
+            aux = aux_height_loss(depth, K, masks.cars, masks.heights_m, inliers, cfg.aux_space)
+        else:
+            aux = torch.zeros((), device=raw.device)
+        rec_sum, smooth_sum, cam_sum, aux_sum = (
+            rec_sum + rec,
+            smooth_sum + smooth,
+            cam_sum + cam,
+            aux_sum + aux,
+        )
+    n = len(cfg.scales)
+    rec, smooth, cam, aux = rec_sum / n, smooth_sum / n, cam_sum / n, aux_sum / n
+    total = weights.total(rec, smooth, cam, aux, lam_cam, lam_aux)
+    terms = {
+        "loss": float(total.detach()),
+        "rec": float(rec.detach()),
+        "smooth": float(smooth.detach()),
+        "cam": float(cam.detach()),
+        "aux": float(aux.detach()),
+    }
+    return LossOutput(total, terms, samples, int(masks.valid.sum()))
+
+
+# --- epochs -----------------------------------------------------------------------------------
+
+
+@dataclass
+class TrainState:
+    """Everything that changes during training and goes into the checkpoint."""
+
+    cfg: TrainConfig
+    info: DistInfo
+    dataset: TrainData
+    models: Models
+    optimizer: torch.optim.Optimizer
+    scheduler: Any
+    scaler: torch.amp.GradScaler
+    bank: CameraHeightBank
+    bank_fixed: bool
+    epoch: int = 0  # completed epochs
+    step: int = 0
+    history: list[dict[str, Any]] = field(default_factory=list)
+
+
+def use_amp(cfg: TrainConfig, info: DistInfo) -> bool:
+    return cfg.amp and info.device.type == "cuda"
+
+
+def to_device(batch: dict[str, Tensor], device: torch.device) -> dict[str, Tensor]:
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+def train_one_epoch(state: TrainState, loader: DataLoader, sampler: DistributedSampler) -> dict[str, Any]:
+    """One pass over the training frames; buffers every frame's camera-height sample in the bank.
+
+    Returns the epoch's mean loss terms, sample/inlier counts and step times (this rank's view;
+    the caller reduces across ranks).
+    """
+    cfg, info = state.cfg, state.info
+    epoch_index = state.epoch  # 0-based index of the epoch being run
+    lam_cam, lam_aux = lambda_schedule(epoch_index, cfg.tau_mid, cfg.aux_eps)
+    sampler.set_epoch(epoch_index)
+    state.dataset.set_epoch(epoch_index)
+    state.models.train()
+    noise = torch.Generator(device=info.device).manual_seed(
+        cfg.seed * 100003 + epoch_index * 7919 + info.rank
+    )
+    sums = {"loss": 0.0, "rec": 0.0, "smooth": 0.0, "cam": 0.0, "aux": 0.0}
+    counts = {"steps": 0, "frames": 0, "frames_with_scale": 0, "cars": 0, "inliers": 0}
+    step_times: list[float] = []
+    rig_ids = state.dataset.rig_ids
+    n_steps = len(loader) if cfg.max_steps_per_epoch is None else min(len(loader), cfg.max_steps_per_epoch)
+    bar = tqdm(
+        total=n_steps, desc=f"epoch {epoch_index + 1}/{cfg.epochs}", disable=not info.is_main, leave=False
+    )
+    for i, batch in enumerate(loader):
+        if i >= n_steps:
+            break
+        t0 = time.perf_counter()
+        batch = to_device(batch, info.device)
+        frame_rigs = [rig_ids[int(r)] for r in batch["rig_index"].cpu()]
+        h_star, has = state.bank.lookup(frame_rigs, device=info.device)
+        with torch.autocast(info.device.type, dtype=torch.float16, enabled=use_amp(cfg, info)):
+            outputs = forward_batch(batch, state.models, cfg)
+        out = compute_losses(batch, outputs, h_star, has, lam_cam, lam_aux, cfg, noise)
+        state.optimizer.zero_grad(set_to_none=True)
+        state.scaler.scale(out.total).backward()
+        state.scaler.step(state.optimizer)
+        state.scaler.update()
+        if out.samples is not None:
+            state.bank.add(frame_rigs, out.samples.scaled_height, out.samples.has_scale)
+            counts["frames_with_scale"] += int(out.samples.has_scale.sum())
+            counts["inliers"] += int(out.samples.n_inliers.sum())
+        if info.device.type == "cuda":
+            torch.cuda.synchronize(info.device)
+        step_times.append(time.perf_counter() - t0)
+        state.step += 1
+        for k in sums:
+            sums[k] += out.terms[k]
+        counts["steps"] += 1
+        counts["frames"] += len(frame_rigs)
+        counts["cars"] += out.n_cars
+        bar.update(1)
+        if info.is_main and cfg.log_every and state.step % cfg.log_every == 0:
+            log.info("step %d  %s", state.step, "  ".join(f"{k} {v:.4f}" for k, v in out.terms.items()))
+    bar.close()
+    if counts["steps"] == 0:
+        raise RuntimeError("the epoch ran no step: check --batch-size against the training frames")
+    means = {k: v / counts["steps"] for k, v in sums.items()}
+    return {
+        "lam_cam": lam_cam,
+        "lam_aux": lam_aux,
+        "lr": state.optimizer.param_groups[0]["lr"],
+        **means,
+        **counts,
+        "step_s_mean": float(np.mean(step_times)),
+        "step_s_median": float(np.median(step_times)),
+    }
+
+
+def reduce_stats(stats: dict[str, Any], info: DistInfo) -> dict[str, Any]:
+    """Average loss terms and sum counts over ranks (identity without DDP)."""
+    if info.world_size == 1:
+        return stats
+    mean_keys = ["loss", "rec", "smooth", "cam", "aux", "step_s_mean", "step_s_median"]
+    sum_keys = ["steps", "frames", "frames_with_scale", "cars", "inliers"]
+    t = torch.tensor([float(stats[k]) for k in mean_keys + sum_keys], dtype=torch.float64, device=info.device)
+    dist.all_reduce(t)
+    out = dict(stats)
+    for i, k in enumerate(mean_keys):
+        out[k] = float(t[i]) / info.world_size
+    for i, k in enumerate(sum_keys, start=len(mean_keys)):
+        out[k] = int(t[i])
+    return out
+
+
+def end_epoch_update(state: TrainState) -> dict[str, Any]:
+    """Close the epoch in the bank: gather samples over ranks, eq. 6 update (unless ``H*`` is fixed).
+
+    Returns per rig: this epoch's sample count and median, and ``H*`` after the update.
+    """
+    epoch_number = state.epoch + 1
+    local = state.bank.export_samples()
+    gathered = all_gather_samples(local)
+    medians = {rig: float(np.median(v)) for rig, v in sorted(gathered.items()) if v}
+    if state.bank_fixed:
+        state.bank.import_samples({}, replace=True)
+        heights = state.bank.heights()
+    else:
+        heights = state.bank.end_epoch(epoch_number, gather=True)
+    report = {
+        "samples": {rig: len(v) for rig, v in sorted(gathered.items())},
+        "epoch_median_m": medians,
+        "camera_height_m": heights,
+    }
+    if state.info.world_size > 1:
+        line = {"epoch": epoch_number, "rank": state.info.rank, "local_samples": local, **report}
+        with open(Path(state.cfg.out) / f"bank_rank{state.info.rank}.jsonl", "a") as fh:
+            fh.write(json.dumps(line) + "\n")
+    return report
+
+
+# --- camera-height estimation pass (offline / fine-tune) ----------------------------------------
+
+
+@torch.no_grad()
+def estimate_camera_heights(
+    depth_net: DepthNet, cfg: TrainConfig, info: DistInfo, car_heights: dict[str, np.ndarray] | None
+) -> dict[str, float]:
+    """Median metric camera height per rig from ``depth_net`` over the training frames (no update).
+
+    Frames are sharded over ranks and the samples all-gathered, so every rank returns the same.
+    ``car_heights`` is the per-frame table of the LSP pre-pass.
+    """
+    dataset = make_dataset(cfg, "train", NO_AUGMENT)
+    dataset.set_car_heights(car_heights)
+    indices = list(range(info.rank, len(dataset), info.world_size))
+    subset = torch.utils.data.Subset(dataset, indices)
+    loader = DataLoader(subset, batch_size=cfg.batch_size, num_workers=cfg.num_workers)
+    was_training = depth_net.training
+    depth_net.eval()
+    samples: dict[str, list[float]] = {}
+    for batch in tqdm(loader, desc="estimating H*", disable=not info.is_main):
+        batch = to_device(batch, info.device)
+        _, depth = disp_to_depth(
+            depth_net(batch["image"][:, 0])[("disp", 0)].float(), cfg.min_depth_m, cfg.max_depth_m
+        )
+        masks = car_tensors(batch["segms"], batch["car_heights_m"])
+        s = compute_frame_samples(
+            depth,
+            batch["K"],
+            batch["inv_K"],
+            masks.road,
+            masks.cars,
+            masks.heights_m,
+            car_valid=masks.valid,
+            min_road_fraction=cfg.min_road_fraction,
+        )
+        for r, h, ok in zip(
+            batch["rig_index"].tolist(), s.scaled_height.tolist(), s.has_scale.tolist(), strict=True
+        ):
+            if ok:
+                samples.setdefault(dataset.rig_ids[r], []).append(h)
+    depth_net.train(was_training)
+    gathered = all_gather_samples(samples)
+    return {rig: float(np.median(v)) for rig, v in sorted(gathered.items()) if v}
+
+
+def parse_initial_heights(value: str | None, rig_ids: Sequence[str]) -> dict[str, float]:
+    """``--initial-camera-height``: one number for every rig, or a file of ``<rig id> <metres>`` lines."""
+    if not value:
+        return {}
+    try:
+        height = float(value)
+    except ValueError:
+        path = Path(value)
+        if not path.is_file():
+            raise ValueError(
+                f"--initial-camera-height must be metres or a mapping file, got {value!r}"
+            ) from None
+        out = {}
+        for line in path.read_text().splitlines():
+            line = line.split("#", 1)[0].strip()
+            if line:
+                rig, h = line.rsplit(maxsplit=1)
+                out[rig] = float(h)
+        return out
+    return {rig: height for rig in rig_ids}
+
+
+# --- checkpoints ------------------------------------------------------------------------------
+
+
+def rng_state() -> dict[str, Any]:
+    state = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def save_checkpoint(state: TrainState, path: Path) -> None:
+    """Write the checkpoint atomically (temporary file, then rename)."""
+    ckpt = {
+        "format": "fumet-train/1",
+        "config": state.cfg.to_dict(),
+        "config_hash": state.cfg.hash(),
+        "epoch": state.epoch,
+        "step": state.step,
+        "depth": state.models.depth_module.state_dict(),
+        "pose": state.models.pose_module.state_dict(),
+        "optimizer": state.optimizer.state_dict(),
+        "scheduler": state.scheduler.state_dict(),
+        "scaler": state.scaler.state_dict(),
+        "bank": state.bank.state_dict(),
+        "bank_fixed": state.bank_fixed,
+        "rig_ids": list(state.dataset.rig_ids),
+        "rng": rng_state(),
+        "metrics": state.history,
+    }
+    tmp = path.with_suffix(".tmp")
+    torch.save(ckpt, tmp)
+    os.replace(tmp, path)
+
+
+def check_resumable(saved: dict[str, Any], cfg: TrainConfig) -> None:
+    """Raise naming the settings that differ from the checkpoint's (except ``RESUME_MUTABLE``)."""
+    now = cfg.to_dict()
+    saved = TrainConfig.from_dict(saved).to_dict()  # fields added since get their defaults
+    diff = sorted(k for k in now if k not in RESUME_MUTABLE and saved.get(k) != now[k])
+    if diff:
+        pairs = ", ".join(f"{k}: {saved.get(k)!r} -> {now[k]!r}" for k in diff)
+        raise ValueError(f"cannot resume: settings differ from the checkpoint's ({pairs})")
+
+
+def restore_checkpoint(state: TrainState, path: Path) -> None:
+    """Load a ``last.pt`` into ``state`` for an exact resume."""
+    ckpt = torch.load(path, map_location=state.info.device, weights_only=False)
+    check_resumable(ckpt["config"], state.cfg)
+    state.models.depth_module.load_state_dict(ckpt["depth"])
+    state.models.pose_module.load_state_dict(ckpt["pose"])
+    state.optimizer.load_state_dict(ckpt["optimizer"])
+    state.scheduler.load_state_dict(ckpt["scheduler"])
+    state.scaler.load_state_dict(ckpt["scaler"])
+    state.bank.load_state_dict(ckpt["bank"])
+    state.bank_fixed = bool(ckpt["bank_fixed"])
+    state.epoch = int(ckpt["epoch"])
+    state.step = int(ckpt["step"])
+    state.history = list(ckpt["metrics"])
+    set_rng_state(ckpt["rng"])
+
+
+def load_depth_model(checkpoint: Path, device: str | torch.device = "cpu") -> tuple[DepthNet, TrainConfig]:
+    """The trained depth network (eval mode) and the run's config from a ``fumet-train`` checkpoint."""
+    ckpt = torch.load(checkpoint, map_location=device, weights_only=False)
+    if "depth" not in ckpt or "config" not in ckpt:
+        raise ValueError(f"{checkpoint} is not a fumet-train checkpoint (keys: {sorted(ckpt)})")
+    cfg = TrainConfig.from_dict(ckpt["config"])
+    net = create_depth_net(cfg.encoder, scales=tuple(cfg.scales))
+    net.load_state_dict(ckpt["depth"])
+    return net.to(device).eval(), cfg
+
+
+# --- the run ----------------------------------------------------------------------------------
+
+
+def setup_logging(out: Path, info: DistInfo) -> None:
+    level = logging.INFO if info.is_main else logging.WARNING
+    log.setLevel(level)
+    log.propagate = False
+    for h in list(log.handlers):
+        log.removeHandler(h)
+    fmt = logging.Formatter("%(asctime)s %(levelname)s %(message)s")
+    stream = logging.StreamHandler(sys.stderr)
+    stream.setFormatter(fmt)
+    log.addHandler(stream)
+    if info.is_main:
+        fh = logging.FileHandler(out / "train.log")
+        fh.setFormatter(fmt)
+        log.addHandler(fh)
+
+
+def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
+    """Run (or with ``resume`` continue) a training; returns the per-epoch history and final H*.
+
+    Python callers (benchmarks) use this directly; ``main`` parses the CLI into a ``TrainConfig``.
+    """
+    cfg.validate()
+    info = setup_distributed(cfg.device)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    setup_logging(out, info)
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    random.seed(cfg.seed)
+    if info.is_main:
+        (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
+        log.info("fumet-train on %s (world %d): %s", info.device, info.world_size, json.dumps(cfg.to_dict()))
+
+    dataset, loader, sampler = build_data(cfg, info)
+    lsp_stats = load_car_heights(cfg, dataset, info)
+    if info.is_main:
+        log.info("%d training frames, rigs %s; car heights: %s", len(dataset), dataset.rig_ids, lsp_stats)
+    models = build_models(cfg, info)
+    optimizer, scheduler = build_optimizer(cfg, models)
+    scaler = torch.amp.GradScaler(info.device.type, enabled=use_amp(cfg, info))
+    initial = parse_initial_heights(cfg.initial_camera_height, dataset.rig_ids)
+    initial_heights = dict(initial)
+    state = TrainState(cfg, info, dataset, models, optimizer, scheduler, scaler,
+                       CameraHeightBank(initial), bank_fixed=cfg.camera_height_mode == "offline")  # fmt: skip
+    ckpt_path = out / CHECKPOINT_NAME
+    if resume and ckpt_path.is_file():
+        restore_checkpoint(state, ckpt_path)
+        log.info("resumed from %s at epoch %d (step %d)", ckpt_path, state.epoch, state.step)
+    elif cfg.camera_height_mode in ("offline", "fine-tune") and cfg.init_checkpoint and not initial:
+        init_net, _ = load_depth_model(Path(cfg.init_checkpoint), info.device)
+        heights = estimate_camera_heights(init_net, cfg, info, dataset.car_heights_table)
+        del init_net
+        if not heights:
+            raise RuntimeError("the initial depth network gave no camera-height sample (no road or no cars)")
+        state.bank = CameraHeightBank(heights)
+        initial_heights = heights
+        log.info("initial H* from %s: %s", cfg.init_checkpoint, heights)
+
+    metrics_path = out / "metrics.jsonl"
+    while state.epoch < cfg.epochs:
+        t0 = time.perf_counter()
+        stats = reduce_stats(train_one_epoch(state, loader, sampler), info)
+        bank_report = end_epoch_update(state)
+        state.scheduler.step()
+        state.epoch += 1
+        record = {"epoch": state.epoch, "step": state.step, **stats, **bank_report,
+                  "epoch_s": time.perf_counter() - t0}  # fmt: skip
+        state.history.append(record)
+        if info.is_main:
+            save_checkpoint(state, ckpt_path)  # first: a crash between the two never duplicates a line
+            with open(metrics_path, "a") as fh:
+                fh.write(json.dumps(record) + "\n")
+            log.info(
+                "epoch %d/%d  loss %.4f (rec %.4f sm %.4f cam %.4f aux %.4f)  lam_cam %.3f lam_aux %.3f  "
+                "frames with scale %d/%d  inliers %d/%d  step %.2fs  H* %s",
+                state.epoch, cfg.epochs, stats["loss"], stats["rec"], stats["smooth"], stats["cam"],
+                stats["aux"],
+                stats["lam_cam"], stats["lam_aux"], stats["frames_with_scale"], stats["frames"],
+                stats["inliers"], stats["cars"], stats["step_s_mean"],
+                {k: round(v, 4) for k, v in bank_report["camera_height_m"].items()},
+            )  # fmt: skip
+        barrier(info)
+    result = {
+        "history": state.history,
+        "camera_height_m": state.bank.heights(),
+        "initial_camera_height_m": initial_heights,
+        "checkpoint": str(ckpt_path),
+    }
+    if info.world_size > 1:
+        dist.destroy_process_group()
+    return result
+
+
+# --- CLI --------------------------------------------------------------------------------------
+
+HELP = {
+    "data_path": "dataset root (KITTI raw / synthetic layout, or preprocessed Cityscapes)",
+    "split": "split name: <data-path>/splits/NAME/{train,val,test}_files.txt (or a folder)",
+    "out": "run folder: config.json, train.log, metrics.jsonl, last.pt",
+    "lsp": "car heights: LSP service URL, a local .onnx model, or 'npz' (official precomputed heights)",
+    "dataset": "loader: kitti (also the synthetic sequences) or cityscapes",
+    "mix": "more training sources read at the same size (mixed training), e.g. cityscapes:data/cs:cs_train",
+    "width": "training width (px, multiple of 32)",
+    "height": "training height (px, multiple of 32)",
+    "frame_offsets": "temporal offsets of the frames (target first)",
+    "mask_size": "W H of the KITTI-layout mask files to read, resized to the training size (default: same)",
+    "flip_prob": "probability of a horizontal flip",
+    "jitter_prob": "probability of colour jitter",
+    "rig_mode": "which frames share a camera height: sequence (<date>/<drive>) or rig (<date>)",
+    "rig_map": "file of '<sequence-or-date> <rig id>' lines (overrides --rig-mode)",
+    "num_workers": "DataLoader workers",
+    "max_frames": "use only the first N training frames (smoke runs)",
+    "lsp_token": "bearer token of the LSP service",
+    "lsp_batch_size": "crops per LSP request",
+    "lsp_concurrency": "LSP requests in flight",
+    "lsp_cache": "LSP answer cache folder (default <out>/lsp_cache)",
+    "encoder": "depth network: resnet18 | resnet50 (Monodepth2) or a registered name",
+    "pose_encoder": "pose network (default: same as --encoder)",
+    "pretrained": "local ResNet encoder weights file (never downloaded)",
+    "min_depth_m": "depth range lower bound (m)",
+    "max_depth_m": "depth range upper bound (m)",
+    "scales": "decoder scales used in the loss",
+    "epochs": "epochs to train",
+    "batch_size": "frames per batch per rank",
+    "lr": "Adam learning rate",
+    "lr_step_epochs": "multiply the learning rate by --lr-gamma every N epochs",
+    "lr_gamma": "learning-rate decay factor",
+    "seed": "seed of init, shuffling and augmentation",
+    "amp": "mixed precision on CUDA",
+    "device": "auto | cpu | cuda | cuda:N",
+    "max_steps_per_epoch": "cap on steps per epoch (smoke runs, benchmarks)",
+    "ssim_weight": "SSIM weight in the photometric error",
+    "smoothness_weight": "edge-aware smoothness weight (divided by 2^scale)",
+    "automask": "Monodepth2 identity auto-masking",
+    "alpha": "weight of L_cam",
+    "beta": "weight of L_aux",
+    "tau_mid": "epoch where lambda_cam reaches 1 and lambda_aux drops to eps",
+    "aux_eps": "lambda_aux after tau_mid",
+    "aux_space": "L_aux in height space (official code) or depth space (paper)",
+    "camera_height_mode": "online (estimate each epoch), offline (fixed H* from --init-checkpoint or "
+    "--initial-camera-height), fine-tune (start from --init-checkpoint, then online)",
+    "initial_camera_height": "H* before the first estimate: metres for every rig, or a '<rig> <m>' file",
+    "init_checkpoint": "fumet-train checkpoint of a pre-trained network (offline / fine-tune modes)",
+    "min_road_fraction": "a frame counts for metric terms with more than this road fraction",
+    "outlier_rel_tol": "outlier filter tolerance |H_approx - H_LSP| / H_LSP",
+    "log_every": "log a line every N steps (0: never)",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """``fumet-train`` flags, one per ``TrainConfig`` field, defaults from the dataclass."""
+    parser = argparse.ArgumentParser(
+        prog="fumet-train",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    defaults = TrainConfig()
+    for f in fields(TrainConfig):
+        flag = "--" + f.name.replace("_", "-")
+        value = getattr(defaults, f.name)
+        kwargs: dict[str, Any] = {"dest": f.name, "default": value, "help": HELP.get(f.name, f.name)}
+        if isinstance(value, bool):
+            kwargs["action"] = argparse.BooleanOptionalAction
+        elif f.name == "mix":
+            kwargs.update(nargs="*", type=str, metavar="KIND:DATA_PATH:SPLIT")
+        elif isinstance(value, list):
+            kwargs.update(nargs="+", type=int)
+        elif f.name in ("max_frames", "max_steps_per_epoch"):
+            kwargs["type"] = int
+        elif value is None or isinstance(value, str):
+            kwargs["type"] = str
+        else:
+            kwargs["type"] = type(value)
+        if f.name == "camera_height_mode":
+            kwargs["choices"] = CAMERA_HEIGHT_MODES
+        if f.name in ("aux_space",):
+            kwargs["choices"] = ("height", "depth")
+        if f.name == "rig_mode":
+            kwargs["choices"] = ("sequence", "rig")
+        if f.name == "dataset":
+            kwargs["choices"] = ("kitti", "cityscapes")
+        parser.add_argument(flag, **kwargs)
+    parser.add_argument(
+        "--config", type=Path, default=None, help="replay a saved config.json (flags override)"
+    )
+    parser.add_argument("--resume", action="store_true", help="continue from <out>/last.pt exactly")
+    return parser
+
+
+def config_from_args(argv: Sequence[str] | None = None) -> tuple[TrainConfig, bool]:
+    """Parse the CLI: ``--config`` gives the base, flags given explicitly override it."""
+    parser = build_parser()
+    unset = object()
+    namespace = argparse.Namespace(**{f.name: unset for f in fields(TrainConfig)})
+    args = parser.parse_args(argv, namespace)
+    given = {f.name: getattr(args, f.name) for f in fields(TrainConfig) if getattr(args, f.name) is not unset}
+    base = TrainConfig.load(args.config).to_dict() if args.config else TrainConfig().to_dict()
+    base.update(given)
+    return TrainConfig.from_dict(base), bool(args.resume)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Entry point of ``fumet-train``."""
+    cfg, resume = config_from_args(argv)
+    try:
+        cfg.validate()
+    except ValueError as exc:
+        raise SystemExit(f"fumet-train: {exc}") from exc
+    result = train(cfg, resume=resume)
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(json.dumps({"camera_height_m": result["camera_height_m"], "checkpoint": result["checkpoint"]}))
+
+
+if __name__ == "__main__":
+    main()
