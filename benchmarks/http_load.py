@@ -1,0 +1,147 @@
+"""A small closed-loop HTTP load generator for the LSP service (asyncio + httpx).
+
+``concurrency`` clients each send a request, wait for its answer and send the next, until
+``n_requests`` are done or ``duration_s`` has passed. Request bodies are encoded once beforehand so
+that the client spends its CPU on HTTP, not on PNG encoding.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import httpx
+import numpy as np
+from PIL import Image
+
+from lsp.preprocess import Crop, as_image_and_mask
+
+
+def encode_multipart_crops(crops: list[Crop]) -> list[tuple[str, tuple[str, bytes, str]]]:
+    """Crops as ``image`` parts: RGBA PNGs whose alpha is the mask (lossless, one part per crop)."""
+    files = []
+    for i, crop in enumerate(crops):
+        image, mask = as_image_and_mask(crop)
+        buf = io.BytesIO()
+        Image.fromarray(np.dstack([image, np.where(mask, 255, 0).astype(np.uint8)])).save(buf, format="PNG")
+        files.append(("image", (f"car{i}.png", buf.getvalue(), "image/png")))
+    return files
+
+
+def build_request(crops: list[Crop]) -> tuple[bytes, str]:
+    """A ready multipart body and its Content-Type for ``POST /predict_dims``."""
+    req = httpx.Request("POST", "http://x/predict_dims", files=encode_multipart_crops(crops))
+    return req.read(), req.headers["content-type"]
+
+
+@dataclass
+class LoadResult:
+    requests: int = 0
+    crops: int = 0
+    window_crops: int = 0
+    window_s: float = 0.0
+    failures: int = 0
+    elapsed_s: float = 0.0
+    latencies_s: list[float] = field(default_factory=list)
+    statuses: Counter = field(default_factory=Counter)
+    errors: Counter = field(default_factory=Counter)
+
+    @property
+    def crops_per_s(self) -> float:
+        """Crops answered per second: within the time window in duration mode (the tail of requests
+        still in flight when it closes is not counted), over the whole run otherwise."""
+        if self.window_s:
+            return self.window_crops / self.window_s
+        return self.crops / self.elapsed_s if self.elapsed_s else 0.0
+
+    def latency_ms(self, q: float) -> float:
+        return float(np.percentile(self.latencies_s, q) * 1000) if self.latencies_s else float("nan")
+
+    def summary(self) -> dict[str, float | int | dict[str, int]]:
+        return {
+            "requests": self.requests,
+            "crops": self.crops,
+            "failures": self.failures,
+            "elapsed_s": round(self.elapsed_s, 3),
+            "crops_per_s": round(self.crops_per_s, 2),
+            "requests_per_s": round(self.requests / self.elapsed_s, 2) if self.elapsed_s else 0.0,
+            "p50_ms": round(self.latency_ms(50), 1),
+            "p99_ms": round(self.latency_ms(99), 1),
+            "statuses": {str(k): v for k, v in sorted(self.statuses.items())},
+            "errors": dict(self.errors),
+        }
+
+
+async def _run(
+    url: str,
+    body: bytes,
+    content_type: str,
+    crops_per_request: int,
+    concurrency: int,
+    n_requests: int | None,
+    duration_s: float | None,
+    token: str | None,
+) -> LoadResult:
+    result = LoadResult()
+    headers = {"content-type": content_type}
+    if token:
+        headers["authorization"] = f"Bearer {token}"
+    limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
+    issued = 0
+    start = time.perf_counter()
+    stop_at = start + duration_s if duration_s is not None else float("inf")
+
+    async def client(c: httpx.AsyncClient) -> None:
+        nonlocal issued
+        while time.perf_counter() < stop_at and (n_requests is None or issued < n_requests):
+            issued += 1
+            t0 = time.perf_counter()
+            try:
+                resp = await c.post(url + "/predict_dims", content=body, headers=headers)
+                result.statuses[resp.status_code] += 1
+                ok = resp.status_code == 200 and len(resp.json()["predictions"]) == crops_per_request
+            except (httpx.HTTPError, ValueError, KeyError) as exc:
+                result.errors[type(exc).__name__] += 1
+                ok = False
+            result.latencies_s.append(time.perf_counter() - t0)
+            result.requests += 1
+            if ok:
+                result.crops += crops_per_request
+                if time.perf_counter() <= stop_at:
+                    result.window_crops += crops_per_request
+            else:
+                result.failures += 1
+
+    async with httpx.AsyncClient(timeout=120, limits=limits) as c:
+        await asyncio.gather(*(client(c) for _ in range(concurrency)))
+    result.elapsed_s = time.perf_counter() - start
+    result.window_s = duration_s or 0.0
+    return result
+
+
+def run_load(
+    url: str,
+    crops: list[Crop],
+    *,
+    concurrency: int,
+    n_requests: int | None = None,
+    duration_s: float | None = None,
+    token: str | None = None,
+) -> LoadResult:
+    """Closed-loop load: each request carries all ``crops``; stops at ``n_requests`` or ``duration_s``."""
+    if n_requests is None and duration_s is None:
+        raise ValueError("give n_requests or duration_s")
+    body, ctype = build_request(crops)
+    return asyncio.run(_run(url, body, ctype, len(crops), concurrency, n_requests, duration_s, token))
+
+
+def rss_mb(pid: int) -> float:
+    """Resident set size of process ``pid`` in MiB (Linux /proc)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    raise RuntimeError(f"no VmRSS for pid {pid}")

@@ -1,0 +1,168 @@
+"""A bounded load run of ``lsp-serve``: N requests at concurrency C, zero failures, flat memory.
+
+    python -m benchmarks.load_test                        # 2,000 requests, 32 clients, atto at 300 px
+    python -m benchmarks.load_test --model models/lsp.onnx --requests 5000
+
+The server's resident memory is sampled after a warm-up run (allocators and ONNX Runtime arenas reach
+their working size there), every half second during the measured run, and at its end. Memory is
+"flat" when the end is within ``--rss-tolerance-mb`` of the warm value. Writes reports/load_test.md
+and .json and prints them; exits 1 when a request failed or memory grew.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import tempfile
+import threading
+from pathlib import Path
+from typing import Any
+
+from benchmarks.common import LspService, machine_description, md_table, write_report
+from benchmarks.http_load import rss_mb, run_load
+from benchmarks.lsp_speed import DEFAULT_KITTI, REPO, benchmark_crops, prepare_models
+
+log = logging.getLogger("benchmarks.load_test")
+
+
+class RssSampler:
+    """Samples a process's RSS (MiB) every ``period_s`` in a thread until stopped."""
+
+    def __init__(self, pid: int, period_s: float = 0.5) -> None:
+        self.pid, self.period_s = pid, period_s
+        self.samples: list[float] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period_s):
+            self.samples.append(rss_mb(self.pid))
+
+    def __enter__(self) -> RssSampler:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m benchmarks.load_test",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--model", type=Path, default=None, help="ONNX model (default: export a random-init one)")
+    p.add_argument("--backbone", default="convnextv2_atto", help="backbone of the random-init model")
+    p.add_argument("--input-size", type=int, default=300, help="input side of the random-init model")
+    p.add_argument("--kitti", type=Path, default=DEFAULT_KITTI, help="KITTI object root for real crops")
+    p.add_argument("--requests", type=int, default=2000, help="measured requests")
+    p.add_argument("--warmup-requests", type=int, default=200, help="requests before the first RSS sample")
+    p.add_argument("--concurrency", type=int, default=32, help="concurrent clients")
+    p.add_argument("--crops-per-request", type=int, default=1, help="crops per request")
+    p.add_argument("--max-batch", type=int, default=32, help="service --max-batch")
+    p.add_argument("--max-wait-ms", type=float, default=5.0, help="service --max-wait-ms")
+    p.add_argument("--rss-tolerance-mb", type=float, default=20.0, help="allowed RSS growth, MiB")
+    p.add_argument("--out", type=Path, default=REPO / "reports" / "load_test", help="report path stem")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.getLogger("httpx").setLevel(logging.WARNING)
+    crops = benchmark_crops(args.kitti, args.crops_per_request)
+    extra = [
+        "--max-batch",
+        str(args.max_batch),
+        "--max-wait-ms",
+        str(args.max_wait_ms),
+        "--log-level",
+        "warning",
+    ]
+    extra += ["--queue-size", str(max(512, 2 * args.concurrency * args.crops_per_request))]
+    with tempfile.TemporaryDirectory(prefix="lsp-load-") as tmp:
+        work = Path(tmp)
+        model = args.model or prepare_models(work, None, args.backbone, args.input_size)[1]
+        with LspService(model, work / "serve.log", extra_args=extra) as svc:
+            pid = svc._proc.pid  # type: ignore[union-attr]  # the lsp-serve process we started
+            rss_start = rss_mb(pid)
+            warm = run_load(svc.url, crops, concurrency=args.concurrency, n_requests=args.warmup_requests)
+            rss_warm = rss_mb(pid)
+            with RssSampler(pid) as sampler:
+                result = run_load(svc.url, crops, concurrency=args.concurrency, n_requests=args.requests)
+            rss_end = rss_mb(pid)
+        server_log = (work / "serve.log").read_text(errors="replace")
+    if result.failures or warm.failures:
+        log.warning("failed requests %s; lsp-serve log tail:\n%s", result.errors, server_log[-4000:])
+    growth = rss_end - rss_warm
+    data: dict[str, Any] = {
+        "machine": machine_description(),
+        "model": str(args.model) if args.model else f"{args.backbone} {args.input_size} px, random init",
+        "concurrency": args.concurrency,
+        "crops_per_request": args.crops_per_request,
+        "warmup": warm.summary(),
+        "run": result.summary(),
+        "rss_mb": {
+            "start": round(rss_start, 1),
+            "after_warmup": round(rss_warm, 1),
+            "mid_run": round(sampler.samples[len(sampler.samples) // 2] if sampler.samples else rss_end, 1),
+            "peak_during_run": round(max(sampler.samples, default=rss_end), 1),
+            "end": round(rss_end, 1),
+            "growth": round(growth, 1),
+            "deciles_during_run": [
+                round(sampler.samples[min(len(sampler.samples) - 1, i * len(sampler.samples) // 10)], 1)
+                for i in range(11)
+            ]
+            if sampler.samples
+            else [],
+        },
+    }
+    flat = abs(growth) <= args.rss_tolerance_mb
+    ok = result.failures == 0 and warm.failures == 0 and flat
+    s, r = result.summary(), data["rss_mb"]
+    markdown = "\n".join(
+        [
+            "# LSP service load test",
+            "",
+            f"{data['model']}; {data['machine']}; `lsp-serve` subprocess on loopback, max batch "
+            f"{args.max_batch}, max wait {args.max_wait_ms} ms; {args.concurrency} closed-loop clients, "
+            f"{args.crops_per_request} crop(s) per request; {args.warmup_requests} warm-up requests first.",
+            "",
+            md_table(
+                ["requests", "failed", "statuses", "seconds", "requests/s", "p50 ms", "p99 ms"],
+                [
+                    [
+                        s["requests"],
+                        s["failures"],
+                        s["statuses"],
+                        s["elapsed_s"],
+                        s["requests_per_s"],
+                        s["p50_ms"],
+                        s["p99_ms"],
+                    ]
+                ],
+                ".1f",
+            ),
+            "",
+            md_table(
+                ["RSS MiB: start", "after warm-up", "mid-run", "peak during run", "end", "growth"],
+                [[r["start"], r["after_warmup"], r["mid_run"], r["peak_during_run"], r["end"], r["growth"]]],
+                ".1f",
+            ),
+            "",
+            f"Result: {'PASS' if ok else 'FAIL'}: {s['failures']} failed requests; memory "
+            f"{'flat' if flat else 'NOT flat'} (growth {growth:+.1f} MiB, "
+            f"tolerance {args.rss_tolerance_mb} MiB).",
+            "",
+        ]
+    )
+    md, js = write_report(args.out, markdown, data)
+    print(markdown)
+    print(f"wrote {md} and {js}")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

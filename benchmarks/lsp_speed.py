@@ -1,0 +1,284 @@
+"""LSP inference speed: torch eager vs ONNX Runtime fp32 vs int8, and the HTTP service against both.
+
+    python -m benchmarks.lsp_speed                       # convnextv2_atto at 300 px, random init
+    python -m benchmarks.lsp_speed --checkpoint runs/lsp/best.pt --threads 2
+
+1. images/s of the network alone at batch 1, 8, 32: torch eager, ONNX Runtime fp32, ONNX Runtime int8
+   (the same ``lsp-export`` files the service loads; weights do not change the speed, so a random-init
+   model is the default when no checkpoint is given).
+2. The service: ``lsp-serve`` as a subprocess on loopback, ``--clients`` concurrent clients each sending
+   ``--crops-per-request`` RGBA PNG crops per multipart request (closed loop). Reported as images/s, p50
+   and p99 latency, and as a ratio to in-process ONNX Runtime at its best batch (network only: the
+   service also decodes and prepares every crop, and shares the cores with the clients).
+
+Writes ``reports/lsp_speed.md`` and ``.json`` and prints the markdown.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from benchmarks.common import LspService, machine_description, md_table, write_report
+from benchmarks.http_load import run_load
+from lsp.export import crops_from_kitti_frame, export_onnx, random_masked_crops
+from lsp.model import create_model, load_checkpoint
+from lsp.preprocess import Crop, prepare_batch
+from lsp.runtime import SizePrior
+
+log = logging.getLogger("benchmarks.lsp_speed")
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_KITTI = REPO.parent / "shared" / "fixtures" / "kitti_object"
+
+
+def prepare_models(
+    workdir: Path, checkpoint: Path | None, backbone: str, input_size: int
+) -> tuple[Path, Path, Path]:
+    """(checkpoint, fp32 ONNX, int8 ONNX): the given checkpoint or a seeded random-init one, exported."""
+    if checkpoint is None:
+        torch.manual_seed(0)
+        model = create_model(backbone, input_size=input_size)
+        checkpoint = workdir / "random_init.pt"
+        torch.save({"model_config": model.config.to_dict(), "model": model.state_dict()}, checkpoint)
+    result = export_onnx(checkpoint, workdir / "lsp.onnx", int8=True, crops=random_masked_crops(4))
+    assert result.int8_path is not None
+    return checkpoint, result.onnx_path, result.int8_path
+
+
+def benchmark_crops(kitti_root: Path | None, n: int) -> list[Crop]:
+    """``n`` crops: the KITTI frame's cars (when found) then random-masked crops cut from it."""
+    if kitti_root is not None and (kitti_root / "training" / "label_2").is_dir():
+        cars = crops_from_kitti_frame(kitti_root)
+        return (cars * (n // len(cars) + 1))[:n]
+    return random_masked_crops(n)
+
+
+def images_per_s(
+    fn: Callable[[np.ndarray], Any], batch: np.ndarray, min_seconds: float, min_iters: int = 3
+) -> float:
+    """Throughput of ``fn`` on ``batch`` (N, 3, S, S): one warm-up call, then timed calls."""
+    fn(batch)
+    iters, t0 = 0, time.perf_counter()
+    while iters < min_iters or time.perf_counter() - t0 < min_seconds:
+        fn(batch)
+        iters += 1
+    return iters * batch.shape[0] / (time.perf_counter() - t0)
+
+
+def network_speed(
+    checkpoint: Path,
+    fp32: Path,
+    int8: Path,
+    crops: list[Crop],
+    batches: list[int],
+    threads: int,
+    seconds: float,
+) -> dict[str, dict[int, float]]:
+    model, _ = load_checkpoint(checkpoint)
+    torch.set_num_threads(threads)
+    spec = model.crop_spec
+    big = prepare_batch(crops[: max(batches)], spec)
+    engines: dict[str, Callable[[np.ndarray], Any]] = {}
+
+    def torch_eager(x: np.ndarray) -> Any:
+        with torch.inference_mode():
+            return model(torch.from_numpy(x))
+
+    engines["torch eager"] = torch_eager
+    engines["ONNX Runtime fp32"] = SizePrior(fp32, threads=threads, max_batch=max(batches)).predict_prepared
+    engines["ONNX Runtime int8"] = SizePrior(int8, threads=threads, max_batch=max(batches)).predict_prepared
+    out: dict[str, dict[int, float]] = {}
+    for name, fn in engines.items():
+        out[name] = {}
+        for b in batches:
+            out[name][b] = images_per_s(fn, big[:b], seconds)
+            log.info("%-18s batch %3d: %7.1f img/s", name, b, out[name][b])
+    return out
+
+
+def parse_batch_stats(metrics: str) -> dict[str, float]:
+    values = {}
+    for line in metrics.splitlines():
+        for key in ("lsp_batch_size_sum", "lsp_batch_size_count"):
+            if line.startswith(key + " "):
+                values[key] = float(line.split()[1])
+    count = values.get("lsp_batch_size_count", 0.0)
+    return {"batches": count, "mean_batch": values.get("lsp_batch_size_sum", 0.0) / count if count else 0.0}
+
+
+def service_speed(fp32: Path, crops: list[Crop], args: argparse.Namespace, workdir: Path) -> dict[str, Any]:
+    extra = [
+        "--max-batch",
+        str(args.max_batch),
+        "--max-wait-ms",
+        str(args.max_wait_ms),
+        "--log-level",
+        "warning",
+    ]
+    extra += ["--queue-size", str(max(512, args.clients * args.crops_per_request * 2))]
+    if args.service_threads:
+        extra += ["--threads", str(args.service_threads)]
+    request_crops = crops[: args.crops_per_request]
+    with LspService(fp32, workdir / "serve.log", extra_args=extra) as svc:
+        run_load(svc.url, request_crops, concurrency=args.clients, duration_s=args.warmup_seconds)
+        before = parse_batch_stats(svc.metrics_text())
+        result = run_load(svc.url, request_crops, concurrency=args.clients, duration_s=args.service_seconds)
+        after = parse_batch_stats(svc.metrics_text())
+    batches = after["batches"] - before["batches"]
+    summary = result.summary()
+    summary["mean_batch"] = (
+        (after["mean_batch"] * after["batches"] - before["mean_batch"] * before["batches"]) / batches
+        if batches
+        else 0.0
+    )
+    return summary
+
+
+def render(data: dict[str, Any]) -> str:
+    batches = data["batches"]
+    rows = [[name, *(speeds[str(b)] for b in batches)] for name, speeds in data["network"].items()]
+    svc = data["service"]
+    lines = [
+        "# LSP speed",
+        "",
+        f"{data['backbone']} at {data['input_size']} px, {data['machine']}; {data['threads']} thread(s) for "
+        f"torch and ONNX Runtime; weights: {data['weights']}. One run on a machine shared with other jobs.",
+        "",
+        "## Network only (images/s)",
+        "",
+        md_table(["engine", *(f"batch {b}" for b in batches)], rows, ".1f"),
+        "",
+        f"int8 vs fp32 on the export's parity crops: max |diff| {data['int8_max_abs_diff_m'] * 100:.2f} cm.",
+        "",
+        "## HTTP service",
+        "",
+        f"`lsp-serve` on loopback (max batch {data['service_config']['max_batch']}, max wait "
+        f"{data['service_config']['max_wait_ms']} ms, ONNX Runtime threads "
+        f"{data['service_config']['threads'] or 'default'}), {data['service_config']['clients']} concurrent "
+        f"clients x {data['service_config']['crops_per_request']} crops per multipart request, "
+        f"{svc['elapsed_s']:.0f} s, {svc['requests']} requests, {svc['failures']} failed. Clients share the "
+        "machine's cores with the server; the service also decodes PNGs and prepares crops.",
+        "",
+        md_table(
+            ["images/s", "p50 ms", "p99 ms", "mean batch", "in-process best (fp32)", "ratio"],
+            [
+                [
+                    svc["crops_per_s"],
+                    svc["p50_ms"],
+                    svc["p99_ms"],
+                    svc["mean_batch"],
+                    f"{data['inprocess_best']:.1f} (batch {data['inprocess_best_batch']})",
+                    data["ratio"],
+                ]
+            ],
+            ".2f",
+        ),
+        "",
+        f"In-process best = mean of the ONNX Runtime fp32 figure at batch {data['inprocess_best_batch']} "
+        f"before and right after the service run ({data['inprocess_best_before_after'][0]:.1f}, "
+        f"{data['inprocess_best_before_after'][1]:.1f} img/s). 1-min load average of the machine: "
+        f"{data['load_average_1min']['before_service']:.1f} before, "
+        f"{data['load_average_1min']['after_service']:.1f} after the service run ({os.cpu_count()} cores).",
+        "",
+        f"Target ratio >= 0.8: {'reached' if data['ratio'] >= 0.8 else 'not reached'} ({data['ratio']:.3f}).",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m benchmarks.lsp_speed",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--backbone", default="convnextv2_atto", help="timm convnextv2_* backbone")
+    p.add_argument("--input-size", type=int, default=300, help="network input side, pixels")
+    p.add_argument(
+        "--checkpoint", type=Path, default=None, help="lsp-train checkpoint (default: random init)"
+    )
+    p.add_argument("--kitti", type=Path, default=DEFAULT_KITTI, help="KITTI object root for real crops")
+    p.add_argument("--batches", type=int, nargs="+", default=[1, 8, 32], help="batch sizes")
+    p.add_argument("--threads", type=int, default=2, help="torch / ONNX Runtime threads in-process")
+    p.add_argument("--seconds", type=float, default=3.0, help="minimum timing per engine and batch")
+    p.add_argument("--clients", type=int, default=16, help="concurrent HTTP clients")
+    p.add_argument("--crops-per-request", type=int, default=8, help="crops per request")
+    p.add_argument("--service-seconds", type=float, default=20.0, help="measured service load duration")
+    p.add_argument("--warmup-seconds", type=float, default=3.0, help="service load before measuring")
+    p.add_argument("--max-batch", type=int, default=32, help="service --max-batch")
+    p.add_argument("--max-wait-ms", type=float, default=5.0, help="service --max-wait-ms")
+    p.add_argument("--service-threads", type=int, default=None, help="service --threads (default: cores)")
+    p.add_argument("--out", type=Path, default=REPO / "reports" / "lsp_speed", help="report path stem")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.getLogger("httpx").setLevel(logging.WARNING)
+    crops = benchmark_crops(args.kitti, max(max(args.batches), args.crops_per_request))
+    with tempfile.TemporaryDirectory(prefix="lsp-speed-") as tmp:
+        work = Path(tmp)
+        ckpt, fp32, int8 = prepare_models(work, args.checkpoint, args.backbone, args.input_size)
+        int8_diff = float(
+            np.abs(SizePrior(int8).predict(crops[:8]) - SizePrior(fp32).predict(crops[:8])).max()
+        )
+        network = network_speed(ckpt, fp32, int8, crops, args.batches, args.threads, args.seconds)
+        best_batch = max(network["ONNX Runtime fp32"], key=network["ONNX Runtime fp32"].get)
+        load_before = os.getloadavg()[0]
+        service = service_speed(fp32, crops, args, work)
+        load_during = os.getloadavg()[0]
+        # The machine is shared: measure the in-process baseline again right after the service run
+        # and compare against the mean of both, so a change of background load hits both sides.
+        spec = SizePrior(fp32).spec
+        again = images_per_s(
+            SizePrior(fp32, threads=args.threads, max_batch=best_batch).predict_prepared,
+            prepare_batch(crops[:best_batch], spec),
+            args.seconds,
+        )
+    best_before = network["ONNX Runtime fp32"][best_batch]
+    best = (best_before + again) / 2
+    data = {
+        "machine": machine_description(),
+        "backbone": args.backbone,
+        "input_size": args.input_size,
+        "weights": str(args.checkpoint) if args.checkpoint else "random init (seed 0)",
+        "threads": args.threads,
+        "batches": args.batches,
+        "network": {name: {str(b): round(v, 2) for b, v in d.items()} for name, d in network.items()},
+        "int8_max_abs_diff_m": int8_diff,
+        "service_config": {
+            "max_batch": args.max_batch,
+            "max_wait_ms": args.max_wait_ms,
+            "threads": args.service_threads,
+            "clients": args.clients,
+            "crops_per_request": args.crops_per_request,
+        },
+        "service": service,
+        "inprocess_best": round(best, 2),
+        "inprocess_best_before_after": [round(best_before, 2), round(again, 2)],
+        "load_average_1min": {
+            "before_service": round(load_before, 2),
+            "after_service": round(load_during, 2),
+        },
+        "inprocess_best_batch": best_batch,
+        "ratio": round(service["crops_per_s"] / best, 3),
+    }
+    markdown = render(data)
+    md, js = write_report(args.out, markdown, data)
+    print(markdown)
+    print(f"wrote {md} and {js}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

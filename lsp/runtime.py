@@ -1,0 +1,165 @@
+"""The in-process LSP predictor: one ONNX Runtime session, no torch, no timm.
+
+``SizePrior`` loads a model written by ``lsp-export`` and reads everything it needs from the model's
+``metadata_props`` (input size, normalisation, output dims), so a crop is prepared by ``lsp.preprocess``
+exactly as in training::
+
+    prior = SizePrior("lsp.onnx", threads=2)
+    dims_m = prior.predict([(rgb, mask), rgba])   # (2, 3) metres: height, width, length
+
+A model trained on a subset of the dims (e.g. the height-only LSP of the paper) answers (N, 1) with
+``prior.dims == ("height",)``; columns always follow ``prior.dims``, a sub-sequence of
+(height, width, length).
+
+The serving stack (``service``) imports this module, so it must stay free of torch and timm.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnxruntime as ort
+
+from lsp.preprocess import Crop, CropSpec, prepare_batch
+
+INPUT_NAME = "crops"
+OUTPUT_NAME = "dims_m"
+ALL_DIMS: tuple[str, ...] = ("height", "width", "length")
+REQUIRED_METADATA: tuple[str, ...] = ("input_size", "mean", "std", "dims", "version", "name")
+
+
+def spec_from_metadata(metadata: Mapping[str, str]) -> CropSpec:
+    """The ``CropSpec`` an exported model expects, from its ``metadata_props`` (JSON-encoded values)."""
+    return CropSpec(
+        input_size=int(metadata["input_size"]),
+        mean=tuple(float(v) for v in json.loads(metadata["mean"])),
+        std=tuple(float(v) for v in json.loads(metadata["std"])),
+    )
+
+
+class SizePrior:
+    """ONNX Runtime LSP: masked car crops in, car dimensions in metres out.
+
+    Args:
+        onnx_path: a model written by ``lsp-export`` (fp32 or int8).
+        threads: intra-op threads of the session (None: ONNX Runtime's default, one per core).
+        providers: ONNX Runtime execution providers in priority order (None: CPU).
+        max_batch: ``predict`` runs the network on chunks of at most this many crops (bounds memory).
+        spin_wait: let idle ONNX Runtime threads spin (lowest latency in a tight loop); a server whose
+            cores are shared with decoding and HTTP work runs faster with False.
+    """
+
+    def __init__(
+        self,
+        onnx_path: str | Path,
+        threads: int | None = None,
+        providers: Sequence[str] | None = None,
+        max_batch: int = 32,
+        spin_wait: bool = True,
+    ) -> None:
+        path = Path(onnx_path)
+        if not path.is_file():
+            raise FileNotFoundError(f"LSP ONNX model not found: {path}")
+        if max_batch < 1:
+            raise ValueError(f"max_batch must be >= 1, got {max_batch}")
+        options = ort.SessionOptions()
+        if threads is not None:
+            if threads < 1:
+                raise ValueError(f"threads must be >= 1, got {threads}")
+            options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        if not spin_wait:
+            options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        self.path = path
+        self.max_batch = max_batch
+        self._session = ort.InferenceSession(
+            str(path), sess_options=options, providers=list(providers or ["CPUExecutionProvider"])
+        )
+        meta = dict(self._session.get_modelmeta().custom_metadata_map)
+        missing = [k for k in REQUIRED_METADATA if k not in meta]
+        if missing:
+            raise ValueError(f"{path} lacks lsp-export metadata {missing}; re-export it with lsp-export")
+        self._metadata = meta
+        self._spec = spec_from_metadata(meta)
+        self._dims = tuple(json.loads(meta["dims"]))
+        inputs = self._session.get_inputs()
+        self._input_name = inputs[0].name
+
+    @property
+    def metadata(self) -> dict[str, str]:
+        """The model's ``metadata_props`` as written by ``lsp-export`` (values are strings, some JSON)."""
+        return dict(self._metadata)
+
+    @property
+    def name(self) -> str:
+        return self._metadata["name"]
+
+    @property
+    def version(self) -> str:
+        """Hash of the weights (first 12 hex of sha256): changes whenever the model does."""
+        return self._metadata["version"]
+
+    @property
+    def dims(self) -> tuple[str, ...]:
+        """Output columns, a sub-sequence of (height, width, length)."""
+        return self._dims
+
+    @property
+    def spec(self) -> CropSpec:
+        """Crop preparation the model expects (input size, mean/std)."""
+        return self._spec
+
+    @property
+    def providers(self) -> list[str]:
+        return self._session.get_providers()
+
+    def describe(self) -> dict[str, Any]:
+        """Metadata decoded to Python values, for logs and ``GET /v1/model``."""
+        decoded: dict[str, Any] = {}
+        for key, value in self._metadata.items():
+            try:
+                decoded[key] = json.loads(value)
+            except (json.JSONDecodeError, TypeError):
+                decoded[key] = value
+        return decoded
+
+    def predict_prepared(self, batch: np.ndarray) -> np.ndarray:
+        """Run the network on prepared crops.
+
+        Args:
+            batch: float32 (N, 3, S, S) from ``lsp.preprocess.prepare_batch`` with S = ``spec.input_size``.
+
+        Returns:
+            float32 (N, D) metres, columns in the order of ``dims``. N = 0 gives (0, D).
+        """
+        size = self._spec.input_size
+        if batch.ndim != 4 or batch.shape[1:] != (3, size, size):
+            raise ValueError(f"expected a batch (N, 3, {size}, {size}), got {batch.shape}")
+        if batch.shape[0] == 0:
+            return np.zeros((0, len(self._dims)), np.float32)
+        batch = np.ascontiguousarray(batch, dtype=np.float32)
+        outs = [
+            self._session.run(None, {self._input_name: batch[i : i + self.max_batch]})[0]
+            for i in range(0, batch.shape[0], self.max_batch)
+        ]
+        return np.concatenate(outs, axis=0).astype(np.float32, copy=False)
+
+    def predict(self, crops: Sequence[Crop]) -> np.ndarray:
+        """Dimensions of each crop: (N, D) metres (D = 3: height, width, length for the full LSP).
+
+        A crop is (RGB uint8 (H, W, 3), bool mask (H, W)) or an RGBA uint8 (H, W, 4) image whose alpha
+        is the mask. Raises ``lsp.preprocess.CropError`` (with ``.index``) for a crop that is unusable.
+        """
+        return self.predict_prepared(prepare_batch(list(crops), self._spec))
+
+    def __repr__(self) -> str:
+        return (
+            f"SizePrior(name={self.name!r}, version={self.version!r}, dims={self.dims}, "
+            f"input_size={self.spec.input_size}, providers={self.providers})"
+        )

@@ -1,0 +1,204 @@
+"""Dynamic batching: concurrent requests' crops merged into one ONNX Runtime run, off the event loop.
+
+A request submits its prepared crops (n, 3, S, S) and awaits its (n, D) answer. The worker takes
+queued requests in arrival order while they fit in ``max_batch`` crops, waits at most ``max_wait_s``
+after the oldest one arrived for more, runs the merged batch in a dedicated inference thread and
+hands each request its own rows. While one batch runs, the next one fills. The queue is bounded in
+crops: a request that does not fit is refused at once (``QueueFullError``), which the API answers 503.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import concurrent.futures
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from service.metrics import ServiceMetrics
+
+log = logging.getLogger("service.batcher")
+
+
+class QueueFullError(Exception):
+    """The batcher's queue cannot take the crops now (or it is shutting down)."""
+
+
+@dataclass
+class _Job:
+    batch: np.ndarray
+    future: asyncio.Future[np.ndarray]
+    enqueued: float = field(default_factory=time.perf_counter)
+
+    @property
+    def n(self) -> int:
+        return int(self.batch.shape[0])
+
+
+class DynamicBatcher:
+    """Merge concurrent requests into batches for one predictor.
+
+    Args:
+        run: the model, float32 (N, 3, S, S) -> float32 (N, D); called from one thread at a time.
+        max_batch: most crops per call of ``run`` (a request larger than this runs alone, in chunks).
+        max_wait_s: longest the oldest queued request waits for others before its batch runs.
+        queue_size: most crops queued (not yet running); beyond it ``submit`` raises ``QueueFullError``.
+        metrics: where batch sizes, queue depth and inference time go (optional).
+    """
+
+    def __init__(
+        self,
+        run: Callable[[np.ndarray], np.ndarray],
+        *,
+        max_batch: int,
+        max_wait_s: float,
+        queue_size: int,
+        metrics: ServiceMetrics | None = None,
+    ) -> None:
+        if max_batch < 1 or queue_size < 1 or max_wait_s < 0:
+            raise ValueError("need max_batch >= 1, queue_size >= 1, max_wait_s >= 0")
+        self._run = run
+        self.max_batch = max_batch
+        self.max_wait_s = max_wait_s
+        self.queue_size = queue_size
+        self._metrics = metrics
+        self._jobs: collections.deque[_Job] = collections.deque()
+        self._pending = 0
+        self._wakeup = asyncio.Event()
+        self._closing = False
+        self._worker: asyncio.Task[None] | None = None
+        self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="lsp-infer")
+
+    @property
+    def pending(self) -> int:
+        """Crops queued and not yet running."""
+        return self._pending
+
+    @property
+    def running(self) -> bool:
+        return self._worker is not None and not self._worker.done()
+
+    def start(self) -> None:
+        if self._worker is None:
+            self._worker = asyncio.get_running_loop().create_task(self._loop(), name="lsp-batcher")
+
+    async def submit(self, batch: np.ndarray) -> np.ndarray:
+        """Queue prepared crops (n, 3, S, S) and await their (n, D) metres, rows in the same order."""
+        if self._closing or not self.running:
+            raise QueueFullError("the service is shutting down")
+        n = int(batch.shape[0])
+        if n == 0:
+            raise ValueError("submit needs at least one crop")
+        if self._pending + n > self.queue_size:
+            raise QueueFullError(
+                f"{self._pending} crops queued; {n} more exceed the queue size {self.queue_size}"
+            )
+        job = _Job(batch, asyncio.get_running_loop().create_future())
+        self._jobs.append(job)
+        self._set_pending(self._pending + n)
+        self._wakeup.set()
+        try:
+            return await job.future
+        except asyncio.CancelledError:
+            if job in self._jobs:  # the client went away before its batch ran: drop its crops
+                self._jobs.remove(job)
+                self._set_pending(self._pending - n)
+            raise
+
+    async def stop(self, timeout_s: float = 30.0) -> None:
+        """Refuse new work, finish every queued request (drain), then stop the worker."""
+        self._closing = True
+        self._wakeup.set()
+        if self._worker is not None:
+            try:
+                await asyncio.wait_for(asyncio.shield(self._worker), timeout_s)
+            except asyncio.TimeoutError:
+                log.warning(
+                    "batcher did not drain within %.1f s; cancelling %d queued crops",
+                    timeout_s,
+                    self._pending,
+                )
+                self._worker.cancel()
+                for job in self._jobs:
+                    if not job.future.done():
+                        job.future.set_exception(QueueFullError("the service stopped"))
+                self._jobs.clear()
+        self._executor.shutdown(wait=True)
+
+    def _set_pending(self, value: int) -> None:
+        self._pending = value
+        if self._metrics is not None:
+            self._metrics.queue_depth.set(value)
+
+    def _take(self) -> list[_Job]:
+        """Jobs from the front of the queue that fit in one batch (at least one)."""
+        taken: list[_Job] = []
+        total = 0
+        while self._jobs and (not taken or total + self._jobs[0].n <= self.max_batch):
+            job = self._jobs.popleft()
+            taken.append(job)
+            total += job.n
+        self._set_pending(self._pending - total)
+        return taken
+
+    def _queued_fill(self) -> int:
+        """Crops that the next batch would hold if it ran now."""
+        total = 0
+        for job in self._jobs:
+            if total and total + job.n > self.max_batch:
+                break
+            total += job.n
+        return total
+
+    async def _loop(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            if not self._jobs:
+                if self._closing:
+                    return
+                self._wakeup.clear()
+                await self._wakeup.wait()
+                continue
+            deadline = self._jobs[0].enqueued + self.max_wait_s
+            while not self._closing and self._queued_fill() < self.max_batch:
+                remaining = deadline - time.perf_counter()
+                if remaining <= 0:
+                    break
+                self._wakeup.clear()
+                try:
+                    await asyncio.wait_for(self._wakeup.wait(), remaining)
+                except asyncio.TimeoutError:
+                    break
+            jobs = self._take()
+            if not jobs:
+                continue
+            batch = jobs[0].batch if len(jobs) == 1 else np.concatenate([j.batch for j in jobs], axis=0)
+            try:
+                out = await loop.run_in_executor(self._executor, self._infer, batch)
+            except Exception as exc:  # a model fault: every waiting request gets it (answered 500)
+                log.exception("inference failed on a batch of %d crops", batch.shape[0])
+                for job in jobs:
+                    if not job.future.done():
+                        job.future.set_exception(exc)
+                continue
+            start = 0
+            for job in jobs:
+                if not job.future.done():
+                    job.future.set_result(out[start : start + job.n])
+                start += job.n
+
+    def _infer(self, batch: np.ndarray) -> np.ndarray:
+        t0 = time.perf_counter()
+        outs = [self._run(batch[i : i + self.max_batch]) for i in range(0, batch.shape[0], self.max_batch)]
+        out = outs[0] if len(outs) == 1 else np.concatenate(outs, axis=0)
+        if out.shape[0] != batch.shape[0]:
+            raise RuntimeError(f"predictor answered {out.shape[0]} rows for {batch.shape[0]} crops")
+        if self._metrics is not None:
+            self._metrics.inference.observe(time.perf_counter() - t0)
+            for i in range(0, batch.shape[0], self.max_batch):
+                self._metrics.batch_size.observe(min(self.max_batch, batch.shape[0] - i))
+        return out

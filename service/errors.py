@@ -1,0 +1,126 @@
+"""RFC 9457 problem details: every error the service answers is ``application/problem+json``.
+
+A refused batch names each bad item: ``{"type", "title", "status", "detail", "instance",
+"errors": [{"index": 3, "reason": "empty_mask", "detail": "mask selects no pixel"}]}``.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from http import HTTPStatus
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+PROBLEM_JSON = "application/problem+json"
+PROBLEM_BASE = "urn:lsp:problem:"
+log = logging.getLogger("service")
+
+
+@dataclass(frozen=True)
+class ItemError:
+    """Why item ``index`` (0-based, request order) of a batch was refused; ``status`` is its HTTP code."""
+
+    index: int
+    reason: str
+    detail: str
+    status: int = 422
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"index": self.index, "reason": self.reason, "detail": self.detail}
+
+
+class ProblemError(Exception):
+    """An error answered as problem+json; ``kind`` becomes the ``type`` URN (``urn:lsp:problem:<kind>``)."""
+
+    def __init__(
+        self,
+        status: int,
+        kind: str,
+        detail: str,
+        *,
+        errors: list[ItemError | dict[str, Any]] | None = None,
+        headers: dict[str, str] | None = None,
+    ) -> None:
+        super().__init__(detail)
+        self.status = status
+        self.kind = kind
+        self.detail = detail
+        self.errors = errors or []
+        self.headers = headers or {}
+
+    @classmethod
+    def from_items(cls, errors: list[ItemError], n_items: int) -> ProblemError:
+        """One refusal for a whole batch: 413 if any item is too large, else 415 if any is of an
+        unsupported type, else 422."""
+        statuses = {e.status for e in errors}
+        status = 413 if 413 in statuses else 415 if 415 in statuses else 422
+        return cls(
+            status,
+            "invalid-items",
+            f"{len(errors)} of {n_items} items refused; the batch was not run",
+            errors=sorted(errors, key=lambda e: e.index),
+        )
+
+
+def problem_response(
+    request: Request,
+    status: int,
+    kind: str,
+    detail: str,
+    errors: list[dict[str, Any]] | None = None,
+    headers: dict[str, str] | None = None,
+) -> JSONResponse:
+    body: dict[str, Any] = {
+        "type": PROBLEM_BASE + kind,
+        "title": HTTPStatus(status).phrase,
+        "status": status,
+        "detail": detail,
+        "instance": request.url.path,
+    }
+    if errors:
+        body["errors"] = errors
+    return JSONResponse(body, status_code=status, media_type=PROBLEM_JSON, headers=headers)
+
+
+def install_handlers(app: FastAPI) -> None:
+    """Map every exception to problem+json; only a fault of the service itself is a 500."""
+
+    @app.exception_handler(ProblemError)
+    async def _problem(request: Request, exc: ProblemError) -> JSONResponse:
+        return problem_response(
+            request,
+            exc.status,
+            exc.kind,
+            exc.detail,
+            [e.to_dict() if isinstance(e, ItemError) else e for e in exc.errors],
+            exc.headers,
+        )
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        kind = HTTPStatus(exc.status_code).phrase.lower().replace(" ", "-")
+        return problem_response(request, exc.status_code, kind, str(exc.detail), headers=exc.headers)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = [
+            {
+                "loc": [str(p) for p in e.get("loc", ())],
+                "reason": e.get("type", ""),
+                "detail": e.get("msg", ""),
+            }
+            for e in exc.errors()
+        ]
+        return problem_response(
+            request, 422, "invalid-request", "the request does not match the schema", errors
+        )
+
+    @app.exception_handler(Exception)
+    async def _internal(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("internal error on %s", request.url.path)
+        return problem_response(request, 500, "internal-error", "internal server error")

@@ -1,0 +1,122 @@
+"""``POST /predict_dims`` (and ``/v1/predict_dims``): car crops in, dimensions in metres out.
+
+The body is read and parsed by hand (bounded, two content types on one route), so the request
+schema is declared in ``openapi_extra``; decoding and crop preparation run in the app's small decode
+pool (``decode_threads``: few threads, so they do not crowd out ONNX Runtime's), inference in the
+batcher's thread, and the event loop only moves bytes.
+"""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+from fastapi import APIRouter, Depends, Request
+from fastapi.responses import JSONResponse
+
+from service.batcher import DynamicBatcher, QueueFullError
+from service.decoding import prepare_items
+from service.dependencies import get_batcher, get_metrics, get_predictor, get_settings, require_token
+from service.errors import ProblemError
+from service.metrics import ServiceMetrics
+from service.parsing import parse_items
+from service.predictor import Predictor
+from service.schemas import PredictResponse, ProblemDetails
+from service.settings import Settings
+
+ALL_DIMS = ("height", "width", "length")
+
+MULTIPART_SCHEMA = {
+    "type": "object",
+    "properties": {
+        "image": {
+            "type": "array",
+            "items": {"type": "string", "format": "binary"},
+            "description": "PNG/JPEG/WebP crops; an RGBA image's alpha is its mask",
+        },
+        "mask": {
+            "type": "array",
+            "items": {"type": "string", "format": "binary"},
+            "description": "optional: one mask image per image part, same order and size",
+        },
+        "id": {"type": "array", "items": {"type": "string"}, "description": "optional: one id per image"},
+    },
+    "required": ["image"],
+}
+REQUEST_BODY = {
+    "required": True,
+    "content": {
+        "application/json": {"schema": {"$ref": "#/components/schemas/PredictRequest"}},
+        "multipart/form-data": {"schema": MULTIPART_SCHEMA},
+    },
+}
+_PROBLEM = {"model": ProblemDetails, "content": {"application/problem+json": {}}}
+RESPONSES = {
+    400: {**_PROBLEM, "description": "malformed JSON or multipart body"},
+    401: {**_PROBLEM, "description": "missing or wrong bearer token"},
+    413: {**_PROBLEM, "description": "too many items, bytes or pixels"},
+    415: {**_PROBLEM, "description": "unsupported content type or image format"},
+    422: {**_PROBLEM, "description": "bad items (each named by index and reason) or no items"},
+    503: {**_PROBLEM, "description": "queue full or not ready; see Retry-After"},
+}
+
+router = APIRouter(tags=["predict"], dependencies=[Depends(require_token)])
+
+
+def _predictions(ids: list[str], dims_m: np.ndarray, dims: tuple[str, ...]) -> list[dict[str, object]]:
+    cols = {d: dims.index(d) for d in ALL_DIMS if d in dims}
+    rows = dims_m.tolist()
+    return [
+        {"id": i, **{f"{d}_m": (row[cols[d]] if d in cols else None) for d in ALL_DIMS}}
+        for i, row in zip(ids, rows, strict=True)
+    ]
+
+
+async def predict_dims(
+    request: Request,
+    settings: Settings = Depends(get_settings),
+    predictor: Predictor = Depends(get_predictor),
+    batcher: DynamicBatcher = Depends(get_batcher),
+    metrics: ServiceMetrics = Depends(get_metrics),
+) -> JSONResponse:
+    """Dimensions (height, width, length, metres) of each car crop, in request order."""
+    try:
+        items = await parse_items(request, settings.max_items, settings.max_bytes)
+        batch = await asyncio.get_running_loop().run_in_executor(
+            request.app.state.decoder, prepare_items, items, predictor.spec, settings.max_pixels
+        )
+    except ProblemError as exc:
+        for e in exc.errors:
+            metrics.refused_items.labels(getattr(e, "reason", "invalid_request")).inc()
+        raise
+    try:
+        dims_m = await batcher.submit(batch)
+    except QueueFullError as exc:
+        metrics.queue_full.inc()
+        raise ProblemError(
+            503, "queue-full", str(exc), headers={"Retry-After": str(settings.retry_after_s)}
+        ) from exc
+    metrics.items.inc(len(items))
+    body = {
+        "model": {
+            "name": predictor.name,
+            "version": predictor.version,
+            "input_size": predictor.spec.input_size,
+        },
+        "predictions": _predictions([it.id for it in items], dims_m, predictor.dims),
+    }
+    return JSONResponse(body)
+
+
+for _path, _name in (("/predict_dims", "predict_dims"), ("/v1/predict_dims", "predict_dims_v1")):
+    router.add_api_route(
+        _path,
+        predict_dims,
+        methods=["POST"],
+        name=_name,
+        operation_id=_name,
+        response_model=PredictResponse,
+        responses=RESPONSES,
+        openapi_extra={"requestBody": REQUEST_BODY},
+        summary="Car dimensions (metres) from masked crops",
+    )

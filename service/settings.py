@@ -1,0 +1,69 @@
+"""Service settings: defaults, overridden by ``LSP_*`` environment variables, overridden by flags.
+
+Every field maps to one environment variable, ``LSP_`` + the field name in capitals
+(``LSP_MODEL_PATH``, ``LSP_MAX_BATCH``, ``LSP_TOKEN``, ...) and to one ``lsp-serve`` flag
+(``--model``, ``--max-batch``, ``--token``, ...).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+ENV_PREFIX = "LSP_"
+
+
+class Settings(BaseModel):
+    """What one ``lsp-serve`` process is configured with (immutable once the app is built)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", protected_namespaces=())
+
+    model_path: Path | None = Field(None, description="ONNX model written by lsp-export")
+    host: str = Field("127.0.0.1", description="interface to bind (0.0.0.0 inside a container)")
+    port: int = Field(8000, ge=0, le=65535, description="TCP port (0: any free port)")
+    threads: int | None = Field(None, ge=1, description="ONNX Runtime intra-op threads (None: one per core)")
+    decode_threads: int = Field(2, ge=1, description="threads decoding and preparing crops")
+    spin_wait: bool = Field(
+        False, description="let idle ONNX Runtime threads spin (they compete with decoding)"
+    )
+    max_batch: int = Field(32, ge=1, description="most crops in one ONNX Runtime run")
+    max_wait_ms: float = Field(5.0, ge=0, description="longest a crop waits for others to fill a batch")
+    queue_size: int = Field(512, ge=1, description="most crops waiting for the network; beyond: 503")
+    max_items: int = Field(64, ge=1, description="most crops in one request; beyond: 413")
+    max_bytes: int = Field(
+        16 * 1024 * 1024, ge=1024, description="largest request body in bytes; beyond: 413"
+    )
+    max_pixels: int = Field(4096 * 4096, ge=1, description="largest image (W*H, read from its header); 413")
+    token: str | None = Field(None, description="bearer token required on every route but /healthz, /readyz")
+    retry_after_s: int = Field(1, ge=1, description="Retry-After seconds sent with a 503")
+    warmup: bool = Field(True, description="run the network once before /readyz says ready")
+    log_level: str = Field("info", description="uvicorn log level")
+    keep_alive_s: int = Field(30, ge=1, description="idle keep-alive connection timeout, seconds")
+    graceful_timeout_s: float = Field(30.0, ge=0, description="how long shutdown waits for in-flight work")
+
+    @classmethod
+    def from_env(cls, environ: Mapping[str, str] | None = None, **overrides: Any) -> Settings:
+        """Settings from ``LSP_*`` variables of ``environ`` (default ``os.environ``), then ``overrides``.
+
+        ``overrides`` whose value is None are ignored, so unset flags keep the environment's value.
+        Raises ``ValueError`` naming the bad variable or flag.
+        """
+        environ = os.environ if environ is None else environ
+        values: dict[str, Any] = {}
+        for name in cls.model_fields:
+            raw = environ.get(ENV_PREFIX + name.upper())
+            if raw is not None and raw != "":
+                values[name] = raw
+        values.update({k: v for k, v in overrides.items() if v is not None})
+        try:
+            return cls.model_validate(values)
+        except ValidationError as exc:
+            problems = "; ".join(
+                f"{ENV_PREFIX}{str(e['loc'][0]).upper()} / --{str(e['loc'][0]).replace('_', '-')}: {e['msg']}"
+                for e in exc.errors()
+            )
+            raise ValueError(f"bad service settings: {problems}") from exc
