@@ -19,11 +19,12 @@ Camera-height modes (paper table 4):
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
+
+from lsp.utils.config import config_hash
 
 CAMERA_HEIGHT_MODES = ("online", "offline", "fine-tune")
 
@@ -145,5 +146,4 @@ class TrainConfig:
 
     def hash(self) -> str:
         """First 12 hex of sha256 of the canonical JSON (the checkpoint's ``config_hash``)."""
-        text = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
-        return hashlib.sha256(text.encode()).hexdigest()[:12]
+        return config_hash(self.to_dict())

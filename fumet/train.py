@@ -65,50 +65,14 @@ from fumet.losses import (
 from fumet.lsp_client import collect_car_heights, make_predictor, official_car_heights
 from fumet.networks import DepthNet, PoseNet, create_depth_net, create_pose_net, disp_to_depth
 from fumet.scale import CameraHeightBank, FrameSamples, all_gather_samples, compute_frame_samples
+from lsp.utils.distributed import DistInfo, barrier, init_distributed, shutdown
+from lsp.utils.state import atomic_save, capture_rng, restore_rng
 
 log = logging.getLogger("fumet.train")
 TrainData = MonoFrameDataset | MixedFrameDataset
 CHECKPOINT_NAME = "last.pt"
 # Settings a resumed run may change without breaking exactness.
 RESUME_MUTABLE = ("epochs", "num_workers", "log_every", "lsp", "lsp_token", "lsp_cache", "device")
-
-
-# --- distributed ------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class DistInfo:
-    """Process-group facts: ``rank`` / ``world_size`` (1 without torchrun) and the device used."""
-
-    rank: int
-    world_size: int
-    local_rank: int
-    device: torch.device
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-
-def setup_distributed(device: str = "auto") -> DistInfo:
-    """Join the torchrun process group when ``WORLD_SIZE`` > 1 (NCCL on CUDA, else gloo)."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    rank = int(os.environ.get("RANK", "0"))
-    local = int(os.environ.get("LOCAL_RANK", "0"))
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    dev = torch.device(device)
-    if dev.type == "cuda":
-        dev = torch.device("cuda", local if world > 1 else (dev.index or 0))
-        torch.cuda.set_device(dev)
-    if world > 1 and not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if dev.type == "cuda" else "gloo")
-    return DistInfo(rank, world, local, dev)
-
-
-def barrier(info: DistInfo) -> None:
-    if info.world_size > 1:
-        dist.barrier()
 
 
 # --- data -------------------------------------------------------------------------------------
@@ -616,21 +580,6 @@ def parse_initial_heights(value: str | None, rig_ids: Sequence[str]) -> dict[str
 # --- checkpoints ------------------------------------------------------------------------------
 
 
-def rng_state() -> dict[str, Any]:
-    state = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
-    if torch.cuda.is_available():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
-
-
-def set_rng_state(state: dict[str, Any]) -> None:
-    random.setstate(state["python"])
-    np.random.set_state(state["numpy"])
-    torch.set_rng_state(state["torch"])
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-
-
 def save_checkpoint(state: TrainState, path: Path) -> None:
     """Write the checkpoint atomically (temporary file, then rename)."""
     ckpt = {
@@ -647,12 +596,10 @@ def save_checkpoint(state: TrainState, path: Path) -> None:
         "bank": state.bank.state_dict(),
         "bank_fixed": state.bank_fixed,
         "rig_ids": list(state.dataset.rig_ids),
-        "rng": rng_state(),
+        "rng": capture_rng(),
         "metrics": state.history,
     }
-    tmp = path.with_suffix(".tmp")
-    torch.save(ckpt, tmp)
-    os.replace(tmp, path)
+    atomic_save(ckpt, path)
 
 
 def check_resumable(saved: dict[str, Any], cfg: TrainConfig) -> None:
@@ -679,7 +626,7 @@ def restore_checkpoint(state: TrainState, path: Path) -> None:
     state.epoch = int(ckpt["epoch"])
     state.step = int(ckpt["step"])
     state.history = list(ckpt["metrics"])
-    set_rng_state(ckpt["rng"])
+    restore_rng(ckpt["rng"])
 
 
 def load_depth_model(checkpoint: Path, device: str | torch.device = "cpu") -> tuple[DepthNet, TrainConfig]:
@@ -718,7 +665,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     Python callers (benchmarks) use this directly; ``main`` parses the CLI into a ``TrainConfig``.
     """
     cfg.validate()
-    info = setup_distributed(cfg.device)
+    info = init_distributed(cfg.device)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     setup_logging(out, info)
@@ -784,8 +731,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
         "initial_camera_height_m": initial_heights,
         "checkpoint": str(ckpt_path),
     }
-    if info.world_size > 1:
-        dist.destroy_process_group()
+    shutdown(info)
     return result
 
 

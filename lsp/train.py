@@ -19,7 +19,6 @@ From Python: ``train(TrainConfig(data_root=..., out=...)) -> TrainResult``.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import logging
 import math
@@ -53,6 +52,9 @@ from lsp.data.dvmcar import (
 )
 from lsp.model import ModelConfig, SizePriorNet
 from lsp.preprocess import CropSpec
+from lsp.utils.config import config_hash
+from lsp.utils.distributed import DistInfo, all_reduce_sum, barrier, init_distributed, shutdown
+from lsp.utils.state import atomic_save, capture_rng, restore_rng
 
 log = logging.getLogger("lsp.train")
 
@@ -125,54 +127,6 @@ class TrainResult:
     config_hash: str
 
 
-def config_hash(config: dict[str, Any]) -> str:
-    """First 12 hex digits of the sha256 of the canonical JSON of a config dict."""
-    canon = json.dumps(config, sort_keys=True, separators=(",", ":"), default=str)
-    return hashlib.sha256(canon.encode()).hexdigest()[:12]
-
-
-# ---------------------------------------------------------------------------------------------- distributed
-
-
-@dataclass(frozen=True)
-class DistInfo:
-    rank: int = 0
-    world_size: int = 1
-    local_rank: int = 0
-    initialised_here: bool = False
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-    @property
-    def enabled(self) -> bool:
-        return self.world_size > 1
-
-
-def init_distributed(device_kind: str) -> DistInfo:
-    """Join the torchrun process group from the environment (nccl on CUDA, gloo on CPU), if any."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world <= 1:
-        return DistInfo()
-    rank, local = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
-    if dist.is_initialized():
-        return DistInfo(rank, world, local, False)
-    backend = "nccl" if device_kind == "cuda" else "gloo"
-    if device_kind == "cuda":
-        torch.cuda.set_device(local)
-    dist.init_process_group(backend=backend)
-    return DistInfo(rank, world, local, True)
-
-
-def resolve_device(name: str, info: DistInfo) -> torch.device:
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name == "cuda":
-        return torch.device("cuda", info.local_rank)
-    return torch.device(name)
-
-
 def resolve_amp(amp: str, device: torch.device) -> torch.dtype | None:
     """Autocast dtype: None (full precision) on CPU or with ``amp='none'``; bf16 where supported."""
     if device.type != "cuda" or amp == "none":
@@ -193,15 +147,6 @@ class ShardSampler(Sampler[int]):
 
     def __len__(self) -> int:
         return len(self.indices)
-
-
-def _all_reduce_sum(t: torch.Tensor, info: DistInfo) -> torch.Tensor:
-    if info.enabled:
-        dist.all_reduce(t, op=dist.ReduceOp.SUM)
-    return t
-
-
-# ---------------------------------------------------------------------------------------------- data
 
 
 @dataclass
@@ -368,7 +313,7 @@ def train_one_epoch(
         sums[-1] += n
         bar.set_postfix(loss=f"{loss.item():.4f}", lr=f"{scheduler.get_last_lr()[0]:.2e}")
     elapsed = time.perf_counter() - t0
-    sums = _all_reduce_sum(sums, info)
+    sums = all_reduce_sum(sums, info)
     count = max(1.0, float(sums[-1]))
     out = {f"train_l1_{d}": float(sums[i] / count) for i, d in enumerate(dims)}
     out["train_loss"] = float(sums[:-1].sum() / count / len(dims))
@@ -409,7 +354,7 @@ def evaluate(
         sums[d : 2 * d] += (err / y).sum(0).double().cpu()
         sums[2 * d : 3 * d] += err.sum(0).double().cpu()
         sums[-1] += x.shape[0]
-    sums = _all_reduce_sum(sums, info)
+    sums = all_reduce_sum(sums, info)
     n = max(1.0, float(sums[-1]))
     out: dict[str, float] = {}
     for i, name in enumerate(dims):
@@ -423,33 +368,6 @@ def evaluate(
 
 
 # ---------------------------------------------------------------------------------------------- checkpoints
-
-
-def capture_rng() -> dict[str, Any]:
-    """Python, numpy and torch (CPU and CUDA) RNG states of this process."""
-    state: dict[str, Any] = {
-        "python": random.getstate(),
-        "numpy": np.random.get_state(),
-        "torch": torch.get_rng_state(),
-    }
-    if torch.cuda.is_available():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
-
-
-def restore_rng(state: dict[str, Any]) -> None:
-    random.setstate(state["python"])
-    np.random.set_state(state["numpy"])
-    torch.set_rng_state(state["torch"])
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def save_checkpoint(path: Path, checkpoint: dict[str, Any]) -> None:
-    """``torch.save`` to ``<path>.tmp`` then ``os.replace``: a reader never sees a half-written file."""
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(checkpoint, tmp)
-    os.replace(tmp, path)
 
 
 def load_for_resume(path: str | Path) -> dict[str, Any]:
@@ -499,16 +417,15 @@ def _check_resume_config(saved: dict[str, Any], current: dict[str, Any]) -> None
 
 def train(config: TrainConfig) -> TrainResult:
     """Run (or resume) one training; returns checkpoint paths and the per-epoch metrics (rank 0's view)."""
-    info = init_distributed(resolve_device(config.device, DistInfo()).type)
+    info = init_distributed(config.device)
     try:
         return _train(config, info)
     finally:
-        if info.initialised_here:
-            dist.destroy_process_group()
+        shutdown(info)
 
 
 def _train(config: TrainConfig, info: DistInfo) -> TrainResult:
-    device = resolve_device(config.device, info)
+    device = info.device
     amp_dtype = resolve_amp(config.amp, device)
     out = Path(config.out)
     if info.is_main:
@@ -617,11 +534,11 @@ def _train(config: TrainConfig, info: DistInfo) -> TrainResult:
                 "metrics": metrics,
                 "best": best,
             }
-            save_checkpoint(last_path, ckpt)
+            atomic_save(ckpt, last_path)
             if improved:
-                save_checkpoint(best_path, ckpt)
+                atomic_save(ckpt, best_path)
             if config.keep_every > 0 and epoch % config.keep_every == 0:
-                save_checkpoint(out / f"epoch_{epoch:03d}.pt", ckpt)
+                atomic_save(ckpt, out / f"epoch_{epoch:03d}.pt")
             _write_metrics(out / "metrics.jsonl", metrics)
             log.info(
                 "epoch %d/%d  train loss %.4f (%.1f img/s)  val L1 %.4f  AbsRel %s%s",
@@ -633,8 +550,7 @@ def _train(config: TrainConfig, info: DistInfo) -> TrainResult:
                 " ".join(f"{d}={va[f'val_abs_rel_{d}']:.4f}" for d in config.dims),
                 "  (best)" if improved else "",
             )
-        if info.enabled:
-            dist.barrier()
+        barrier(info)
     return TrainResult(out, last_path, best_path, metrics, best, chash)
 
 

@@ -1,0 +1,1 @@
+"""Training plumbing shared by ``lsp-train`` and ``fumet-train``: process groups, RNG, checkpoints."""
