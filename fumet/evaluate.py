@@ -35,6 +35,7 @@ from fumet.data.kitti_raw import parse_kitti_split
 from fumet.data.splits import read_split_lines, resolve_split_dir
 from fumet.depth_metrics import METRIC_NAMES, CropName, ImageResult, evaluate_image, summarise
 from fumet.networks import DepthNet, disp_to_depth
+from lsp.cli import configure_logging
 
 log = logging.getLogger("fumet.evaluate")
 
@@ -231,7 +232,7 @@ def run_eval(argv: list[str] | None = None) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> None:
     """Entry point of ``fumet-eval``."""
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    configure_logging()
     run_eval(argv)
 
 

@@ -28,6 +28,7 @@ from lsp.augment import (
     build_augmentations,
     reseed,
 )
+from lsp.cli import configure_logging
 from lsp.data.dvmcar import DvmCarDataset, load_records, sample_seed
 from lsp.preprocess import whiten_and_letterbox
 
@@ -95,7 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    configure_logging()
     records = load_records(args.data_root)
     rng = np.random.default_rng(args.seed)
     picks = rng.choice(len(records), size=min(args.n, len(records)), replace=False)

@@ -34,6 +34,7 @@ import onnx
 import torch
 from PIL import Image
 
+from lsp.cli import configure_logging
 from lsp.model import SizePriorNet, load_checkpoint
 from lsp.preprocess import Crop, CropSpec, prepare_batch
 from lsp.runtime import INPUT_NAME, OUTPUT_NAME, SizePrior
@@ -312,7 +313,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    configure_logging()
     crops = parity_crops(args.parity_kitti, args.parity_frame, args.parity_random)
     try:
         result = export_onnx(

@@ -40,6 +40,7 @@ from torch.utils.data import DataLoader, DistributedSampler, Sampler
 from tqdm import tqdm
 
 from lsp.augment import AugmentConfig, build_augmentations
+from lsp.cli import configure_logging
 from lsp.data.dvmcar import (
     DIMS,
     DvmCarDataset,
@@ -676,10 +677,7 @@ def parse_config(argv: list[str] | None = None) -> TrainConfig:
 
 def main(argv: list[str] | None = None) -> None:
     rank = int(os.environ.get("RANK", "0"))
-    logging.basicConfig(
-        level=logging.INFO if rank == 0 else logging.WARNING,
-        format=f"%(asctime)s %(levelname)s [rank {rank}] %(name)s: %(message)s",
-    )
+    configure_logging(logging.INFO if rank == 0 else logging.WARNING, prefix=f"[rank {rank}] ")
     result = train(parse_config(argv))
     if rank == 0:
         last = result.metrics[-1] if result.metrics else {}

@@ -9,11 +9,11 @@ Every flag falls back to its ``LSP_*`` environment variable (``LSP_MODEL_PATH``,
 from __future__ import annotations
 
 import argparse
-import logging
 from pathlib import Path
 
 import uvicorn
 
+from lsp.cli import configure_logging
 from service.app import create_app
 from service.settings import ENV_PREFIX, Settings
 
@@ -69,9 +69,7 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"lsp-serve: {exc}") from None
     if settings.model_path is None:
         raise SystemExit("lsp-serve: no model; pass --model MODEL.onnx or set LSP_MODEL_PATH")
-    logging.basicConfig(
-        level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
-    )
+    configure_logging(settings.log_level.upper())
     app = create_app(settings)
     uvicorn.run(
         app,

@@ -49,6 +49,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from lsp.cli import configure_logging
 from synth.camera import Camera, kitti_intrinsics
 from synth.catalogue import catalogue, get_model
 from synth.io import rounded, save_jpeg, save_json, save_npz
@@ -402,7 +403,7 @@ def parse_heights(text: str) -> list[float]:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    configure_logging()
     heights = parse_heights(args.camera_heights)
     if args.sequences < 0 or args.frames < 1 or args.width < 16 or args.height < 16:
         raise SystemExit("--sequences >= 0, --frames >= 1 and an image of at least 16 x 16 are required")

@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from lsp.cli import configure_logging
 from lsp.preprocess import whiten_and_letterbox
 from synth.catalogue import DVM_BODYTYPE, CarModel, catalogue, get_model
 from synth.io import save_jpeg
@@ -238,7 +239,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    configure_logging()
     if args.images < 1 or args.size < 16:
         raise SystemExit("--images must be >= 1 and --size >= 16")
     out: Path = args.out
