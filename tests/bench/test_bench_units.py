@@ -1,0 +1,112 @@
+"""Pure pieces of the benchmark scripts: timers, verdicts, report tables, hooks, the service wrapper."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import pytest
+
+from benchmarks import common, fumet_synthetic, pipeline, speed
+
+
+def test_section_timer_counts_outermost_calls_and_skips_excluded() -> None:
+    timer = speed.SectionTimer()
+
+    @timer.timed
+    def inner() -> None:
+        time.sleep(0.01)
+
+    @timer.timed
+    def outer() -> None:
+        inner()
+        inner()
+
+    @timer.excluded
+    def warp() -> None:
+        inner()  # back-projection inside the warping is not camera-height work
+
+    outer()
+    assert timer.calls == 1 and 0.02 <= timer.seconds < 0.5
+    before = timer.seconds
+    warp()
+    assert timer.calls == 1 and timer.seconds == before
+    inner()
+    assert timer.calls == 2
+
+
+def test_instrumentation_restores_fumet_functions() -> None:
+    import fumet.geometry as G
+    import fumet.train as T
+
+    originals = (T.compute_frame_samples, G.backproject, G.warp_image, T.end_epoch_update)
+    with speed.instrument_fumet(speed.SectionTimer()):
+        assert T.compute_frame_samples is not originals[0] and G.backproject is not originals[1]
+    assert (T.compute_frame_samples, G.backproject, G.warp_image, T.end_epoch_update) == originals
+
+
+def test_missing_sub_benchmark_is_reported(tmp_path: Path) -> None:
+    out = speed.run_sub_benchmark("no_such_benchmark_here", [], tmp_path)
+    assert out["status"] == "missing" and "no_such_benchmark_here" in out["reason"]
+
+
+def _eval(raw: float, scaled: float, ratio: float) -> dict:
+    metrics = dict.fromkeys(pipeline.METRICS, 0.5)
+    return {
+        "raw": {**metrics, "abs_rel": raw},
+        "median_scaled": {**metrics, "abs_rel": scaled},
+        "scale_ratio_median": ratio,
+        "n_images": 3,
+    }
+
+
+def test_judge_and_camera_height_rows() -> None:
+    rows = pipeline.camera_height_rows({"a": 1.40, "b": 1.90}, {"a": 1.35, "b": 1.85, "c": 1.5})
+    assert [r["rig"] for r in rows] == ["a", "b", "c"]
+    assert rows[0]["rel_error"] == pytest.approx(0.05 / 1.35) and rows[2]["learned_m"] is None
+    verdict = fumet_synthetic.judge(rows[:2], _eval(0.11, 0.10, 1.02), _eval(0.9, 0.2, 30.0))
+    assert verdict["h_star_within_5pct"] and verdict["fumet_metric_within_1p2x"]
+    assert verdict["baseline_scale_ratio"] == 30.0
+    missed = fumet_synthetic.judge(rows, _eval(0.5, 0.1, 3.0), _eval(0.9, 0.2, 30.0))
+    assert not missed["h_star_within_5pct"] and not missed["fumet_metric_within_1p2x"]  # rig c learned none
+    notes = fumet_synthetic.explain_misses(missed, [{"inliers": 3, "cars": 9, "frames": 4}])
+    assert len(notes) == 2
+
+
+def test_true_camera_heights(tmp_path: Path) -> None:
+    for drive, h in (("d1", 1.35), ("d2", 1.85)):
+        (tmp_path / "2030_01_01" / drive).mkdir(parents=True)
+        (tmp_path / "2030_01_01" / drive / "camera_height.txt").write_text(f"{h}\n")
+    assert pipeline.true_camera_heights(tmp_path) == {"2030_01_01/d1": 1.35, "2030_01_01/d2": 1.85}
+    with pytest.raises(FileNotFoundError):
+        pipeline.true_camera_heights(tmp_path / "2030_01_01" / "d1")
+
+
+def test_md_table_formats() -> None:
+    text = common.md_table(["a", "b"], [[1.23456, None], ["x", 2]])
+    assert text.splitlines() == ["| a | b |", "|---|---|", "| 1.235 | – |", "| x | 2 |"]
+
+
+def test_cli_falls_back_to_entry_point() -> None:
+    cmd = common.cli("lsp-bench")
+    assert cmd[0].endswith("lsp-bench") or "from lsp.bench import main" in cmd[-1]
+    with pytest.raises(FileNotFoundError):
+        common.cli("not-a-project-script")
+
+
+def test_service_is_stopped_when_the_body_fails(tiny_onnx: Path, tmp_path: Path) -> None:
+    svc = common.LspService(tiny_onnx, tmp_path / "serve.log", threads=1)
+    with pytest.raises(RuntimeError, match="boom"), svc:
+        assert svc.model_info()["name"] == "tiny_lsp"
+        proc = svc._proc
+        raise RuntimeError("boom")
+    assert proc is not None and proc.poll() is not None  # the server process has exited
+
+
+def test_lsp_bench_speed_hands_flags_to_benchmarks_speed(monkeypatch: pytest.MonkeyPatch) -> None:
+    from lsp import bench
+
+    seen: list[list[str]] = []
+    monkeypatch.setattr(speed, "main", lambda argv: seen.append(argv) or 0)
+    assert bench.main(["speed", "--quick", "--skip", "fumet"]) == 0
+    assert seen == [["--quick", "--skip", "fumet"]]

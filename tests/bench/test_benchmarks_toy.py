@@ -1,0 +1,79 @@
+"""Each benchmark script end to end at a toy size, so they keep working (figures are not checked)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from benchmarks import demo, fumet_synthetic, speed
+
+TOY_WORLD = ["--camera-heights", "1.35,1.85", "--frames", "6", "--width", "128", "--height", "64"]
+
+
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``benchmarks.demo`` at a toy size: every CLI once, the service over real HTTP."""
+    out = tmp_path_factory.mktemp("demo")
+    argv = [*TOY_WORLD, "--out", str(out), "--kitti-object-frames", "1", "--kitti-width", "320"]
+    argv += ["--kitti-height", "96", "--lsp-images", "24", "--lsp-image-size", "32", "--lsp-epochs", "1"]
+    argv += ["--lsp-batch-size", "8", "--epochs", "1", "--batch-size", "2"]
+    assert demo.main(argv) == 0
+    return out
+
+
+def test_demo_writes_summary(demo_run: Path, capsys: pytest.CaptureFixture) -> None:
+    summary = json.loads((demo_run / "summary.json").read_text())
+    assert {r["rig"].split("/")[0] for r in summary["camera_heights"]} == {"2030_01_01", "2030_01_02"}
+    assert [d["dataset"] for d in summary["lsp_table"]["datasets"]][-1] == "Synthetic (KITTI format)"
+    assert summary["depth"]["n_images"] > 0 and summary["depth"]["raw"]["abs_rel"] > 0
+    assert (demo_run / "lsp" / "lsp.onnx").is_file() and (demo_run / "fumet" / "last.pt").is_file()
+    text = (demo_run / "summary.md").read_text()
+    assert "Learned camera height" in text and "| Fixed height |" in text and "| LSP |" in text
+    assert "Outputs:" in text
+
+
+def test_fumet_synthetic_toy(demo_run: Path, tmp_path: Path) -> None:
+    """Reuses the demo's world, LSP and FUMET run; trains the baseline, evaluates both, reports."""
+    report = tmp_path / "fumet_synthetic"
+    argv = [*TOY_WORLD, "--out", str(demo_run), "--lsp-model", str(demo_run / "lsp" / "lsp.onnx")]
+    argv += ["--epochs", "1", "--batch-size", "2", "--tau-mid", "2", "--report", str(report)]
+    assert fumet_synthetic.main(argv) == 0
+    data = json.loads(report.with_suffix(".json").read_text())
+    assert set(data["eval"]) == {"FUMET", "Monodepth2 (no FUMET)"}
+    assert set(data["targets"]) >= {"h_star_within_5pct", "fumet_metric_within_1p2x", "baseline_scale_ratio"}
+    assert "Targets:" in report.with_suffix(".md").read_text()
+
+
+def test_speed_client_passes_toy(demo_run: Path, tmp_path: Path) -> None:
+    """The LSP client's first pass asks the service; the second, with a new client, hits the cache."""
+    out = tmp_path / "speed"
+    argv = ["--quick", "--world", str(demo_run / "world"), "--lsp-model", str(demo_run / "lsp" / "lsp.onnx")]
+    argv += [
+        "--skip",
+        "lsp_speed",
+        "render_speed",
+        "fumet",
+        "--out",
+        str(out),
+        "--workdir",
+        str(tmp_path / "w"),
+    ]
+    assert speed.main(argv) == 0
+    first, second = json.loads(out.with_suffix(".json").read_text())["lsp_client"]["passes"]
+    assert first["crops_predicted"] == first["cars"] > 0 and first["cache_hits"] == 0
+    assert second["crops_predicted"] == 0 and second["cache_hits"] == first["cars"]
+
+
+def test_ablation_toy(demo_run: Path, tmp_path: Path) -> None:
+    """Two of the five configurations, one epoch each, on the demo's car set and KITTI-format set."""
+    from lsp import bench
+
+    argv = ["ablation", "--out", str(tmp_path), "--dvm-data", str(demo_run / "lsp" / "dvm")]
+    argv += ["--eval-data", str(demo_run / "world" / "kitti_object"), "--image-size", "32", "--epochs", "1"]
+    argv += ["--batch-size", "8", "--only", "none", "all", "--threads", "1"]
+    assert bench.main(argv) == 0
+    data = json.loads((tmp_path / "ablation.json").read_text())
+    assert [r["model"] for r in data["table"]["rows"]] == ["none", "all"]
+    assert data["training"]["none"]["config_hash"] != data["training"]["all"]["config_hash"]
