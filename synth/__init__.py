@@ -7,6 +7,6 @@
 - ``camera``: pinhole cameras, KITTI intrinsics scaled to any size, frame conventions.
 - ``lsp_synth`` (``lsp-synth``): a car photo set in the DVM-CAR release layout.
 - ``fumet_synth`` (``fumet-synth``): driving sequences in the KITTI raw layout with depth, masks and
-  heights; ``kitti_object_synth``: a KITTI-object-format evaluation set; ``kitti_format``: label_2 /
-  calib / instance-map reading and writing.
+  heights; ``kitti_object_synth``: a KITTI-object-format evaluation set, written with the format
+  code of ``lsp.data.kitti_object``.
 """

@@ -8,7 +8,7 @@ Written under ``DIR`` (``fumet-synth --kitti-object N`` puts it at ``<out>/kitti
     DIR/training/instance_2/<frame:06d>.png  uint16 label map: value i + 1 = visible mask of label line i
     DIR/meta.json                            per frame: camera height, model id / track of each line
 
-Label fields (see ``synth.kitti_format``), computed from the render:
+Label fields (see ``lsp.data.kitti_object``), computed from the render:
 - type ``Car`` for every visible car (at least one visible pixel; no DontCare lines);
 - truncated = 1 - area(amodal box clipped to the image) / area(amodal box), the amodal box being
   the 2-D extent of the projected 3-D box corners (1.0 when a corner lies behind the camera);
@@ -36,11 +36,11 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
+from lsp.data.kitti_object import KittiObject, observation_angle, write_calib, write_instance_map, write_label
 from synth.camera import Camera, kitti_intrinsics
 from synth.carshape import box_corners
 from synth.catalogue import catalogue
 from synth.io import save_json
-from synth.kitti_format import KittiObject, observation_angle, write_calib, write_instance_map, write_label
 from synth.scene import LANE_HALF_M, ROAD_HALF_M, PlacedCar, SceneRender, make_world, render_scene
 
 OCCLUSION_LEVELS = (0.05, 0.40, 0.80)
@@ -100,12 +100,12 @@ def label_render(render: SceneRender, cam: Camera) -> list[LabelledCar]:
             occluded=occlusion_level(int(vis.sum()), int(render.amodal[i].sum())),
             alpha=observation_angle(ry, float(bottom[0]), float(bottom[2])),
             bbox=(float(cols[0]), float(rows[0]), float(cols[-1]), float(rows[-1])),
-            dimensions=(m.height_m, m.width_m, m.length_m),
-            location=(float(bottom[0]), float(bottom[1]), float(bottom[2])),
+            dims_hwl_m=(m.height_m, m.width_m, m.length_m),
+            location_m=(float(bottom[0]), float(bottom[1]), float(bottom[2])),
             rotation_y=ry,
         )
         out.append(LabelledCar(obj, car, vis))
-    out.sort(key=lambda lc: lc.obj.location[2])
+    out.sort(key=lambda lc: lc.obj.location_m[2])
     return out
 
 

@@ -8,6 +8,13 @@ the dataset root above it is accepted too)::
     <root>/calib/<id>.txt        P0..P3, R0_rect, ... (we read P2)
     <root>/instance_2/<id>.png   optional uint16 label map: value i+1 = visible mask of line i
 
+This module is the project's one implementation of the format: it reads it for the benchmark and
+writes it for the synthetic KITTI-format set (``synth.kitti_object_synth``).
+
+label_2 fields: type truncated occluded alpha x1 y1 x2 y2 h w l x y z rotation_y [score]; alpha is
+the observation angle (rotation_y - atan2(x, z), wrapped); the car's length axis in the camera frame
+is (cos ry, 0, -sin ry).
+
 Difficulty follows the KITTI object benchmark and is cumulative, as KITTI evaluates it: a car counts
 for a level when it passes that level's thresholds (minimum 2D box height in pixels, maximum
 occlusion level, maximum truncation), and since the thresholds only loosen from Easy to Hard,
@@ -25,13 +32,15 @@ from __future__ import annotations
 import json
 import logging
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
 
 import numpy as np
 from PIL import Image, ImageDraw
+
+from lsp.preprocess import mask_bbox
 
 log = logging.getLogger(__name__)
 
@@ -80,6 +89,7 @@ class KittiObject:
     dims_hwl_m: tuple[float, float, float]
     location_m: tuple[float, float, float]
     rotation_y: float
+    score: float | None = None  # detections' 16th field; None for ground truth
 
     @property
     def box_height_px(self) -> float:
@@ -87,21 +97,40 @@ class KittiObject:
 
 
 def parse_label_line(line: str) -> KittiObject:
-    """Parse one ``label_2`` line (15 fields; a 16th score field, as in results files, is ignored)."""
-    f = line.split()
-    if len(f) < 15:
-        raise ValueError(f"KITTI label line needs 15 fields, got {len(f)}: {line!r}")
-    v = [float(x) for x in f[1:15]]
+    """Parse one ``label_2`` line (15 fields, or 16 with a detection score); errors name the problem."""
+    parts = line.split()
+    if len(parts) not in (15, 16):
+        raise ValueError(f"a KITTI label line has 15 or 16 fields, got {len(parts)}: {line!r}")
+    try:
+        v = [float(x) for x in parts[1:]]
+    except ValueError as exc:
+        raise ValueError(f"non-numeric field in KITTI label line {line!r}") from exc
     return KittiObject(
-        type=f[0],
+        type=parts[0],
         truncated=v[0],
-        occluded=int(v[1]),
+        occluded=round(v[1]),
         alpha=v[2],
         bbox=(v[3], v[4], v[5], v[6]),
         dims_hwl_m=(v[7], v[8], v[9]),
         location_m=(v[10], v[11], v[12]),
         rotation_y=v[13],
+        score=v[14] if len(v) == 15 else None,
     )
+
+
+def format_label_line(obj: KittiObject) -> str:
+    """One ``label_2`` line with KITTI's usual precision (2 decimals; occlusion as an integer)."""
+    fields = [
+        obj.type,
+        f"{obj.truncated:.2f}",
+        str(int(obj.occluded)),
+        f"{obj.alpha:.2f}",
+        *(f"{v:.2f}" for v in (*obj.bbox, *obj.dims_hwl_m, *obj.location_m)),
+        f"{obj.rotation_y:.2f}",
+    ]
+    if obj.score is not None:
+        fields.append(f"{obj.score:.4f}")
+    return " ".join(fields)
 
 
 def read_label(path: str | Path) -> list[KittiObject]:
@@ -110,16 +139,95 @@ def read_label(path: str | Path) -> list[KittiObject]:
     return [parse_label_line(ln) for ln in lines if ln.strip()]
 
 
+def write_label(path: str | Path, objects: Iterable[KittiObject]) -> None:
+    """Write a ``label_2`` file (one line per object, trailing newline)."""
+    Path(path).write_text("".join(format_label_line(o) + "\n" for o in objects))
+
+
+def wrap_angle(angle_rad: float) -> float:
+    """Wrap an angle to [-pi, pi)."""
+    return (angle_rad + math.pi) % (2 * math.pi) - math.pi
+
+
+def observation_angle(rotation_y: float, x_m: float, z_m: float) -> float:
+    """KITTI alpha from rotation_y and the object's camera-frame position (x, z in metres)."""
+    return wrap_angle(rotation_y - math.atan2(x_m, z_m))
+
+
+def read_calib(path: str | Path) -> dict[str, np.ndarray]:
+    """A KITTI object calib file as {key: array}: P0..P3 and Tr_* (3, 4), R0_rect (3, 3), float64."""
+    out: dict[str, np.ndarray] = {}
+    for line in Path(path).read_text().splitlines():
+        if ":" not in line:
+            continue
+        key, _, rest = line.partition(":")
+        values = np.array([float(v) for v in rest.split()], dtype=np.float64)
+        if values.size == 12:
+            values = values.reshape(3, 4)
+        elif values.size == 9:
+            values = values.reshape(3, 3)
+        out[key.strip()] = values
+    return out
+
+
 def read_calib_p2(path: str | Path) -> np.ndarray:
     """The left colour camera's projection matrix P2, float64 (3, 4), from a KITTI calib file."""
-    for line in Path(path).read_text().splitlines():
-        key, _, values = line.partition(":")
-        if key.strip() == "P2":
-            p2 = np.array([float(x) for x in values.split()], dtype=np.float64)
-            if p2.size != 12:
-                raise ValueError(f"{path}: P2 needs 12 values, got {p2.size}")
-            return p2.reshape(3, 4)
-    raise ValueError(f"{path}: no P2 line in calibration file")
+    p2 = read_calib(path).get("P2")
+    if p2 is None:
+        raise ValueError(f"{path}: no P2 line in calibration file")
+    if p2.shape != (3, 4):
+        raise ValueError(f"{path}: P2 needs 12 values, got {p2.size}")
+    return p2
+
+
+def _calib_values(values: np.ndarray) -> str:
+    return " ".join(f"{v:.12e}" for v in np.asarray(values, np.float64).ravel())
+
+
+def write_calib(path: str | Path, P2: np.ndarray, baseline_m: float = 0.54) -> None:
+    """Write a KITTI object calib file with P2 = ``P2`` (3x4, or the 3x3 K).
+
+    P0/P1 are the grayscale pair and P3 the right colour camera (x shifts of ``-fx * baseline_m``, as
+    in KITTI); R0_rect is the identity and the velodyne/IMU transforms are KITTI-like constants.
+    """
+    P2 = np.asarray(P2, np.float64)
+    K = P2[:, :3]
+    if P2.shape == (3, 3):
+        P2 = np.hstack([K, np.zeros((3, 1))])
+    fx = K[0, 0]
+    P0 = np.hstack([K, np.zeros((3, 1))])
+    P1 = P0.copy()
+    P1[0, 3] = -fx * baseline_m
+    P3 = P2.copy()
+    P3[0, 3] = P2[0, 3] - fx * baseline_m
+    tr_velo = np.array([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, -0.08], [1.0, 0.0, 0.0, -0.27]])
+    tr_imu = np.array([[1.0, 0.0, 0.0, -0.81], [0.0, 1.0, 0.0, 0.32], [0.0, 0.0, 1.0, -0.80]])
+    lines = [f"P{i}: {_calib_values(P)}" for i, P in enumerate((P0, P1, P2, P3))]
+    lines += [
+        f"R0_rect: {_calib_values(np.eye(3))}",
+        f"Tr_velo_to_cam: {_calib_values(tr_velo)}",
+        f"Tr_imu_to_velo: {_calib_values(tr_imu)}",
+    ]
+    Path(path).write_text("\n".join(lines) + "\n")
+
+
+def read_instance_map(path: str | Path) -> np.ndarray:
+    """An ``instance_2`` PNG as a uint16 (H, W) label map (value i + 1 = line i of label_2)."""
+    with Image.open(path) as im:
+        return np.asarray(im).astype(np.uint16)
+
+
+def write_instance_map(path: str | Path, masks: Sequence[np.ndarray], shape_hw: tuple[int, int]) -> None:
+    """Write the uint16 PNG label map of size ``shape_hw``: value i + 1 where ``masks[i]`` (bool) is set.
+
+    Masks must not overlap (visible masks never do); raises ValueError otherwise.
+    """
+    label = np.zeros(shape_hw, np.uint16)
+    for i, m in enumerate(masks):
+        if (label[m] != 0).any():
+            raise ValueError(f"instance mask {i} overlaps an earlier one")
+        label[m] = i + 1
+    Image.fromarray(label).save(path)
 
 
 def passes(obj: KittiObject, rule: DifficultyRule) -> bool:
@@ -136,6 +244,12 @@ def difficulty_levels(
 ) -> tuple[str, ...]:
     """The cumulative levels a car counts for, e.g. ``("moderate", "hard")``; empty if none."""
     return tuple(name for name, rule in rules.items() if passes(obj, rule))
+
+
+def difficulty(obj: KittiObject, rules: dict[str, DifficultyRule] = KITTI_DIFFICULTY) -> str | None:
+    """The easiest level the object counts for (``"easy"``, ``"moderate"``, ``"hard"``), or None."""
+    levels = difficulty_levels(obj, rules)
+    return levels[0] if levels else None
 
 
 def box_mask(bbox: Sequence[float], height: int, width: int) -> np.ndarray:
@@ -256,9 +370,7 @@ class CarSample:
 
 def cut_to_mask(image: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Cut a full-frame (image (H, W, 3), mask (H, W)) pair to the mask's bounding box (copies)."""
-    rows = np.flatnonzero(mask.any(axis=1))
-    cols = np.flatnonzero(mask.any(axis=0))
-    r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+    r0, r1, c0, c1 = mask_bbox(mask)
     return image[r0:r1, c0:c1].copy(), mask[r0:r1, c0:c1].copy()
 
 
@@ -323,8 +435,7 @@ def iter_car_samples(
         inst_path = root / "instance_2" / f"{frame}.png"
         inst_map: np.ndarray | None = None
         if use_instance_maps and inst_path.is_file():
-            with Image.open(inst_path) as im:
-                inst_map = np.asarray(im).astype(np.int64)
+            inst_map = read_instance_map(inst_path)
             if inst_map.shape != (h, w):
                 raise ValueError(f"{inst_path}: label map is {inst_map.shape}, image is {(h, w)}")
         for i in wanted:

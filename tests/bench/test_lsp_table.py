@@ -44,7 +44,7 @@ def test_label_line_fields() -> None:
     assert obj.type == "Car" and obj.truncated == 0.25 and obj.occluded == 1
     assert obj.bbox == (100.0, 50.0, 200.0, 90.0) and obj.dims_hwl_m == (1.5, 1.7, 4.2)
     assert obj.location_m == (1.0, 1.6, 20.0) and obj.rotation_y == 0.2
-    with pytest.raises(ValueError, match="15 fields"):
+    with pytest.raises(ValueError, match="15 or 16 fields"):
         parse_label_line("Car 0 0 0.1 1 2 3")
 
 

@@ -12,9 +12,7 @@ import pytest
 from PIL import Image
 
 from lsp.data.dvmcar import load_records
-from synth import fumet_synth, lsp_synth
-from synth.catalogue import catalogue
-from synth.kitti_format import (
+from lsp.data.kitti_object import (
     KittiObject,
     difficulty,
     format_label_line,
@@ -24,6 +22,8 @@ from synth.kitti_format import (
     read_label,
     write_label,
 )
+from synth import fumet_synth, lsp_synth
+from synth.catalogue import catalogue
 
 from .conftest import FUMET_ARGS, LSP_ARGS, tree_bytes
 
