@@ -23,8 +23,7 @@ MAX_EXAMPLES = 25
 @pytest.fixture(scope="module")
 def fuzz_server(exported) -> Iterator[object]:
     from service.app import create_app
-
-    from .conftest import LiveServer
+    from service.testing import LiveServer
 
     live = LiveServer(
         create_app(Settings(model_path=exported["onnx"], threads=1, max_items=4, max_wait_ms=0))

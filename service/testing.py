@@ -1,0 +1,58 @@
+"""A real uvicorn server in a background thread on a free loopback port, for integration tests.
+
+    with LiveServer(create_app(settings)) as live:
+        httpx.get(f"{live.url}/healthz")
+
+Used by this project's tests of the service and of the FUMET client; handy for anyone testing a
+client of the LSP API against the real server rather than a mock.
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from types import TracebackType
+from typing import Any
+
+import uvicorn
+
+
+class LiveServer:
+    """uvicorn serving ``app`` on ``127.0.0.1:<free port>``; ``url`` is its base URL."""
+
+    def __init__(self, app: Any, timeout_graceful_shutdown_s: int = 10) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.sock.bind(("127.0.0.1", 0))
+        self.port: int = self.sock.getsockname()[1]
+        self.url = f"http://127.0.0.1:{self.port}"
+        config = uvicorn.Config(
+            app, log_level="warning", access_log=False, timeout_graceful_shutdown=timeout_graceful_shutdown_s
+        )
+        self.server = uvicorn.Server(config)
+        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True)
+
+    def start(self, timeout_s: float = 30.0) -> LiveServer:
+        """Start serving; returns once uvicorn reports started (raises after ``timeout_s``)."""
+        self.thread.start()
+        deadline = time.monotonic() + timeout_s
+        while not self.server.started:
+            if not self.thread.is_alive() or time.monotonic() > deadline:
+                raise RuntimeError(f"uvicorn did not start on {self.url} within {timeout_s} s")
+            time.sleep(0.02)
+        return self
+
+    def stop(self) -> None:
+        """Ask uvicorn to exit (in-flight requests drain) and wait for its thread."""
+        self.server.should_exit = True
+        self.thread.join(timeout=30)
+        self.sock.close()
+
+    def __enter__(self) -> LiveServer:
+        return self.start()
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.stop()
