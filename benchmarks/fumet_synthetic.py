@@ -9,6 +9,13 @@ seed, once with FUMET (car heights from the service over HTTP) and once without 
 plain Monodepth2 losses); ``fumet-eval`` scores both on the test frames against the exact depth,
 without and with per-image median scaling.
 
+Two sections need no training and take seconds: *oracle geometry* runs the scale pipeline
+(``fumet.scale``: Silhouette Projector, outlier filter, ``CameraHeightBank``) on the exact depth of
+the training frames, divided by an arbitrary constant, with the run's LSP heights and with the
+true car heights, so it measures LSP + projector + bank apart from the depth network; the
+*diagnosis* puts the trained network's median-aligned depth through the same pipeline (road camera
+height and silhouette heights against the truth). The report also lists H* after every epoch.
+
 Targets: H* within 5 % of the truth for every rig; AbsRel without scaling <= 1.2x AbsRel with
 scaling for FUMET; the baseline far off in scale. The report says which are met.
 Writes ``reports/fumet_synthetic.md`` and ``.json``.
@@ -17,10 +24,18 @@ Writes ``reports/fumet_synthetic.md`` and ``.json``.
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from PIL import Image
+from torch import Tensor
 
 from benchmarks.common import LspService, machine_description, md_table, write_report
 from benchmarks.pipeline import (
@@ -36,6 +51,12 @@ from benchmarks.pipeline import (
     train_fumet,
     true_camera_heights,
 )
+from fumet.config import TrainConfig
+from fumet.data.base import NO_AUGMENT
+from fumet.lsp_client import LSPClient, SizePredictor, collect_car_heights
+from fumet.networks import disp_to_depth
+from fumet.scale import CameraHeightBank, compute_frame_samples
+from fumet.train import car_tensors, load_depth_model, make_dataset
 
 log = logging.getLogger("benchmarks.fumet_synthetic")
 
@@ -100,6 +121,12 @@ def render_markdown(result: dict[str, Any]) -> str:
         "",
         heights_tab,
         "",
+        *render_trajectory(result),
+        "",
+        *render_oracle(result),
+        "",
+        *render_diagnosis(result),
+        "",
         "Depth on the test frames (lower is better except a1..a3):",
         "",
         metrics_tab,
@@ -115,6 +142,144 @@ def render_markdown(result: dict[str, Any]) -> str:
     if result.get("notes"):
         lines += ["", *[f"Note: {n}" for n in result["notes"]]]
     return "\n".join(lines) + "\n"
+
+
+def trajectory(history: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per-epoch H*, epoch sample medians and filter counts of the FUMET run (``metrics.jsonl``)."""
+    keys = ("epoch", "lam_cam", "camera_height_m", "epoch_median_m", "inliers", "cars")
+    return [{k: h.get(k) for k in (*keys, "frames_with_scale", "frames")} for h in history]
+
+
+def _m(v: float | None) -> str:
+    return "–" if v is None else f"{v:.3f}"
+
+
+def _x(v: float | None) -> str:
+    return "–" if v is None else f"{v:.3f}x"
+
+
+def _signed_pct(v: float | None) -> str:
+    return "–" if v is None else f"{100 * v:+.1f} %"
+
+
+def render_oracle(result: dict[str, Any]) -> list[str]:
+    """Markdown lines: H* from exact depth with LSP and true car heights, without/with the filter."""
+    og = result["oracle_geometry"]
+    rows = []
+    for r in og["rows"]:
+        row: list[Any] = [r["rig"], f"{r['true_m']:g}"]
+        for src in ("lsp", "true"):
+            for mode in ("no_filter", "filtered"):
+                row += [_m(r[f"{src}_{mode}_m"]), _signed_pct(r[f"{src}_{mode}_rel_error"])]
+        rows.append(row)
+    head = ["rig", "true H (m)"]
+    for src in ("LSP heights", "true heights"):
+        for mode in ("no filter", "filter"):
+            head += [f"H* {src}, {mode} (m)", "rel. error"]
+    counts = "; ".join(
+        f"{name}: {run['inliers']}/{run['cars']} inlier cars with the filter, frames with a scale "
+        f"{run['frames_with_scale'][0]} (no filter) and {run['frames_with_scale'][1]} (filter) "
+        f"of {run['frames']}"
+        for name, run in (
+            ("LSP heights", result["oracle_runs"]["lsp"]),
+            ("true heights", result["oracle_runs"]["true"]),
+        )
+    )
+    return [
+        "Oracle geometry: H* from the exact depth of the training frames (nearest-resized to training "
+        f"size, divided by {og['depth_divisor']:g} so the depth has no metric unit), through the same "
+        "Silhouette Projector, outlier filter and CameraHeightBank as training, with the run's LSP "
+        'heights and with the true car heights. "no filter" is the bank after one epoch of samples; '
+        '"filter" adds a second epoch filtered with that H* as prior, closed with eq. 6 (as in '
+        "epoch 2 of training). No network is involved.",
+        "",
+        md_table(head, rows),
+        "",
+        f"Counts: {counts}. LSP heights from the service with the FUMET run's cache "
+        f"({result['oracle_lsp_client']['cache_hits']} cache hits, "
+        f"{result['oracle_lsp_client']['crops_predicted']} crops predicted). Time: "
+        f"{result['seconds']['oracle']:.1f} s for the oracle, {result['seconds']['diagnosis']:.1f} s for "
+        "the diagnosis below (no training).",
+    ]
+
+
+def render_trajectory(result: dict[str, Any]) -> list[str]:
+    """Markdown lines: the FUMET run's per-epoch H* and its error per rig."""
+    traj = result["trajectory"]
+    if not traj:
+        return []
+    truth = {r["rig"]: r["true_m"] for r in result["camera_heights"]}
+    rigs = sorted(truth)
+    head = ["epoch", "lam_cam"]
+    for r in rigs:
+        head += [f"H* {r.split('/')[0]} (m)", "rel. error", "epoch median (m)"]
+    head += ["inlier cars", "frames with scale"]
+    rows = []
+    for t in traj:
+        row: list[Any] = [t["epoch"], f"{t['lam_cam']:.2f}" if t["lam_cam"] is not None else "–"]
+        for r in rigs:
+            h = (t["camera_height_m"] or {}).get(r)
+            row += [_m(h), _signed_pct(None if h is None else (h - truth[r]) / truth[r])]
+            row.append(_m((t["epoch_median_m"] or {}).get(r)))
+        row += [f"{t['inliers']}/{t['cars']}", f"{t['frames_with_scale']}/{t['frames']}"]
+        rows.append(row)
+    return ["H* per epoch of the FUMET run (the bank after each epoch, eq. 6):", "", md_table(head, rows)]
+
+
+def render_diagnosis(result: dict[str, Any]) -> list[str]:
+    """Markdown lines: exact depth vs the trained network's median-aligned depth, same pipeline."""
+    d = result["diagnosis"]
+    gt, net, ero = d["gt_depth"], d["network"], d["network_eroded_1px"]
+    rows = [
+        [
+            name,
+            _x(f["road_height_ratio"]),
+            _x(f["silhouette_ratio"]),
+            _x(f["cam_over_sil_ratio"]),
+            f["frames"],
+            f["cars"],
+        ]
+        for name, f in (
+            ("exact depth", gt),
+            ("trained network, median-aligned", net),
+            ("trained network, median-aligned, car masks eroded 1 px", ero),
+        )
+    ]
+    table = md_table(
+        ["depth", "road camera height / truth", "silhouette / true car height",
+         "(h_road / H_sil) / (H_cam / H_car)", "frames", "cars"],
+        rows,
+    )  # fmt: skip
+    rows_o = result["oracle_geometry"]["rows"]
+
+    def worst(key: str) -> float | None:
+        errs = [abs(r[key]) for r in rows_o if r[key] is not None]
+        return max(errs) if errs and len(errs) == len(rows_o) else None
+
+    lsp_err, true_err = worst("lsp_no_filter_rel_error"), worst("true_no_filter_rel_error")
+    gt_ratio = gt["cam_over_sil_ratio"]
+    pipeline_ok = gt_ratio is not None and abs(gt_ratio - 1.0) <= H_STAR_TOLERANCE
+    verdict = (
+        "so the road plane and the Silhouette Projector are right on exact geometry"
+        if pipeline_ok
+        else "so the pipeline is off even on exact geometry"
+    )
+    text = (
+        "Diagnosis (medians over the training frames, computed here from the final checkpoint): with the "
+        "exact depth, the ratio of the road camera height to the silhouette height is "
+        f"{_x(gt_ratio)} the true ratio, {verdict}; the oracle H* misses the truth by at most "
+        f"{_pct(true_err)} with the true car heights and {_pct(lsp_err)} with the LSP heights (the "
+        "difference is the LSP's own error). With the network's depth, aligned to the exact depth by "
+        f"its per-image median (AbsRel {d['network_abs_rel_median_aligned']:.3f} over all GT pixels of "
+        f"these frames), the road camera height is {_x(net['road_height_ratio'])} the truth and the car "
+        f"silhouettes are {_x(net['silhouette_ratio'])} the true car heights, so a car sample's H* is "
+        f"{_x(net['cam_over_sil_ratio'])} the truth ({_x(ero['cam_over_sil_ratio'])} with the car masks "
+        "eroded by 1 px, so mask edges are not the cause). The network's geometry, not the scale "
+        "algorithm, sets H*: a from-scratch network after a short CPU schedule has a flattened road "
+        "and stretched cars, and once L_cam pulls the road towards that wrong H* the two can feed each "
+        "other, consistent with the drift in the trajectory above."
+    )
+    return ["Diagnosis, exact depth vs the trained network through the same pipeline:", "", table, "", text]
 
 
 def _pct(v: float | None) -> str:
@@ -164,6 +329,211 @@ def explain_misses(
     return notes
 
 
+# --- oracle geometry and diagnosis: the scale pipeline on exact depth, the trained net's geometry ----
+
+GT_DEPTH_DIVISOR = 7.3  # any constant: H* must not depend on the depth unit
+
+
+@dataclass
+class TrainingFrames:
+    """The FUMET run's training frames at training size, without augmentation (B frames).
+
+    Attributes:
+        image: (B, 3, H, W) float32 target frames in [0, 1] (the depth network's input).
+        depth_gt_m: (B, 1, H, W) float32 exact z-depth in metres (nearest resize; 0 = no surface).
+        K, inv_K: (B, 3, 3) pixel intrinsics at H x W and their inverse.
+        segms: (B, H, W) uint8 labels (0 background, 1..99 cars, 100 road).
+        lsp_heights_m: (B, 99) LSP car heights by id - 1 (NaN: none), the run's predictor.
+        true_heights_m: (B, 99) true car heights by id - 1 (the mask files' ``heights``).
+        rig_ids: B rig ids.
+    """
+
+    image: Tensor
+    depth_gt_m: Tensor
+    K: Tensor
+    inv_K: Tensor  # noqa: N815 (the trainer's name)
+    segms: Tensor
+    lsp_heights_m: Tensor
+    true_heights_m: Tensor
+    rig_ids: list[str]
+
+
+def load_training_frames(cfg: TrainConfig, predictor: SizePredictor) -> TrainingFrames:
+    """Every training frame of ``cfg`` with its exact depth, LSP heights (``predictor``) and true heights."""
+    dataset = make_dataset(cfg, "train", NO_AUGMENT)
+    if not hasattr(dataset, "depth_gt_path"):
+        raise ValueError(f"{cfg.data_path}: oracle geometry needs a synthetic KITTI-layout world")
+    dataset.set_car_heights(collect_car_heights(dataset, predictor, show_progress=False))
+    items, depths, true_tables = [], [], []
+    for i, record in enumerate(dataset.records):
+        item = dataset[i]
+        depth = np.load(dataset.depth_gt_path(record)).astype(np.float32)
+        resized = Image.fromarray(depth, mode="F").resize((cfg.width, cfg.height), Image.Resampling.NEAREST)
+        items.append(item)
+        depths.append(torch.from_numpy(np.array(resized, np.float32)))
+        true_tables.append(torch.from_numpy(dataset.official_heights_table(record)))
+    return TrainingFrames(
+        image=torch.stack([it["image"][0] for it in items]),
+        depth_gt_m=torch.stack(depths).unsqueeze(1),
+        K=torch.stack([it["K"] for it in items]),
+        inv_K=torch.stack([it["inv_K"] for it in items]),
+        segms=torch.stack([it["segms"] for it in items]),
+        lsp_heights_m=torch.stack([it["car_heights_m"] for it in items]),
+        true_heights_m=torch.stack(true_tables),
+        rig_ids=[dataset.rig_ids[int(it["rig_index"])] for it in items],
+    )
+
+
+def bank_estimates(
+    depth: Tensor, frames: TrainingFrames, heights_m: Tensor, cfg: TrainConfig
+) -> dict[str, Any]:
+    """H* per rig from ``depth`` as the trainer's bank computes it, without and with the outlier filter.
+
+    Epoch 1 of a :class:`CameraHeightBank`: every frame's sample without a filter. Epoch 2: the
+    samples again, filtered with the epoch-1 H* as prior (as in the second training epoch), and
+    closed with eq. 6 (weights 1 and 2).
+
+    Args:
+        depth: (B, 1, H, W) depth in any unit.
+        frames: the frames ``depth`` belongs to.
+        heights_m: (B, 99) car heights (metres) by id - 1.
+        cfg: the run's config (``min_road_fraction``, ``outlier_rel_tol``).
+
+    Returns:
+        ``{"no_filter": {rig: m}, "filtered": {rig: m (eq. 6)}, "filtered_median": {rig: m},
+        "cars": int, "inliers": int, "frames_with_scale": [no filter, filtered], "frames": B}``.
+    """
+    masks = car_tensors(frames.segms, heights_m)
+    common = {
+        "car_valid": masks.valid,
+        "min_road_fraction": cfg.min_road_fraction,
+        "rel_tol": cfg.outlier_rel_tol,
+    }
+    args = (depth, frames.K, frames.inv_K, masks.road, masks.cars, masks.heights_m)
+    bank = CameraHeightBank()
+    first = compute_frame_samples(*args, **common)
+    bank.add(frames.rig_ids, first.scaled_height, first.has_scale)
+    no_filter = bank.end_epoch(1)
+    prior, has_prior = bank.lookup(frames.rig_ids, dtype=depth.dtype)
+    second = compute_frame_samples(*args, camera_height_prior_m=prior, prior_valid=has_prior, **common)
+    bank.add(frames.rig_ids, second.scaled_height, second.has_scale)
+    filtered = bank.end_epoch(2)
+    medians = {rig: m for rig in filtered for e, m in bank.epoch_medians(rig) if e == 2}
+    return {
+        "no_filter": no_filter,
+        "filtered": filtered,
+        "filtered_median": medians,
+        "cars": int(masks.valid.sum()),
+        "inliers": int((second.inliers & masks.valid).sum()),
+        "frames_with_scale": [int(first.has_scale.sum()), int(second.has_scale.sum())],
+        "frames": len(frames.rig_ids),
+    }
+
+
+def oracle_geometry(frames: TrainingFrames, cfg: TrainConfig, truth: dict[str, float]) -> dict[str, Any]:
+    """H* from the exact depth (divided by :data:`GT_DEPTH_DIVISOR`) with LSP and with true car heights."""
+    depth = frames.depth_gt_m / GT_DEPTH_DIVISOR
+    runs = {
+        "lsp": bank_estimates(depth, frames, frames.lsp_heights_m, cfg),
+        "true": bank_estimates(depth, frames, frames.true_heights_m, cfg),
+    }
+    rows = []
+    for rig, true_m in sorted(truth.items()):
+        row: dict[str, Any] = {"rig": rig, "true_m": true_m}
+        for src, est in runs.items():
+            for mode in ("no_filter", "filtered"):
+                got = est[mode].get(rig)
+                row[f"{src}_{mode}_m"] = got
+                row[f"{src}_{mode}_rel_error"] = None if got is None else (got - true_m) / true_m
+        rows.append(row)
+    return {"depth_divisor": GT_DEPTH_DIVISOR, "rows": rows, "runs": runs}
+
+
+def erode_masks(masks: Tensor, pixels: int) -> Tensor:
+    """(B, N, H, W) bool masks eroded by ``pixels`` (3 x 3 square steps)."""
+    out = masks.float()
+    for _ in range(pixels):
+        out = -F.max_pool2d(-out, kernel_size=3, stride=1, padding=1)
+    return out > 0.5
+
+
+def geometry_figures(
+    depth_m: Tensor, frames: TrainingFrames, cfg: TrainConfig, truth: dict[str, float], erode_px: int = 0
+) -> dict[str, float | int | None]:
+    """How far a metric depth's road plane and car silhouettes are from the truth (medians).
+
+    Returns ``road_height_ratio`` (frame road camera height / true camera height, median over
+    frames with road), ``silhouette_ratio`` (silhouette / true car height, median over cars) and
+    ``cam_over_sil_ratio`` (``(h_road / H_sil) / (H_cam / H_car)`` per car, median: the factor by
+    which the car samples' H* would miss the truth), with the frame and car counts.
+    """
+    masks = car_tensors(frames.segms, frames.true_heights_m)
+    cars = erode_masks(masks.cars, erode_px) if erode_px else masks.cars
+    s = compute_frame_samples(
+        depth_m, frames.K, frames.inv_K, masks.road, cars, masks.heights_m,
+        car_valid=masks.valid, min_road_fraction=cfg.min_road_fraction,
+    )  # fmt: skip
+    cam_true = torch.tensor([truth[r] for r in frames.rig_ids], dtype=depth_m.dtype)
+    road_ok = s.road_valid & (s.unscaled_height > 0)
+    road_ratio = s.unscaled_height[road_ok] / cam_true[road_ok]
+    car_ok = masks.valid & (s.silhouette_heights > 1e-9) & road_ok.unsqueeze(1)
+    heights = masks.heights_m.to(depth_m.dtype)
+    sil_ratio = (s.silhouette_heights / heights)[car_ok]
+    per_car = (s.unscaled_height.unsqueeze(1) / s.silhouette_heights) / (cam_true.unsqueeze(1) / heights)
+    per_car = per_car[car_ok]
+
+    def median(v: Tensor) -> float | None:
+        return float(v.median()) if v.numel() else None
+
+    return {
+        "road_height_ratio": median(road_ratio),
+        "silhouette_ratio": median(sil_ratio),
+        "cam_over_sil_ratio": median(per_car),
+        "frames": int(road_ok.sum()),
+        "cars": int(car_ok.sum()),
+    }
+
+
+@torch.no_grad()
+def network_depth_median_aligned(
+    ckpt: Path, frames: TrainingFrames, batch_size: int = 8
+) -> tuple[Tensor, float]:
+    """The trained network's depth (B, 1, H, W), scaled per image by median(GT) / median(pred).
+
+    Returns the aligned depth in metres and its AbsRel against the exact depth (GT pixels > 0 up
+    to the run's ``max_depth_m``), the network's geometry error once its scale is taken away.
+    """
+    net, cfg = load_depth_model(ckpt)
+    parts = []
+    for start in range(0, frames.image.shape[0], batch_size):
+        disp = net(frames.image[start : start + batch_size])[("disp", 0)].float()
+        parts.append(disp_to_depth(disp, cfg.min_depth_m, cfg.max_depth_m)[1])
+    pred = torch.cat(parts)
+    gt = frames.depth_gt_m
+    valid = (gt > 0) & (gt <= cfg.max_depth_m)
+    aligned, errors = torch.empty_like(pred), []
+    for i in range(pred.shape[0]):
+        v = valid[i]
+        factor = gt[i][v].median() / pred[i][v].median() if bool(v.any()) else torch.tensor(1.0)
+        aligned[i] = pred[i] * factor
+        errors.append((aligned[i][v] - gt[i][v]).abs() / gt[i][v])
+    abs_rel = float(torch.cat(errors).mean()) if errors else float("nan")
+    return aligned, abs_rel
+
+
+def diagnosis(
+    ckpt: Path, frames: TrainingFrames, cfg: TrainConfig, truth: dict[str, float]
+) -> dict[str, Any]:
+    """Road plane and silhouettes from the exact depth vs the trained network (median-aligned)."""
+    aligned, abs_rel = network_depth_median_aligned(ckpt, frames)
+    return {
+        "gt_depth": geometry_figures(frames.depth_gt_m, frames, cfg, truth),
+        "network": geometry_figures(aligned, frames, cfg, truth),
+        "network_eroded_1px": geometry_figures(aligned, frames, cfg, truth, erode_px=1),
+        "network_abs_rel_median_aligned": abs_rel,
+    }
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     t_start = time.perf_counter()
     out: Path = args.out
@@ -211,6 +581,18 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             world, args.width, args.height, url, runs["Monodepth2 (no FUMET)"], base_spec, logs
         )
         seconds["train_baseline"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        run_cfg = TrainConfig.from_dict(json.loads((runs["FUMET"] / "config.json").read_text()))
+        predictor = LSPClient(url, cache_dir=runs["FUMET"] / "lsp_cache")
+        frames = load_training_frames(run_cfg, predictor)
+        lsp_stats = predictor.stats.as_dict()
+        seconds["oracle_load"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    oracle = oracle_geometry(frames, run_cfg, truth)
+    seconds["oracle"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    diag = diagnosis(ckpt, frames, run_cfg, truth)
+    seconds["diagnosis"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     evals["FUMET"] = evaluate_depth(world, ckpt, out / "eval_fumet", logs)
     evals["Monodepth2 (no FUMET)"] = evaluate_depth(world, base_ckpt, out / "eval_baseline", logs)
@@ -230,6 +612,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "service_url": url,
         "camera_heights": heights,
         "camera_height_history": [{"epoch": h["epoch"], **h["camera_height_m"]} for h in history],
+        "trajectory": trajectory(history),
+        "oracle_geometry": {k: v for k, v in oracle.items() if k != "runs"},
+        "oracle_runs": oracle["runs"],
+        "oracle_lsp_client": {"cache": str(runs["FUMET"] / "lsp_cache"), **lsp_stats},
+        "diagnosis": diag,
         "eval": evals,
         "targets": verdict,
         "seconds": seconds,

@@ -43,7 +43,36 @@ def test_fumet_synthetic_toy(demo_run: Path, tmp_path: Path) -> None:
     data = json.loads(report.with_suffix(".json").read_text())
     assert set(data["eval"]) == {"FUMET", "Monodepth2 (no FUMET)"}
     assert set(data["targets"]) >= {"h_star_within_5pct", "fumet_metric_within_1p2x", "baseline_scale_ratio"}
-    assert "Targets:" in report.with_suffix(".md").read_text()
+    text = report.with_suffix(".md").read_text()
+    assert "Targets:" in text and "Oracle geometry" in text and "Diagnosis" in text
+    rows = data["oracle_geometry"]["rows"]
+    assert [r["rig"] for r in rows] == sorted(r["rig"] for r in data["camera_heights"])
+    assert {"lsp_no_filter_m", "lsp_filtered_m", "true_no_filter_m", "true_filtered_m"} <= set(rows[0])
+    assert [t["epoch"] for t in data["trajectory"]] == [1]
+    assert set(data["diagnosis"]) >= {"gt_depth", "network", "network_eroded_1px"}
+    # The LSP heights come from the FUMET run's own cache: nothing new is asked of the service.
+    assert data["oracle_lsp_client"]["crops_predicted"] == 0
+
+
+def test_oracle_geometry_is_scale_free_and_exact(demo_run: Path, tmp_path: Path) -> None:
+    """On exact depth with true car heights the bank's H* is the truth, whatever the depth unit."""
+    from benchmarks.pipeline import true_camera_heights
+    from fumet.config import TrainConfig
+    from fumet.lsp_client import LocalLSP
+
+    cfg = TrainConfig.from_dict(json.loads((demo_run / "fumet" / "config.json").read_text()))
+    lsp = LocalLSP(demo_run / "lsp" / "lsp.onnx", cache_dir=tmp_path / "cache")
+    frames = fumet_synthetic.load_training_frames(cfg, lsp)
+    truth = true_camera_heights(Path(cfg.data_path))
+    metres = fumet_synthetic.bank_estimates(frames.depth_gt_m, frames, frames.true_heights_m, cfg)
+    unitless = fumet_synthetic.bank_estimates(frames.depth_gt_m / 7.3, frames, frames.true_heights_m, cfg)
+    assert set(metres["no_filter"]) == set(truth)
+    for rig, true_m in truth.items():
+        for mode in ("no_filter", "filtered"):
+            assert unitless[mode][rig] == pytest.approx(metres[mode][rig], rel=1e-4)
+        assert metres["no_filter"][rig] == pytest.approx(true_m, rel=0.1)
+    figures = fumet_synthetic.geometry_figures(frames.depth_gt_m, frames, cfg, truth)
+    assert figures["road_height_ratio"] == pytest.approx(1.0, rel=0.05)
 
 
 def test_speed_client_passes_toy(demo_run: Path, tmp_path: Path) -> None:
