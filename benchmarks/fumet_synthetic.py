@@ -276,8 +276,7 @@ def render_diagnosis(result: dict[str, Any]) -> list[str]:
         f"{_x(net['cam_over_sil_ratio'])} the truth ({_x(ero['cam_over_sil_ratio'])} with the car masks "
         "eroded by 1 px, so mask edges are not the cause). The network's geometry, not the scale "
         "algorithm, sets H*: a from-scratch network after a short CPU schedule has a flattened road "
-        "and stretched cars, and once L_cam pulls the road towards that wrong H* the two can feed each "
-        "other, consistent with the drift in the trajectory above."
+        "and stretched cars."
     )
     return ["Diagnosis, exact depth vs the trained network through the same pipeline:", "", table, "", text]
 
@@ -318,8 +317,8 @@ def explain_misses(
                 + ", ".join(f"{v:.2f}" for _, v in sorted(h.get("epoch_median_m", {}).items()))
                 for h in history
             )
-            + " m. A drift once L_cam and the filter are on points at the training loop's feedback "
-            "(samples from a young network, filtered with the current H*), not at the LSP."
+            + " m. The oracle-geometry H* above bounds what the LSP contributes; the rest of the miss "
+            "comes from the network's depth (see the diagnosis)."
         )
     if not verdict["fumet_metric_within_1p2x"]:
         notes.append(
