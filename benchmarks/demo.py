@@ -40,6 +40,7 @@ from benchmarks.pipeline import (
     train_fumet,
     true_camera_heights,
 )
+from lsp.cli import configure_logging
 
 log = logging.getLogger("benchmarks.demo")
 
@@ -206,7 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    configure_logging()
     args = build_parser().parse_args(argv)
     result = run(args)
     text = summarise(result)

@@ -57,6 +57,7 @@ from fumet.lsp_client import LSPClient, SizePredictor, collect_car_heights
 from fumet.networks import disp_to_depth
 from fumet.scale import CameraHeightBank, compute_frame_samples
 from fumet.train import car_tensors, load_depth_model, make_dataset
+from lsp.cli import configure_logging
 
 log = logging.getLogger("benchmarks.fumet_synthetic")
 
@@ -654,7 +655,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    configure_logging()
     args = build_parser().parse_args(argv)
     result = run(args)
     markdown = render_markdown(result)

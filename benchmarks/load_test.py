@@ -21,6 +21,7 @@ from typing import Any
 from benchmarks.common import LspService, machine_description, md_table, write_report
 from benchmarks.http_load import rss_mb, run_load
 from benchmarks.lsp_speed import DEFAULT_KITTI, REPO, benchmark_crops, prepare_models
+from lsp.cli import configure_logging
 
 log = logging.getLogger("benchmarks.load_test")
 
@@ -70,7 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    configure_logging()
     logging.getLogger("httpx").setLevel(logging.WARNING)
     crops = benchmark_crops(args.kitti, args.crops_per_request)
     extra = [

@@ -30,6 +30,7 @@ import torch
 
 from benchmarks.common import LspService, machine_description, md_table, write_report
 from benchmarks.http_load import run_load
+from lsp.cli import configure_logging
 from lsp.export import crops_from_kitti_frame, export_onnx, random_masked_crops
 from lsp.model import create_model, load_checkpoint
 from lsp.preprocess import Crop, prepare_batch
@@ -223,7 +224,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    configure_logging()
     logging.getLogger("httpx").setLevel(logging.WARNING)
     crops = benchmark_crops(args.kitti, max(max(args.batches), args.crops_per_request))
     with tempfile.TemporaryDirectory(prefix="lsp-speed-") as tmp:

@@ -35,6 +35,7 @@ from typing import Any
 
 from benchmarks.common import LspService, machine_description, md_table, write_report
 from benchmarks.pipeline import WorldSpec, make_world
+from lsp.cli import configure_logging
 
 log = logging.getLogger("benchmarks.speed")
 
@@ -322,7 +323,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    configure_logging()
     args = build_parser().parse_args(argv)
     if args.quick:
         args.width, args.height, args.frames, args.steps, args.batch_size = 128, 64, 6, 1, 2

@@ -31,6 +31,7 @@ from lsp.bench_table import (
     report_markdown,
     write_report,
 )
+from lsp.cli import configure_logging
 from lsp.data import cityscapes3d, kitti_object
 
 log = logging.getLogger("lsp.bench")
@@ -198,9 +199,7 @@ def main(argv: list[str] | None = None) -> int:
     if argv[:1] == ["speed"]:
         return run_speed(argv[1:])
     args = build_parser().parse_args(argv)
-    logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.INFO, format="%(asctime)s %(name)s %(message)s"
-    )
+    configure_logging(logging.DEBUG if args.verbose else logging.INFO)
     return int(args.func(args) or 0)
 
 
