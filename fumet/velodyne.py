@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fumet.data.kitti_raw import read_calib_file
+from lsp.data.kitti_object import read_calib_entries
 
 
 def velo_to_cam_matrix(calib_velo_to_cam: dict[str, np.ndarray]) -> np.ndarray:
@@ -70,8 +70,8 @@ def project_velodyne(
 def kitti_gt_depth(data_path: Path, folder: str, frame_index: int, camera: int = 2, vel_depth: bool = True):
     """Ground-truth depth (H, W) of one KITTI raw frame from its velodyne scan and the date's calib."""
     date = folder.split("/", 1)[0]
-    cam_to_cam = read_calib_file(Path(data_path) / date / "calib_cam_to_cam.txt")
-    velo_calib = read_calib_file(Path(data_path) / date / "calib_velo_to_cam.txt")
+    cam_to_cam = read_calib_entries(Path(data_path) / date / "calib_cam_to_cam.txt")
+    velo_calib = read_calib_entries(Path(data_path) / date / "calib_velo_to_cam.txt")
     P = velo_to_image_matrix(cam_to_cam, velo_to_cam_matrix(velo_calib), camera)
     size_key = f"S_rect_0{camera}"
     size = (int(cam_to_cam[size_key][0]), int(cam_to_cam[size_key][1]))

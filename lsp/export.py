@@ -35,6 +35,7 @@ import torch
 from PIL import Image
 
 from lsp.cli import configure_logging
+from lsp.data.kitti_object import box_mask, read_label
 from lsp.model import SizePriorNet, load_checkpoint
 from lsp.preprocess import Crop, CropSpec, prepare_batch
 from lsp.runtime import INPUT_NAME, OUTPUT_NAME, SizePrior
@@ -126,18 +127,15 @@ def crops_from_kitti_frame(kitti_root: str | Path, frame: str = "000008", margin
     image = np.asarray(Image.open(image_path).convert("RGB"))
     H, W = image.shape[:2]
     crops: list[Crop] = []
-    for line in label_path.read_text().splitlines():
-        fields = line.split()
-        if len(fields) < 15 or fields[0] != "Car":
+    for obj in read_label(label_path):
+        if obj.type != "Car":
             continue
-        x1, y1, x2, y2 = (float(v) for v in fields[4:8])
+        x1, y1, x2, y2 = obj.bbox
         mx, my = margin * (x2 - x1), margin * (y2 - y1)
         cx0, cy0 = max(0, int(x1 - mx)), max(0, int(y1 - my))
         cx1, cy1 = min(W, int(np.ceil(x2 + mx))), min(H, int(np.ceil(y2 + my)))
-        crop = image[cy0:cy1, cx0:cx1]
-        mask = np.zeros(crop.shape[:2], bool)
-        mask[int(y1) - cy0 : int(np.ceil(y2)) - cy0, int(x1) - cx0 : int(np.ceil(x2)) - cx0] = True
-        crops.append((np.ascontiguousarray(crop), mask))
+        mask = box_mask(obj.bbox, H, W)[cy0:cy1, cx0:cx1]
+        crops.append((np.ascontiguousarray(image[cy0:cy1, cx0:cx1]), mask))
     return crops
 
 

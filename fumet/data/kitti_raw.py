@@ -23,26 +23,10 @@ from PIL import Image
 from fumet.data.base import AugmentConfig, MonoFrameDataset
 from fumet.data.masks import mask_dir_name
 from fumet.data.splits import FrameRecord, RigMode, SplitPart, read_split_lines, rig_id_for
+from lsp.data.kitti_object import read_calib_entries
 
 SIDE_TO_CAMERA = {"l": "02", "r": "03"}
 IMAGE_EXTENSIONS = (".jpg", ".png")
-
-
-def read_calib_file(path: Path) -> dict[str, np.ndarray]:
-    """Parse a KITTI calibration text file (``KEY: v1 v2 ...`` lines) into float arrays.
-
-    Non-numeric entries (``calib_time``) are skipped.
-    """
-    out: dict[str, np.ndarray] = {}
-    for line in Path(path).read_text().splitlines():
-        if ":" not in line:
-            continue
-        key, value = line.split(":", 1)
-        try:
-            out[key.strip()] = np.array([float(v) for v in value.split()], dtype=np.float64)
-        except ValueError:
-            continue
-    return out
 
 
 def camera_intrinsics(
@@ -138,7 +122,7 @@ class KittiRawDataset(MonoFrameDataset):
         path = self.data_path / date / "calib_cam_to_cam.txt"
         if not path.is_file():
             raise FileNotFoundError(f"calibration missing: {path}")
-        self._calib_cache[date, camera] = camera_intrinsics(read_calib_file(path), camera)
+        self._calib_cache[date, camera] = camera_intrinsics(read_calib_entries(path), camera)
         return self._calib_cache[date, camera]
 
     def full_intrinsics(self, record: FrameRecord) -> tuple[np.ndarray, tuple[int, int]]:

@@ -154,20 +154,31 @@ def observation_angle(rotation_y: float, x_m: float, z_m: float) -> float:
     return wrap_angle(rotation_y - math.atan2(x_m, z_m))
 
 
-def read_calib(path: str | Path) -> dict[str, np.ndarray]:
-    """A KITTI object calib file as {key: array}: P0..P3 and Tr_* (3, 4), R0_rect (3, 3), float64."""
+def read_calib_entries(path: str | Path) -> dict[str, np.ndarray]:
+    """Any KITTI calibration text file (``KEY: v1 v2 ...`` lines) as {key: flat float64 array}.
+
+    Serves the object benchmark's ``calib/<id>.txt`` and the raw data's ``calib_cam_to_cam.txt`` /
+    ``calib_velo_to_cam.txt`` alike; non-numeric entries (``calib_time``) are skipped.
+    """
     out: dict[str, np.ndarray] = {}
     for line in Path(path).read_text().splitlines():
         if ":" not in line:
             continue
         key, _, rest = line.partition(":")
-        values = np.array([float(v) for v in rest.split()], dtype=np.float64)
-        if values.size == 12:
-            values = values.reshape(3, 4)
-        elif values.size == 9:
-            values = values.reshape(3, 3)
-        out[key.strip()] = values
+        try:
+            out[key.strip()] = np.array([float(v) for v in rest.split()], dtype=np.float64)
+        except ValueError:
+            continue
     return out
+
+
+def read_calib(path: str | Path) -> dict[str, np.ndarray]:
+    """A KITTI object calib file as {key: array}: P0..P3 and Tr_* (3, 4), R0_rect (3, 3), float64."""
+    shapes = {12: (3, 4), 9: (3, 3)}
+    return {
+        key: values.reshape(shapes[values.size]) if values.size in shapes else values
+        for key, values in read_calib_entries(path).items()
+    }
 
 
 def read_calib_p2(path: str | Path) -> np.ndarray:

@@ -19,9 +19,10 @@ from fumet.data import (
     resolve_split_dir,
     rig_id_for,
 )
-from fumet.data.kitti_raw import camera_intrinsics, read_calib_file
+from fumet.data.kitti_raw import camera_intrinsics
 from fumet.data.masks import ROAD_LABEL, car_ids, heights_by_id, load_mask_file, save_mask_file
 from fumet.data.toy import write_toy_dataset
+from lsp.data.kitti_object import read_calib_entries
 
 FULL_SIZE = (320, 96)
 
@@ -39,7 +40,7 @@ def make(root: Path, part: str = "train", size=(160, 64), augment=None, **kw) ->
 
 
 def test_calibration_gives_scaled_intrinsics(toy: Path) -> None:
-    calib = read_calib_file(toy / "2011_01_01" / "calib_cam_to_cam.txt")
+    calib = read_calib_entries(toy / "2011_01_01" / "calib_cam_to_cam.txt")
     K_full, size = camera_intrinsics(calib, "02")
     assert size == FULL_SIZE
     ds = make(toy, size=(160, 64))
