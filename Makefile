@@ -7,8 +7,9 @@ STAMP := $(VENV)/.installed
 export NO_ALBUMENTATIONS_UPDATE := 1
 export HF_HUB_OFFLINE := 1
 DEMO_DIR ?= runs/demo
+PROOF_DIR ?= runs/proof
 
-.PHONY: setup demo test lint format bench clean
+.PHONY: setup demo proof test lint format bench clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -19,6 +20,9 @@ setup: $(STAMP) ## create .venv and install the project with all extras
 
 demo: $(STAMP) ## the main job on the embedded default (synthetic world), end to end
 	$(BIN)/python -m benchmarks.demo --out $(DEMO_DIR)
+
+proof: $(STAMP) ## the FUMET proof on the synthetic world (about 90 min on 2 CPU cores)
+	$(BIN)/python -m benchmarks.fumet_proof --out $(PROOF_DIR) --report reports/fumet_proof
 
 test: $(STAMP) ## lint and the whole test suite
 	$(BIN)/ruff check .

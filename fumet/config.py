@@ -2,7 +2,11 @@
 
 Defaults are the paper's (FUMET, ECCV 2024, and Monodepth2): Adam 5e-5 halved every 15 epochs,
 50 epochs, batch 8, 640x192, frames (0, -1, +1), flips and colour jitter with p 0.5, alpha 0.01,
-beta 1.0, tau_mid 20, eps 0.005, Monodepth2 ResNet-50 depth and pose networks.
+beta 1.0, tau_mid 20, eps 0.005, Monodepth2 ResNet-50 depth and pose networks, and the official
+FUMET code's choices: L_aux divided by the number of frames holding cars (``aux_normalisation``
+official; ``cars`` is our plain mean over cars), the first epoch's camera-height samples discarded
+(``first_update_epoch`` 1; 0 keeps them), and road pixels never auto-masked (the official
+``--disable_road_masking``; ``road_masking`` true masks them like any other pixel).
 
 Camera-height modes (paper table 4):
 
@@ -69,6 +73,8 @@ class TrainConfig:
     encoder: str = "resnet50"
     pose_encoder: str | None = None
     pretrained: str | None = None
+    init_depth: str | None = None
+    channels_last: bool = True
     min_depth_m: float = 0.1
     max_depth_m: float = 100.0
     scales: list[int] = field(default_factory=lambda: [0, 1, 2, 3])
@@ -91,14 +97,19 @@ class TrainConfig:
     tau_mid: int = 20
     aux_eps: float = 0.005
     aux_space: str = "height"
+    aux_normalisation: str = "official"
+    road_masking: bool = False
     # camera height
     camera_height_mode: str = "online"
     initial_camera_height: str | None = None
     init_checkpoint: str | None = None
     min_road_fraction: float = 0.01
     outlier_rel_tol: float = 0.2
-    # logging
+    first_update_epoch: int = 1
+    # logging and diagnostics
     log_every: int = 50
+    diagnose_frames: int = 32
+    tensorboard: bool = True
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first inconsistent setting."""
@@ -111,6 +122,10 @@ class TrainConfig:
             raise ValueError("camera_height_mode fine-tune needs --init-checkpoint")
         if self.camera_height_mode == "offline" and not (self.init_checkpoint or self.initial_camera_height):
             raise ValueError("camera_height_mode offline needs --init-checkpoint or --initial-camera-height")
+        if self.aux_normalisation not in ("official", "cars"):
+            raise ValueError(f"aux_normalisation must be official or cars, got {self.aux_normalisation!r}")
+        if self.first_update_epoch < 0:
+            raise ValueError(f"first_update_epoch must be >= 0, got {self.first_update_epoch}")
         if self.aux_space not in ("height", "depth"):
             raise ValueError(f"aux_space must be height or depth, got {self.aux_space!r}")
         if self.rig_mode not in ("sequence", "rig"):

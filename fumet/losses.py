@@ -29,6 +29,7 @@ __all__ = [
     "ssim",
 ]
 
+AUX_NORMALISATIONS = ("official", "cars")
 _C1 = 0.01**2
 _C2 = 0.03**2
 
@@ -82,6 +83,8 @@ def min_reprojection_loss(
     automask: bool = True,
     noise_std: float = 1e-5,
     generator: torch.Generator | None = None,
+    ssim_weight: float = 0.85,
+    identity_excluded: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Per-pixel minimum reprojection over source frames with auto-masking (Monodepth2).
 
@@ -96,6 +99,10 @@ def min_reprojection_loss(
         automask: use identity reprojection auto-masking.
         noise_std: std of the tie-breaking noise added to the identity errors.
         generator: optional RNG for the noise (reproducible runs).
+        ssim_weight: weight of the SSIM term of the photometric error (see ``reprojection_loss``).
+        identity_excluded: optional (B, 1, H, W) bool; where True the identity candidates do not
+            join the minimum (the official FUMET ``--disable_road_masking`` passes the road mask,
+            so road pixels always count in L_rec).
 
     Returns:
         loss: scalar, the mean over pixels of the per-pixel minimum.
@@ -103,13 +110,16 @@ def min_reprojection_loss(
     """
     if not warped:
         raise ValueError("min_reprojection_loss needs at least one warped source frame")
-    errors = torch.cat([reprojection_loss(w, target) for w in warped], dim=1)
+    errors = torch.cat([reprojection_loss(w, target, ssim_weight) for w in warped], dim=1)
     if automask:
         if sources is None or len(sources) != len(warped):
             raise ValueError("automask needs the un-warped source frames, one per warped frame")
-        identity = torch.cat([reprojection_loss(s, target) for s in sources], dim=1)
+        identity = torch.cat([reprojection_loss(s, target, ssim_weight) for s in sources], dim=1)
         noise = torch.randn(identity.shape, device=identity.device, dtype=identity.dtype, generator=generator)
-        errors = torch.cat([identity + noise * noise_std, errors], dim=1)
+        identity = identity + noise * noise_std
+        if identity_excluded is not None:
+            identity = identity.masked_fill(identity_excluded.bool(), float("inf"))
+        errors = torch.cat([identity, errors], dim=1)
     best, index = errors.min(dim=1, keepdim=True)
     mask = index >= (len(warped) if automask else 0)
     return best.mean(), mask
@@ -189,6 +199,7 @@ def aux_height_loss(
     car_heights_m: Tensor,
     car_valid: Tensor | None = None,
     mode: str = "height",
+    normalisation: str = "official",
 ) -> Tensor:
     """L_aux: each car's depth must agree with its LSP height through the pinhole relation.
 
@@ -196,7 +207,9 @@ def aux_height_loss(
     metric height ``h_pix D(p) / f_y``. ``mode="height"`` (the official code) averages
     ``|H_LSP - h_pix D(p) / f_y|`` (metres) over the car's pixels; ``mode="depth"`` (the paper)
     averages ``|D(p) - f_y H_LSP / h_pix|`` (metres of depth), which is the same up to the per-car
-    factor ``f_y / h_pix``. The result is the mean over valid cars.
+    factor ``f_y / h_pix``. ``normalisation="cars"`` returns the mean over valid cars;
+    ``"official"`` (the official code's ``loss.mean() / n_inst_appear_frames``) divides that mean
+    once more by the number of frames in the batch holding a valid car, so it is several times weaker.
 
     Args:
         depth: (B, 1, H, W) metric depth prediction, metres.
@@ -205,12 +218,15 @@ def aux_height_loss(
         car_heights_m: (B, N) LSP heights, metres.
         car_valid: optional (B, N) bool (e.g. inliers, not padding).
         mode: ``"height"`` or ``"depth"``.
+        normalisation: ``"official"`` or ``"cars"`` (see above).
 
     Returns:
         scalar; 0 (attached to the graph) without valid cars.
     """
     if mode not in ("height", "depth"):
         raise ValueError(f"mode must be 'height' or 'depth', got {mode!r}")
+    if normalisation not in AUX_NORMALISATIONS:
+        raise ValueError(f"normalisation must be one of {AUX_NORMALISATIONS}, got {normalisation!r}")
     B, N, H, W = car_masks.shape
     if depth.shape != (B, 1, H, W):
         raise ValueError(f"depth must have shape ({B}, 1, {H}, {W}), got {tuple(depth.shape)}")
@@ -233,7 +249,10 @@ def aux_height_loss(
         err = (d - fy[..., None, None] * lsp[..., None, None] / h_pix_safe[..., None, None]).abs()
     err = torch.where(masks, err, torch.zeros_like(err))
     per_car = err.sum(dim=(2, 3)) / masks.sum(dim=(2, 3)).clamp_min(1)
-    return per_car[valid].mean()
+    loss = per_car[valid].mean()
+    if normalisation == "official":
+        loss = loss / valid.any(dim=1).sum()
+    return loss
 
 
 def lambda_schedule(epoch: int, tau_mid: int, eps: float = 0.005) -> tuple[float, float]:

@@ -60,8 +60,12 @@ def disp_to_depth(disp: Tensor, min_depth: float = 0.1, max_depth: float = 100.0
 
 def _resnet_encoder(name: str, in_chans: int, pretrained: str | Path | None) -> nn.Module:
     """timm ResNet feature extractor (5 stages); ``pretrained`` is a local weights file or None."""
+    # zero_init_last=False: torchvision's ResNet (Monodepth2's encoder) starts every residual
+    # block's last BatchNorm at weight 1, timm's default starts it at 0.
     if pretrained is None:
-        return timm.create_model(name, pretrained=False, features_only=True, in_chans=in_chans)
+        return timm.create_model(
+            name, pretrained=False, features_only=True, in_chans=in_chans, zero_init_last=False
+        )
     path = Path(pretrained)
     if not path.is_file():
         raise FileNotFoundError(f"pretrained weights file not found: {path} (weights are never downloaded)")
@@ -71,6 +75,7 @@ def _resnet_encoder(name: str, in_chans: int, pretrained: str | Path | None) -> 
         pretrained=True,
         features_only=True,
         in_chans=in_chans,
+        zero_init_last=False,
         pretrained_cfg_overlay={"file": str(path)},
     )
 

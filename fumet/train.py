@@ -21,6 +21,7 @@ RNG states; ``--resume`` continues exactly). Under DDP each rank also writes
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import os
@@ -53,6 +54,7 @@ from fumet.data import (
 )
 from fumet.data.masks import ROAD_LABEL
 from fumet.data.mixed import MixedFrameDataset
+from fumet.diagnostics import epoch_diagnostics
 from fumet.losses import (
     LossWeights,
     aux_height_loss,
@@ -72,7 +74,10 @@ log = logging.getLogger("fumet.train")
 TrainData = MonoFrameDataset | MixedFrameDataset
 CHECKPOINT_NAME = "last.pt"
 # Settings a resumed run may change without breaking exactness.
-RESUME_MUTABLE = ("epochs", "num_workers", "log_every", "lsp", "lsp_token", "lsp_cache", "device")
+RESUME_MUTABLE = (
+    "epochs", "num_workers", "log_every", "lsp", "lsp_token", "lsp_cache", "device", "diagnose_frames",
+    "tensorboard",
+)  # fmt: skip
 
 
 # --- data -------------------------------------------------------------------------------------
@@ -195,10 +200,15 @@ def build_models(cfg: TrainConfig, info: DistInfo) -> Models:
     torch.manual_seed(cfg.seed)
     depth = create_depth_net(cfg.encoder, pretrained=cfg.pretrained, scales=tuple(cfg.scales)).to(info.device)
     pose = create_pose_net(cfg.pose_encoder or cfg.encoder, pretrained=cfg.pretrained).to(info.device)
+    if cfg.init_depth:
+        depth.load_state_dict(load_depth_weights(Path(cfg.init_depth)))
     if cfg.init_checkpoint and cfg.camera_height_mode == "fine-tune":
         ckpt = torch.load(cfg.init_checkpoint, map_location=info.device, weights_only=False)
         depth.load_state_dict(ckpt["depth"])
         pose.load_state_dict(ckpt["pose"])
+    if cfg.channels_last:  # NHWC convolutions: ~1.6x faster on CPU (oneDNN), the fast path with AMP on GPUs
+        depth = depth.to(memory_format=torch.channels_last)
+        pose = pose.to(memory_format=torch.channels_last)
     if info.world_size > 1:
         ids = [info.device.index] if info.device.type == "cuda" else None
         return Models(
@@ -323,8 +333,9 @@ def compute_losses(
         sources = [raw[:, j] for j in range(1, raw.shape[1])]
         warped = [G.warp_image(raw[:, j], depth, K, inv_K, outputs["T"][j]) for j in range(1, raw.shape[1])]
         rec, _ = min_reprojection_loss(
-            target, warped, sources, automask=cfg.automask, generator=noise_generator
-        )
+            target, warped, sources, automask=cfg.automask, generator=noise_generator,
+            ssim_weight=cfg.ssim_weight, identity_excluded=None if cfg.road_masking else masks.road,
+        )  # fmt: skip
         target_s = target if s == 0 else F.interpolate(target, size=disp.shape[-2:], mode="area")
         smooth = smoothness_weight(s, cfg.smoothness_weight) * edge_aware_smoothness(disp, target_s)
         points = normals = None
@@ -348,7 +359,9 @@ def compute_losses(
             cam = torch.zeros((), device=raw.device)
         if use_aux and samples is not None:
             inliers = masks.valid & samples.inliers
-            aux = aux_height_loss(depth, K, masks.cars, masks.heights_m, inliers, cfg.aux_space)
+            aux = aux_height_loss(
+                depth, K, masks.cars, masks.heights_m, inliers, cfg.aux_space, cfg.aux_normalisation
+            )
         else:
             aux = torch.zeros((), device=raw.device)
         rec_sum, smooth_sum, cam_sum, aux_sum = (
@@ -492,12 +505,16 @@ def end_epoch_update(state: TrainState) -> dict[str, Any]:
     local = state.bank.export_samples()
     gathered = all_gather_samples(local)
     medians = {rig: float(np.median(v)) for rig, v in sorted(gathered.items()) if v}
-    if state.bank_fixed:
+    discarded = state.epoch < state.cfg.first_update_epoch
+    if state.bank_fixed or discarded:
+        # The official code's first_update_epoch: samples of the first, near-untrained epochs are
+        # dropped; eq. 6 then weighs the epochs that count by their 0-based index.
         state.bank.import_samples({}, replace=True)
         heights = state.bank.heights()
     else:
-        heights = state.bank.end_epoch(epoch_number, gather=True)
+        heights = state.bank.end_epoch(epoch_number - state.cfg.first_update_epoch, gather=True)
     report = {
+        "samples_discarded": bool(discarded and not state.bank_fixed),
         "samples": {rig: len(v) for rig, v in sorted(gathered.items())},
         "epoch_median_m": medians,
         "camera_height_m": heights,
@@ -577,6 +594,56 @@ def parse_initial_heights(value: str | None, rig_ids: Sequence[str]) -> dict[str
     return {rig: height for rig in rig_ids}
 
 
+# --- diagnostics and TensorBoard ---------------------------------------------------------------
+
+
+def diagnostics_dataset(cfg: TrainConfig) -> MonoFrameDataset | None:
+    """The val frames for ``epoch_diagnostics`` (frames 0 and +1, true car heights), or None."""
+    if cfg.diagnose_frames <= 0 or cfg.dataset != "kitti":
+        return None
+    try:
+        dataset = make_source(
+            dataclasses.replace(cfg, frame_offsets=[0, 1], max_frames=None),
+            cfg.dataset, Path(cfg.data_path), cfg.split, "val", NO_AUGMENT,
+        )  # fmt: skip
+    except (FileNotFoundError, ValueError) as exc:
+        log.info("no per-epoch diagnostics: %s", exc)
+        return None
+    if len(dataset) == 0 or not dataset.depth_gt_path(dataset.records[0]).is_file():
+        log.info("no per-epoch diagnostics: the val frames have no ground-truth depth")
+        return None
+    dataset.set_car_heights(official_car_heights(dataset))
+    return dataset
+
+
+def tensorboard_writer(cfg: TrainConfig, out: Path) -> Any:
+    """A ``SummaryWriter`` on ``<out>/tb`` when asked for and tensorboard is installed, else None."""
+    if not cfg.tensorboard:
+        return None
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        log.info("tensorboard is not installed: no event files (pip install tensorboard)")
+        return None
+    return SummaryWriter(str(out / "tb"))
+
+
+def log_epoch_scalars(writer: Any, record: dict[str, Any]) -> None:
+    """Loss terms, lambdas, learning rate, every rig's H* and the diagnostics of one epoch."""
+    step = int(record["epoch"])
+    for key in ("loss", "rec", "smooth", "cam", "aux"):
+        writer.add_scalar(f"loss/{key}", record[key], step)
+    for key in ("lam_cam", "lam_aux", "lr", "step_s_mean"):
+        writer.add_scalar(f"schedule/{key}", record[key], step)
+    writer.add_scalar("cars/inliers", record["inliers"], step)
+    for rig, h in record["camera_height_m"].items():
+        writer.add_scalar(f"camera_height_m/{rig}", h, step)
+    for key, value in (record.get("diagnostics") or {}).items():
+        if isinstance(value, (int, float)):
+            writer.add_scalar(f"diagnostics/{key}", value, step)
+    writer.flush()
+
+
 # --- checkpoints ------------------------------------------------------------------------------
 
 
@@ -627,6 +694,16 @@ def restore_checkpoint(state: TrainState, path: Path) -> None:
     state.step = int(ckpt["step"])
     state.history = list(ckpt["metrics"])
     restore_rng(ckpt["rng"])
+
+
+def load_depth_weights(path: Path) -> dict[str, Tensor]:
+    """Depth-network weights from a ``fumet-pretrain`` file or a ``fumet-train`` checkpoint."""
+    if not path.is_file():
+        raise FileNotFoundError(f"--init-depth: no such file {path}")
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    if not isinstance(ckpt, dict) or "depth" not in ckpt:
+        raise ValueError(f"--init-depth {path}: not a fumet-pretrain or fumet-train file (no 'depth' entry)")
+    return ckpt["depth"]
 
 
 def load_depth_model(checkpoint: Path, device: str | torch.device = "cpu") -> tuple[DepthNet, TrainConfig]:
@@ -702,6 +779,8 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
         log.info("initial H* from %s: %s", cfg.init_checkpoint, heights)
 
     metrics_path = out / "metrics.jsonl"
+    diag_data = diagnostics_dataset(cfg) if info.is_main else None
+    writer = tensorboard_writer(cfg, out) if info.is_main else None
     while state.epoch < cfg.epochs:
         t0 = time.perf_counter()
         stats = reduce_stats(train_one_epoch(state, loader, sampler), info)
@@ -710,6 +789,11 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
         state.epoch += 1
         record = {"epoch": state.epoch, "step": state.step, **stats, **bank_report,
                   "epoch_s": time.perf_counter() - t0}  # fmt: skip
+        if diag_data is not None:
+            record["diagnostics"] = epoch_diagnostics(
+                state.models.depth_module, state.models.pose_module, diag_data, info.device,
+                cfg.min_depth_m, cfg.max_depth_m, cfg.diagnose_frames,
+            )  # fmt: skip
         state.history.append(record)
         if info.is_main:
             save_checkpoint(state, ckpt_path)  # first: a crash between the two never duplicates a line
@@ -724,7 +808,14 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
                 stats["inliers"], stats["cars"], stats["step_s_mean"],
                 {k: round(v, 4) for k, v in bank_report["camera_height_m"].items()},
             )  # fmt: skip
+            if record.get("diagnostics"):
+                diag = json.dumps(record["diagnostics"])
+                log.info("epoch %d diagnostics (1.0 is right): %s", state.epoch, diag)
+            if writer is not None:
+                log_epoch_scalars(writer, record)
         barrier(info)
+    if writer is not None:
+        writer.close()
     result = {
         "history": state.history,
         "camera_height_m": state.bank.heights(),
@@ -760,7 +851,16 @@ HELP = {
     "lsp_cache": "LSP answer cache folder (default <out>/lsp_cache)",
     "encoder": "depth network: resnet18 | resnet50 (Monodepth2) or a registered name",
     "pose_encoder": "pose network (default: same as --encoder)",
-    "pretrained": "local ResNet encoder weights file (never downloaded)",
+    "pretrained": "local ResNet encoder weights file for the depth and pose encoders (never downloaded)",
+    "init_depth": "initial depth-network weights (encoder and decoder): a fumet-pretrain depth.pt or a "
+    "fumet-train checkpoint",
+    "channels_last": "NHWC memory layout for the networks (faster convolutions on CPU and with AMP)",
+    "aux_normalisation": "L_aux normalisation: official (mean over cars / frames holding cars) or cars "
+    "(mean over cars)",
+    "road_masking": "auto-mask road pixels like any other (off: the official --disable_road_masking)",
+    "first_update_epoch": "0-based epoch whose samples first enter H* (official 1: epoch 1's are dropped)",
+    "diagnose_frames": "val frames with ground-truth depth used for the per-epoch diagnostics (0: off)",
+    "tensorboard": "write TensorBoard events to <out>/tb (when tensorboard is installed)",
     "min_depth_m": "depth range lower bound (m)",
     "max_depth_m": "depth range upper bound (m)",
     "scales": "decoder scales used in the loss",

@@ -26,9 +26,16 @@ stretch (the last 15 %, at least 2 frames) where no car is in view: by then ever
 passed and every oncoming car has gone by, so some frames show no car. Cars farther than 100 m are
 not rendered.
 
-Splits: with 3 or more sequences the last one is test, the one before val, the rest train; with
-fewer, each sequence's frames are split 70/15/15 in order. Train and val list only frames whose
-neighbours -1 and +1 exist; test lists every frame.
+Splits (``split_lines``): a sequence of 20 frames or more is cut into consecutive chunks of
+``chunk_frames(F)`` frames (F // 10, clamped to 2..12); chunk c goes to test when c % 5 == 3, to val
+when c % 10 == 1, else to train. So test frames are spread over the whole length of every sequence
+and every rig. Shorter sequences are split in order: the first 70 % train, the next 15 % test, the
+rest val. Train frames need both neighbours -1 and +1 in the sequence and neither may be a test
+frame (no training step sees a test frame, even as a source); val frames need both neighbours; test
+lists its frames that show at least one car (``--test-without-cars`` lists them all).
+
+Colour is anti-aliased by default: ``--supersample S`` casts S x S rays per pixel and box-filters
+them (``synth.scene.render_scene``); depth and masks are exact at the pixel centres.
 
 ``--kitti-object N`` also writes N frames of a KITTI-object-format evaluation set (see
 ``synth.kitti_object_synth``). Same arguments and seed give byte-identical files.
@@ -243,14 +250,14 @@ def label_cars(render: SceneRender, cam: Camera) -> list[tuple[int, int]]:
     return [(i, n + 1) for n, i in enumerate(order)]
 
 
-def _render_frame(job: tuple[SequencePlan, int, str, int, int]) -> tuple[int, int, dict[str, Any]]:
-    plan, frame, out_dir, width, height = job
+def _render_frame(job: tuple[SequencePlan, int, str, int, int, int]) -> tuple[int, int, dict[str, Any]]:
+    plan, frame, out_dir, width, height, supersample = job
     K = kitti_intrinsics(width, height)
     cam = frame_camera(plan, frame, K, width, height)
     cam_z = plan.cam_speed_m_per_frame * frame
     cars = [t.at(plan.world, frame) for t in plan.tracks]
     cars = [c for c in cars if -15.0 < c.z_m - cam_z < MAX_CAR_DISTANCE_M + 10.0]
-    render = render_scene(plan.world, cars, cam)
+    render = render_scene(plan.world, cars, cam, supersample=supersample)
     seq_dir = Path(out_dir) / plan.date / plan.drive
     name = f"{frame:010d}"
     save_jpeg(seq_dir / "image_02" / "data" / f"{name}.jpg", render.image)
@@ -309,26 +316,62 @@ def calib_cam_to_cam_text(K: np.ndarray, width: int, height: int) -> str:
     return "\n".join(lines) + "\n"
 
 
-def split_lines(plans: Sequence[SequencePlan]) -> dict[str, list[str]]:
-    """Monodepth2-style split lines per split (see module docstring for the rule)."""
+CHUNKED_MIN_FRAMES = 20
+
+
+def chunk_frames(frames: int) -> int:
+    """Length of the split chunks of a sequence of ``frames`` frames (F // 10 clamped to 2..12)."""
+    return int(min(12, max(2, frames // 10)))
+
+
+def chunk_part(chunk: int) -> str:
+    """The split part of chunk index ``chunk``: test when c % 5 == 3, val when c % 10 == 1, else train."""
+    if chunk % 5 == 3:
+        return "test"
+    return "val" if chunk % 10 == 1 else "train"
+
+
+def frame_parts(frames: int) -> list[str]:
+    """The split part of every frame of a sequence (see the module docstring)."""
+    if frames >= CHUNKED_MIN_FRAMES:
+        L = chunk_frames(frames)
+        return [chunk_part(f // L) for f in range(frames)]
+    a, b = round(0.70 * frames), round(0.85 * frames)
+    return ["train" if f < a else "test" if f < b else "val" for f in range(frames)]
+
+
+def split_lines(
+    plans: Sequence[SequencePlan],
+    cars_in_view: dict[int, dict[int, int]] | None = None,
+    test_without_cars: bool = False,
+) -> dict[str, list[str]]:
+    """Monodepth2-style split lines per part (see the module docstring for the rule).
+
+    Args:
+        plans: the sequences.
+        cars_in_view: sequence index -> frame -> number of visible cars (test frames without a car
+            are left out unless ``test_without_cars``); None keeps every test frame.
+        test_without_cars: keep test frames that show no car.
+    """
     out: dict[str, list[str]] = {"train": [], "val": [], "test": []}
     for p in plans:
-        F = p.frames
-        if len(plans) >= 3:
-            split = "test" if p.index == len(plans) - 1 else "val" if p.index == len(plans) - 2 else "train"
-            ranges = {split: range(F)}
-        else:
-            a, b = round(0.70 * F), round(0.85 * F)
-            ranges = {"train": range(0, a), "val": range(a, b), "test": range(b, F)}
-        for split, frames in ranges.items():
-            for f in frames:
-                if split != "test" and not (f - 1 in frames and f + 1 in frames):
+        part_of = frame_parts(p.frames)
+        for f, part in enumerate(part_of):
+            if part == "test":
+                if cars_in_view is not None and not test_without_cars and cars_in_view[p.index][f] == 0:
                     continue
-                out[split].append(f"{p.date}/{p.drive} {f} l")
+            elif not 0 < f < p.frames - 1:
+                continue  # a source frame -1 or +1 is missing
+            elif part == "train" and "test" in (part_of[f - 1], part_of[f + 1]):
+                continue  # no training step may see a test frame, not even as a source frame
+            out[part].append(f"{p.date}/{p.drive} {f} l")
     return out
 
 
-def write_sequences(out: Path, plans: Sequence[SequencePlan], width: int, height: int, workers: int) -> None:
+def write_sequences(
+    out: Path, plans: Sequence[SequencePlan], width: int, height: int, workers: int, supersample: int = 1
+) -> dict[int, dict[int, int]]:
+    """Render and write every frame; returns sequence index -> frame -> number of visible cars."""
     K = kitti_intrinsics(width, height)
     for p in plans:
         seq = out / p.date / p.drive
@@ -336,7 +379,7 @@ def write_sequences(out: Path, plans: Sequence[SequencePlan], width: int, height
             (seq / sub).mkdir(parents=True, exist_ok=True)
         (seq / "camera_height.txt").write_text(f"{p.camera_height_m:.6f}\n")
         (out / p.date / "calib_cam_to_cam.txt").write_text(calib_cam_to_cam_text(K, width, height))
-    jobs = [(p, f, str(out), width, height) for p in plans for f in range(p.frames)]
+    jobs = [(p, f, str(out), width, height, supersample) for p in plans for f in range(p.frames)]
     frames: dict[int, dict[int, dict[str, Any]]] = {p.index: {} for p in plans}
     if workers > 1:
         with get_context("spawn").Pool(workers) as pool:
@@ -358,6 +401,7 @@ def write_sequences(out: Path, plans: Sequence[SequencePlan], width: int, height
             "frames": [frames[p.index][f] for f in range(p.frames)],
         }
         save_json(out / p.date / p.drive / "cars.json", doc)
+    return {p.index: {f: len(frames[p.index][f]["cars"]) for f in range(p.frames)} for p in plans}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -387,6 +431,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--kitti-width", type=int, default=1242, help="KITTI-object image width")
     ap.add_argument("--kitti-height", type=int, default=375, help="KITTI-object image height")
+    ap.add_argument(
+        "--supersample",
+        type=int,
+        default=2,
+        help="anti-aliasing: S x S rays per pixel, box-filtered (1: one ray per pixel, aliased)",
+    )
+    ap.add_argument(
+        "--test-without-cars",
+        action="store_true",
+        help="also list test-chunk frames that show no car (default: test frames all show cars)",
+    )
     ap.add_argument("--workers", type=int, default=1, help="worker processes (output does not depend on it)")
     return ap
 
@@ -407,6 +462,8 @@ def main(argv: list[str] | None = None) -> int:
     heights = parse_heights(args.camera_heights)
     if args.sequences < 0 or args.frames < 1 or args.width < 16 or args.height < 16:
         raise SystemExit("--sequences >= 0, --frames >= 1 and an image of at least 16 x 16 are required")
+    if not 1 <= args.supersample <= 8:
+        raise SystemExit(f"--supersample must be 1..8, got {args.supersample}")
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     plans = plan_sequences(args.sequences, args.frames, args.seed, heights)
@@ -418,10 +475,10 @@ def main(argv: list[str] | None = None) -> int:
         args.height,
         out,
     )
-    write_sequences(out, plans, args.width, args.height, args.workers)
+    cars_in_view = write_sequences(out, plans, args.width, args.height, args.workers, args.supersample)
     split_dir = out / "splits" / "synth"
     split_dir.mkdir(parents=True, exist_ok=True)
-    for split, lines in split_lines(plans).items():
+    for split, lines in split_lines(plans, cars_in_view, args.test_without_cars).items():
         (split_dir / f"{split}_files.txt").write_text("".join(line + "\n" for line in lines))
     config = {
         k: (str(v) if isinstance(v, Path) else v)

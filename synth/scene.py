@@ -291,8 +291,40 @@ def _lambert(normal_world: np.ndarray) -> np.ndarray:
 # ------------------------------------------------------------------------------------------------ render
 
 
-def render_scene(world: World, cars: list[PlacedCar], cam: Camera) -> SceneRender:
-    """Ray-cast the world and the cars for one camera (see ``SceneRender`` for the outputs)."""
+def supersampled_camera(cam: Camera, factor: int) -> Camera:
+    """The camera whose ``factor`` x ``factor`` pixel blocks tile ``cam``'s pixels exactly.
+
+    Pixel centres sit at integer coordinates (``Camera.pixel_rays``), so output pixel u covers
+    [u - 0.5, u + 0.5] and its sub-samples lie at u + (k - (factor - 1) / 2) / factor: the fine
+    camera has ``f' = factor f`` and ``c' = factor c + (factor - 1) / 2``.
+    """
+    if factor < 1:
+        raise ValueError(f"supersampling factor must be >= 1, got {factor}")
+    scale = np.diag([float(factor), float(factor), 1.0])
+    K = scale @ cam.K
+    K[0, 2] += (factor - 1) / 2
+    K[1, 2] += (factor - 1) / 2
+    return Camera(K, cam.width_px * factor, cam.height_px * factor, cam.R_world_cam, cam.t_world_cam)
+
+
+def render_scene(world: World, cars: list[PlacedCar], cam: Camera, supersample: int = 1) -> SceneRender:
+    """Ray-cast the world and the cars for one camera (see ``SceneRender`` for the outputs).
+
+    With ``supersample`` s > 1 the colour image is the box-filtered mean (in linear colour) of an
+    s x s grid of rays per pixel, so textures finer than a pixel average out instead of aliasing;
+    depth and masks stay exact at the pixel centres (one more ray per pixel).
+    """
+    linear, render = _cast_scene(world, cars, cam)
+    if supersample > 1:
+        fine, _ = _cast_scene(world, cars, supersampled_camera(cam, supersample))
+        H, W = cam.height_px, cam.width_px
+        linear = fine.reshape(H, supersample, W, supersample, 3).mean(axis=(1, 3))
+    render.image = to_uint8(linear)
+    return render
+
+
+def _cast_scene(world: World, cars: list[PlacedCar], cam: Camera) -> tuple[np.ndarray, SceneRender]:
+    """One ray per pixel: linear RGB (H, W, 3) and the frame (its ``image`` left empty)."""
     H, W = cam.height_px, cam.width_px
     dirs = (cam.pixel_rays().reshape(-1, 3)) @ cam.R_world_cam.T
     o = cam.t_world_cam
@@ -384,4 +416,5 @@ def render_scene(world: World, cars: list[PlacedCar], cam: Camera) -> SceneRende
         visible[i] = owner == i
     road_mask &= owner < 0
     depth_out = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
-    return SceneRender(to_uint8(rgb), depth_out, road_mask, visible, amodal, list(cars))
+    empty = np.zeros((0, 0, 3), np.uint8)
+    return rgb, SceneRender(empty, depth_out, road_mask, visible, amodal, list(cars))

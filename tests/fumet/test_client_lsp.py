@@ -17,9 +17,10 @@ import numpy as np
 import pytest
 
 from fumet.data import KittiRawDataset, resolve_split_dir
-from fumet.data.toy import write_toy_dataset
 from fumet.lsp_client import LocalLSP, LSPClient, LSPRequestError, LSPUnavailableError, collect_car_heights
 from service.testing import LiveServer
+
+from .conftest import write_world
 
 INPUT_SIZE = 32
 
@@ -165,8 +166,8 @@ def test_collect_car_heights_second_run_asks_nothing(
     service: tuple[LiveServer, FaultInjector], tmp_path: Path
 ) -> None:
     live, app = service
-    root = write_toy_dataset(tmp_path / "toy", n_sequences=1, n_frames=4, size=(160, 64))
-    ds = KittiRawDataset.from_split(root, resolve_split_dir(root, "toy"), "test", size=(160, 64))
+    root = write_world(tmp_path / "world", sequences=1, frames=6, size=(160, 64))
+    ds = KittiRawDataset.from_split(root, resolve_split_dir(root, "synth"), "train", size=(160, 64))
     client = LSPClient(live.url, batch_size=8, cache_dir=tmp_path / "cache")
     table = collect_car_heights(ds, client, show_progress=False)
     assert set(table) == {r.key for r in ds.records}
@@ -192,8 +193,8 @@ def test_trainer_heights_source(
     from fumet.train import DistInfo, load_car_heights, make_dataset
 
     live, app = service
-    root = write_toy_dataset(tmp_path / "toy", n_sequences=1, n_frames=5, size=(160, 64))
-    cfg = TrainConfig(data_path=str(root), split="toy", out=str(tmp_path / "run"), width=160, height=64,
+    root = write_world(tmp_path / "world", sequences=1, frames=6, size=(160, 64))
+    cfg = TrainConfig(data_path=str(root), split="synth", out=str(tmp_path / "run"), width=160, height=64,
                       lsp=live.url if source == "url" else str(onnx_model))  # fmt: skip
     info = DistInfo(0, 1, 0, torch.device("cpu"))
     ds = make_dataset(cfg, "train", None)

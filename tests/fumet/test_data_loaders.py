@@ -1,4 +1,4 @@
-"""FUMET data loaders: KITTI-raw layout (toy world), masks, flips, jitter, rig ids, Cityscapes."""
+"""FUMET data loaders: KITTI-raw layout (a tiny fumet-synth world), masks, flips, jitter, rig ids, Cityscapes."""
 
 from __future__ import annotations
 
@@ -21,29 +21,30 @@ from fumet.data import (
 )
 from fumet.data.kitti_raw import camera_intrinsics
 from fumet.data.masks import ROAD_LABEL, car_ids, heights_by_id, load_mask_file, save_mask_file
-from fumet.data.toy import write_toy_dataset
 from lsp.data.kitti_object import read_calib_entries
+
+from .conftest import write_world
 
 FULL_SIZE = (320, 96)
 
 
 @pytest.fixture(scope="module")
-def toy(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return write_toy_dataset(tmp_path_factory.mktemp("toy"), n_sequences=2, n_frames=6, size=FULL_SIZE)
+def world(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return write_world(tmp_path_factory.mktemp("world"), sequences=2, frames=6, size=FULL_SIZE)
 
 
 def make(root: Path, part: str = "train", size=(160, 64), augment=None, **kw) -> KittiRawDataset:
-    # Masks are stored at the full toy size; the loader resizes them (nearest) to the training size.
+    # Masks are stored at the full world size; the loader resizes them (nearest) to the training size.
     return KittiRawDataset.from_split(
-        root, resolve_split_dir(root, "toy"), part, size=size, augment=augment, mask_size=FULL_SIZE, **kw
+        root, resolve_split_dir(root, "synth"), part, size=size, augment=augment, mask_size=FULL_SIZE, **kw
     )
 
 
-def test_calibration_gives_scaled_intrinsics(toy: Path) -> None:
-    calib = read_calib_entries(toy / "2011_01_01" / "calib_cam_to_cam.txt")
+def test_calibration_gives_scaled_intrinsics(world: Path) -> None:
+    calib = read_calib_entries(world / "2030_01_01" / "calib_cam_to_cam.txt")
     K_full, size = camera_intrinsics(calib, "02")
     assert size == FULL_SIZE
-    ds = make(toy, size=(160, 64))
+    ds = make(world, size=(160, 64))
     item = ds[0]
     K = item["K"].numpy()
     np.testing.assert_allclose(K[0], K_full[0] * 0.5, rtol=1e-6)
@@ -51,10 +52,10 @@ def test_calibration_gives_scaled_intrinsics(toy: Path) -> None:
     np.testing.assert_allclose(item["inv_K"].numpy() @ K, np.eye(3), atol=1e-5)
 
 
-def test_item_shapes_and_contents(toy: Path) -> None:
-    ds = make(toy)
-    assert len(ds) == 4  # frames 1 and 3 of each of two drives
-    assert ds.rig_ids == ["2011_01_01/2011_01_01_drive_0001_sync", "2011_01_01/2011_01_01_drive_0002_sync"]
+def test_item_shapes_and_contents(world: Path) -> None:
+    ds = make(world)
+    assert len(ds) == 4  # frames 1 and 2 of each of two drives
+    assert ds.rig_ids == ["2030_01_01/2030_01_01_drive_0001_sync", "2030_01_01/2030_01_01_drive_0002_sync"]
     item = ds[1]
     assert item["image"].shape == (3, 3, 64, 160) and item["image"].dtype == torch.float32
     assert item["image_raw"].shape == (3, 3, 64, 160)
@@ -68,20 +69,23 @@ def test_item_shapes_and_contents(toy: Path) -> None:
     assert float((item["image_raw"][0] - item["image_raw"][1]).abs().mean()) > 1e-3
 
 
-def test_official_heights_follow_ascending_car_ids(toy: Path) -> None:
-    ds = make(toy)
-    cars = json.loads((toy / ds.records[0].folder / "cars.json").read_text())
+def test_official_heights_follow_ascending_car_ids(world: Path) -> None:
+    ds = make(world)
+    doc = json.loads((world / ds.records[0].folder / "cars.json").read_text())
+    cars = sorted(doc["frames"][ds.records[0].frame_index]["cars"], key=lambda c: c["id"])
+    n = len(cars)
+    assert n >= 2 and [c["id"] for c in cars] == list(range(1, n + 1))
     table = ds.official_heights_table(ds.records[0])
-    np.testing.assert_allclose(table[:2], [c["height_m"] for c in cars], rtol=1e-6)
-    assert np.isnan(table[2:]).all()
+    np.testing.assert_allclose(table[:n], [c["h"] for c in cars], rtol=1e-6)
+    assert np.isnan(table[n:]).all()
     ds.set_car_heights({ds.records[0].key: table})
-    assert torch.allclose(ds[0]["car_heights_m"][:2], torch.tensor(table[:2]))
+    assert torch.allclose(ds[0]["car_heights_m"][:n], torch.tensor(table[:n]))
     assert torch.isnan(ds[1]["car_heights_m"]).all()  # frame without a table entry
 
 
-def test_flip_mirrors_images_masks_and_principal_point(toy: Path) -> None:
-    plain = make(toy, augment=NO_AUGMENT)[0]
-    flipped = make(toy, augment=AugmentConfig(flip_prob=1.0, jitter_prob=0.0))[0]
+def test_flip_mirrors_images_masks_and_principal_point(world: Path) -> None:
+    plain = make(world, augment=NO_AUGMENT)[0]
+    flipped = make(world, augment=AugmentConfig(flip_prob=1.0, jitter_prob=0.0))[0]
     assert bool(flipped["flipped"]) and not bool(plain["flipped"])
     assert torch.equal(flipped["image_raw"], plain["image_raw"].flip(-1))
     assert torch.equal(flipped["segms"], plain["segms"].flip(-1))
@@ -93,19 +97,19 @@ def test_flip_mirrors_images_masks_and_principal_point(toy: Path) -> None:
     assert torch.allclose(ray_f, ray * torch.tensor([-1.0, 1.0, 1.0]), atol=1e-5)
 
 
-def test_jitter_changes_only_the_network_input_and_is_deterministic(toy: Path) -> None:
+def test_jitter_changes_only_the_network_input_and_is_deterministic(world: Path) -> None:
     aug = AugmentConfig(flip_prob=0.0, jitter_prob=1.0)
-    a, b = make(toy, augment=aug, seed=3), make(toy, augment=aug, seed=3)
+    a, b = make(world, augment=aug, seed=3), make(world, augment=aug, seed=3)
     item_a, item_b = a[2], b[2]
     assert torch.equal(item_a["image"], item_b["image"])  # same (seed, epoch, index)
-    plain = make(toy, augment=NO_AUGMENT)[2]
+    plain = make(world, augment=NO_AUGMENT)[2]
     assert torch.equal(item_a["image_raw"], plain["image_raw"])
     assert not torch.equal(item_a["image"], item_a["image_raw"])
     a.set_epoch(1)
     assert not torch.equal(a[2]["image"], item_b["image"])
 
 
-def test_rig_ids_per_sequence_rig_or_mapping(toy: Path, tmp_path: Path) -> None:
+def test_rig_ids_per_sequence_rig_or_mapping(world: Path, tmp_path: Path) -> None:
     folder = "2011_09_26/2011_09_26_drive_0001_sync"
     assert rig_id_for(folder, "sequence") == folder
     assert rig_id_for(folder, "rig") == "2011_09_26"
@@ -118,13 +122,13 @@ def test_rig_ids_per_sequence_rig_or_mapping(toy: Path, tmp_path: Path) -> None:
     assert rig_id_for("2011_09_26/2011_09_26_drive_0002_sync", mapping=mapping) == "kitti_a"
     with pytest.raises(KeyError, match="2011_10_03"):
         rig_id_for("2011_10_03/x", mapping=mapping)
-    assert make(toy, rig_mode="rig").rig_ids == ["2011_01_01"]
+    assert make(world, rig_mode="rig").rig_ids == ["2030_01_01"]
 
 
-def test_missing_files_are_named(toy: Path, tmp_path: Path) -> None:
+def test_missing_files_are_named(world: Path, tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match="nowhere"):
         resolve_split_dir(tmp_path, "nowhere")
-    ds = make(toy, size=(160, 64))
+    ds = make(world, size=(160, 64))
     ds.mask_size = (640, 192)  # no masks at that size
     with pytest.raises(FileNotFoundError, match="heights_segms_with_road_640x192_02"):
         ds[0]
@@ -196,19 +200,19 @@ def test_fumet_synth_sequences_load_unchanged(tmp_path: Path) -> None:
     assert all(test.depth_gt_path(r).is_file() for r in test.records)
 
 
-def test_mixed_kitti_and_cityscapes(toy: Path, tmp_path: Path) -> None:
+def test_mixed_kitti_and_cityscapes(world: Path, tmp_path: Path) -> None:
     from fumet.config import TrainConfig
     from fumet.data.mixed import MixedFrameDataset
     from fumet.lsp_client import official_car_heights
     from fumet.train import make_dataset
 
     write_cityscapes_fixture(tmp_path / "cs")
-    cfg = TrainConfig(data_path=str(toy), split="toy", out=str(tmp_path), lsp="npz", width=192, height=64,
+    cfg = TrainConfig(data_path=str(world), split="synth", out=str(tmp_path), lsp="npz", width=192, height=64,
                       mix=[f"cityscapes:{tmp_path / 'cs'}:cs"])  # fmt: skip
     ds = make_dataset(cfg, "train", NO_AUGMENT)
     assert isinstance(ds, MixedFrameDataset) and len(ds) == 5
-    assert ds.rig_ids == [*make(toy).rig_ids, "cityscapes"]
-    ds.parts[0].mask_size = FULL_SIZE  # the toy masks are stored at full size; Cityscapes' at 512x192
+    assert ds.rig_ids == [*make(world).rig_ids, "cityscapes"]
+    ds.parts[0].mask_size = FULL_SIZE  # the world's masks are stored at full size; Cityscapes' at 512x192
     ds.set_car_heights(official_car_heights(ds))
     last = ds[4]
     assert last["image"].shape == (3, 3, 64, 192) and int(last["index"]) == 4

@@ -133,3 +133,45 @@ def test_loss_weights_total() -> None:
         rec=one, smooth=one, cam=torch.tensor(10.0), aux=torch.tensor(2.0), lam_cam=0.5, lam_aux=0.5
     )
     assert math.isclose(total.item(), 0.01 * 0.5 * 10 + 1.0 * 0.5 * 2 + 1 + 1, rel_tol=1e-6)
+
+
+def test_aux_official_normalisation_divides_by_frames_holding_cars() -> None:
+    H, W, fy = 20, 30, 100.0
+    K = torch.tensor([[100.0, 0, 15], [0, fy, 10], [0, 0, 1]])
+    masks = torch.zeros(3, 2, H, W, dtype=torch.bool)
+    masks[0, 0, 5:15, 2:10] = True  # frame 0: two cars
+    masks[0, 1, 2:6, 20:25] = True
+    masks[1, 0, 4:8, 3:9] = True  # frame 1: one car; frame 2: none
+    depth = torch.full((3, 1, H, W), 8.0)
+    lsp = torch.full((3, 2), 1.7)
+    cars = L.aux_height_loss(depth, K, masks, lsp, normalisation="cars")
+    official = L.aux_height_loss(depth, K, masks, lsp)  # the default is the official code's
+    assert math.isclose(official.item(), cars.item() / 2, rel_tol=1e-6)  # two frames hold cars
+    with pytest.raises(ValueError, match="normalisation"):
+        L.aux_height_loss(depth, K, masks, lsp, normalisation="frames")
+
+
+def test_identity_excluded_pixels_always_take_the_warped_error() -> None:
+    gen = torch.Generator().manual_seed(2)
+    target = torch.rand(1, 3, 8, 8, generator=gen)
+    source = target.clone()  # the identity candidate is perfect everywhere ...
+    warped = 1 - target  # ... and the warp is wrong
+    road = torch.zeros(1, 1, 8, 8, dtype=torch.bool)
+    road[..., 4:, :] = True
+    loss_masked, mask = L.min_reprojection_loss(target, [warped], [source], generator=gen)
+    loss_road, mask_road = L.min_reprojection_loss(
+        target, [warped], [source], generator=gen, identity_excluded=road
+    )
+    assert not mask.any()  # identity wins everywhere: every pixel is auto-masked
+    assert mask_road[road].all() and not mask_road[~road].any()
+    warped_err = L.reprojection_loss(warped, target)
+    assert math.isclose(loss_road.item(), warped_err[road].sum().item() / 64, rel_tol=1e-3, abs_tol=1e-4)
+    assert loss_masked.item() < 1e-3 < loss_road.item()
+
+
+def test_ssim_weight_reaches_the_minimum_reprojection() -> None:
+    gen = torch.Generator().manual_seed(3)
+    target, warped = torch.rand(2, 3, 8, 8, generator=gen)
+    l1 = (target - warped).abs().mean()
+    loss, _ = L.min_reprojection_loss(target[None], [warped[None]], automask=False, ssim_weight=0.0)
+    assert math.isclose(loss.item(), l1.item(), rel_tol=1e-6)

@@ -1,11 +1,11 @@
-"""fumet-train end to end on the tiny toy world (CPU): two epochs, exact resume, camera-height modes,
+"""fumet-train end to end on a tiny fumet-synth world (CPU): two epochs, exact resume, camera-height modes,
 fumet-eval on the result, and a two-process gloo torchrun whose ranks agree on H*.
 
 The Monodepth2 ResNet-18 runs check the loop, logs, checkpoints and exact resume. A freshly initialised
 network has no usable geometry (its road heights are noise), so the tests that need camera-height
-samples on every frame plug in ``OracleDepthNet``: the toy world's rendered depth times one learnable
+samples on every frame plug in ``OracleDepthNet``: the world's rendered depth times one learnable
 unknown scale, i.e. a perfect but scale-ambiguous depth network. With it the trainer must recover the
-toy camera height (1.65 m) from the cars alone.
+world's camera height (1.65 m) from the cars alone.
 """
 
 from __future__ import annotations
@@ -25,15 +25,16 @@ from torch import nn
 
 from fumet.config import TrainConfig
 from fumet.data import NO_AUGMENT, KittiRawDataset, resolve_split_dir
-from fumet.data.toy import write_toy_dataset
 from fumet.evaluate import run_eval
 from fumet.networks import DepthNet, register_depth_net
 from fumet.train import build_parser, config_from_args, train
 
+from .conftest import write_world
+
 SIZE = (192, 64)
 TOY_CAMERA_HEIGHT_M = 1.65
 TIMING_KEYS = {"step_s_mean", "step_s_median", "epoch_s"}
-ORACLE = {"encoder": "toy_oracle", "pose_encoder": "resnet18", "flip_prob": 0.0, "jitter_prob": 0.0}
+ORACLE = {"encoder": "world_oracle", "pose_encoder": "resnet18", "flip_prob": 0.0, "jitter_prob": 0.0}
 
 
 def image_key(image: torch.Tensor) -> bytes:
@@ -41,7 +42,7 @@ def image_key(image: torch.Tensor) -> bytes:
 
 
 class OracleDepthNet(DepthNet):
-    """Test double: the rendered depth of a toy frame (looked up by its pixels) times ``exp(log_scale)``.
+    """Test double: the rendered depth of a world frame (looked up by its pixels) times ``exp(log_scale)``.
 
     A perfect depth network up to one unknown scale (initially 1/5); ``log_scale`` is trainable.
     """
@@ -50,16 +51,17 @@ class OracleDepthNet(DepthNet):
         super().__init__()
         self.scales = tuple(scales)
         self.log_scale = nn.Parameter(torch.tensor(float(np.log(0.2))))
-        ds = KittiRawDataset.from_split(
-            Path(data_path), resolve_split_dir(Path(data_path), "toy"), "test", size=SIZE,
-            augment=NO_AUGMENT, frame_offsets=(0,), require_masks=False,
-        )  # fmt: skip
         self.table = {}
-        for i, record in enumerate(ds.records):
-            depth = torch.from_numpy(np.load(ds.depth_gt_path(record)))
-            self.table[image_key(ds[i]["image"][0])] = torch.where(
-                depth > 0, depth, torch.full_like(depth, 80.0)
-            )
+        for part in ("train", "val", "test"):
+            ds = KittiRawDataset.from_split(
+                Path(data_path), resolve_split_dir(Path(data_path), "synth"), part, size=SIZE,
+                augment=NO_AUGMENT, frame_offsets=(0,), require_masks=False,
+            )  # fmt: skip
+            for i, record in enumerate(ds.records):
+                depth = torch.from_numpy(np.load(ds.depth_gt_path(record)))
+                self.table[image_key(ds[i]["image"][0])] = torch.where(
+                    depth > 0, depth, torch.full_like(depth, 80.0)
+                )
 
     def forward(self, image: torch.Tensor) -> dict[tuple[str, int], torch.Tensor]:
         depth = torch.stack([self.table[image_key(im)] for im in image]).unsqueeze(1).to(image.device)
@@ -69,28 +71,29 @@ class OracleDepthNet(DepthNet):
 
 
 def register_oracle(data_path: Path) -> None:
-    register_depth_net("toy_oracle", lambda pretrained=None, **kw: OracleDepthNet(str(data_path), **kw))
+    register_depth_net("world_oracle", lambda pretrained=None, **kw: OracleDepthNet(str(data_path), **kw))
 
 
 @pytest.fixture(scope="module")
-def toy(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    # Two drives of six frames: four training frames (frames 1 and 3 of each drive).
-    return write_toy_dataset(tmp_path_factory.mktemp("toy"), n_sequences=2, n_frames=6, size=SIZE)
+def world(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    # Two drives of six frames: four training frames (frames 1 and 2 of each drive).
+    return write_world(tmp_path_factory.mktemp("world"), sequences=2, frames=6, size=SIZE, heights="1.65")
 
 
-def config(toy: Path, out: Path, **overrides) -> TrainConfig:
+def config(world: Path, out: Path, **overrides) -> TrainConfig:
     values = dict(
-        data_path=str(toy), split="toy", lsp="npz", out=str(out), width=SIZE[0], height=SIZE[1],
+        data_path=str(world), split="synth", lsp="npz", out=str(out), width=SIZE[0], height=SIZE[1],
         encoder="resnet18", batch_size=2, num_workers=0, epochs=2, log_every=0, device="cpu",
+        first_update_epoch=0,  # H* from epoch 1 on (the official default 1 is tested on its own)
     )  # fmt: skip
     values.update(overrides)
     return TrainConfig(**values)
 
 
 @pytest.fixture(scope="module")
-def full_run(toy: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
+def full_run(world: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
     out = tmp_path_factory.mktemp("run_full")
-    result = train(config(toy, out))
+    result = train(config(world, out))
     return {"out": out, **result}
 
 
@@ -107,8 +110,8 @@ def test_two_epochs_log_and_checkpoint(full_run: dict) -> None:
     assert first["camera_height_m"], "no camera-height sample in epoch 1"
     assert first["camera_height_m"] == first["epoch_median_m"]
     assert set(first["samples"]) <= {
-        "2011_01_01/2011_01_01_drive_0001_sync",
-        "2011_01_01/2011_01_01_drive_0002_sync",
+        "2030_01_01/2030_01_01_drive_0001_sync",
+        "2030_01_01/2030_01_01_drive_0002_sync",
     }
     assert first["cam"] == 0.0 and first["lam_cam"] == 0.0 and second["lam_cam"] > 0
     assert second["cam"] > 0  # L_cam is on once H* exists
@@ -124,10 +127,22 @@ def test_two_epochs_log_and_checkpoint(full_run: dict) -> None:
 
 
 @pytest.fixture(scope="module")
-def oracle_run(toy: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
-    register_oracle(toy)
+def oracle_run(world: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
+    register_oracle(world)
     out = tmp_path_factory.mktemp("run_oracle")
-    return {"out": out, **train(config(toy, out, epochs=1, **ORACLE))}
+    return {"out": out, **train(config(world, out, epochs=1, **ORACLE))}
+
+
+def test_official_first_update_epoch_discards_the_first_epochs_samples(world: Path, tmp_path: Path) -> None:
+    register_oracle(world)
+    result = train(config(world, tmp_path, epochs=2, first_update_epoch=1, **ORACLE))
+    first, second = result["history"]
+    assert first["samples_discarded"] and first["camera_height_m"] == {} and first["samples"]
+    assert not second["samples_discarded"]
+    # The first H* is epoch 2's median alone (eq. 6 over the epochs that count).
+    assert second["camera_height_m"] == second["epoch_median_m"]
+    for height in second["camera_height_m"].values():
+        assert height == pytest.approx(TOY_CAMERA_HEIGHT_M, rel=0.05)
 
 
 def test_camera_height_recovered_from_scale_ambiguous_depth(oracle_run: dict) -> None:
@@ -138,20 +153,20 @@ def test_camera_height_recovered_from_scale_ambiguous_depth(oracle_run: dict) ->
         assert height == pytest.approx(TOY_CAMERA_HEIGHT_M, rel=0.05), rig
 
 
-def test_resume_is_exact(toy: Path, full_run: dict, tmp_path: Path) -> None:
-    train(config(toy, tmp_path, epochs=1))
-    resumed = train(config(toy, tmp_path, epochs=2), resume=True)
+def test_resume_is_exact(world: Path, full_run: dict, tmp_path: Path) -> None:
+    train(config(world, tmp_path, epochs=1))
+    resumed = train(config(world, tmp_path, epochs=2), resume=True)
     assert [without_timing(r) for r in resumed["history"]] == [without_timing(r) for r in full_run["history"]]
     a = torch.load(full_run["out"] / "last.pt", weights_only=False)
     b = torch.load(tmp_path / "last.pt", weights_only=False)
     assert a["bank"] == b["bank"]
     assert all(torch.equal(a["depth"][k], b["depth"][k]) for k in a["depth"])
     with pytest.raises(ValueError, match="lr"):
-        train(config(toy, tmp_path, epochs=3, lr=1e-3), resume=True)
+        train(config(world, tmp_path, epochs=3, lr=1e-3), resume=True)
 
 
-def test_offline_mode_keeps_a_given_height(toy: Path, oracle_run: dict, tmp_path: Path) -> None:
-    cfg = config(toy, tmp_path, epochs=1, camera_height_mode="offline", initial_camera_height="1.5",
+def test_offline_mode_keeps_a_given_height(world: Path, oracle_run: dict, tmp_path: Path) -> None:
+    cfg = config(world, tmp_path, epochs=1, camera_height_mode="offline", initial_camera_height="1.5",
                  max_steps_per_epoch=1, **ORACLE)  # fmt: skip
     record = train(cfg)["history"][0]
     assert set(record["camera_height_m"].values()) == {1.5}  # fixed: never updated
@@ -159,14 +174,14 @@ def test_offline_mode_keeps_a_given_height(toy: Path, oracle_run: dict, tmp_path
     assert all(m != 1.5 for m in record["epoch_median_m"].values())
 
 
-def test_plain_monodepth2_run_has_no_metric_terms(toy: Path, tmp_path: Path) -> None:
-    record = train(config(toy, tmp_path, epochs=1, alpha=0.0, beta=0.0, max_steps_per_epoch=1))["history"][0]
+def test_plain_monodepth2_run_has_no_metric_terms(world: Path, tmp_path: Path) -> None:
+    record = train(config(world, tmp_path, epochs=1, alpha=0.0, beta=0.0, max_steps_per_epoch=1))["history"][0]
     assert record["aux"] == 0.0 and record["cam"] == 0.0 and record["frames_with_scale"] == 0
     assert record["camera_height_m"] == {} and record["rec"] > 0
 
 
-def test_fine_tune_estimates_before_training(toy: Path, oracle_run: dict, tmp_path: Path) -> None:
-    cfg = config(toy, tmp_path, epochs=1, camera_height_mode="fine-tune", max_steps_per_epoch=1,
+def test_fine_tune_estimates_before_training(world: Path, oracle_run: dict, tmp_path: Path) -> None:
+    cfg = config(world, tmp_path, epochs=1, camera_height_mode="fine-tune", max_steps_per_epoch=1,
                  init_checkpoint=str(oracle_run["out"] / "last.pt"), **ORACLE)  # fmt: skip
     result = train(cfg)
     log = (tmp_path / "train.log").read_text()
@@ -181,15 +196,17 @@ def test_fine_tune_estimates_before_training(toy: Path, oracle_run: dict, tmp_pa
         assert height == pytest.approx(TOY_CAMERA_HEIGHT_M, rel=0.05)
 
 
-def test_eval_on_the_trained_checkpoint(toy: Path, full_run: dict, tmp_path: Path) -> None:
+def test_eval_on_the_trained_checkpoint(world: Path, full_run: dict, tmp_path: Path) -> None:
     ckpt = str(full_run["out"] / "last.pt")
-    argv = ["--data-path", str(toy), "--checkpoint", ckpt, "--split", "toy", "--out", str(tmp_path)]
+    argv = ["--data-path", str(world), "--checkpoint", ckpt, "--split", "synth", "--out", str(tmp_path)]
+    n_test = len((world / "splits/synth/test_files.txt").read_text().splitlines())
+    assert n_test >= 1
     summary = run_eval(argv)
-    assert summary["n_images"] == 8 and summary["crop"] == "none"
+    assert summary["n_images"] == n_test and summary["crop"] == "none"
     for key in ("raw", "median_scaled"):
         assert set(summary[key]) == {"abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3", "abs_m"}
     assert summary["median_scaled"]["abs_rel"] <= summary["raw"]["abs_rel"] + 1e-9
-    assert json.loads((tmp_path / "eval.json").read_text())["n_images"] == 8
+    assert json.loads((tmp_path / "eval.json").read_text())["n_images"] == n_test
     assert "| per-image median |" in (tmp_path / "eval.md").read_text()
 
 
@@ -228,25 +245,25 @@ main(sys.argv[1:])
 """
 
 
-def test_torchrun_two_ranks_agree_on_camera_height(toy: Path, tmp_path: Path) -> None:
+def test_torchrun_two_ranks_agree_on_camera_height(world: Path, tmp_path: Path) -> None:
     out = tmp_path / "ddp"
     script = tmp_path / "ddp_train.py"
-    script.write_text(DDP_SCRIPT.format(tests=str(Path(__file__).resolve().parent), data=str(toy)))
+    script.write_text(DDP_SCRIPT.format(tests=str(Path(__file__).resolve().parent), data=str(world)))
     cmd = [
         sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
-        "--master_port", str(free_port()), str(script), "--data-path", str(toy), "--split", "toy",
+        "--master_port", str(free_port()), str(script), "--data-path", str(world), "--split", "synth",
         "--lsp", "npz", "--out", str(out), "--width", str(SIZE[0]), "--height", str(SIZE[1]),
-        "--encoder", "toy_oracle", "--pose-encoder", "resnet18", "--flip-prob", "0", "--jitter-prob", "0",
+        "--encoder", "world_oracle", "--pose-encoder", "resnet18", "--flip-prob", "0", "--jitter-prob", "0",
         "--batch-size", "1", "--num-workers", "0", "--epochs", "1", "--max-steps-per-epoch", "1",
-        "--rig-mode", "rig", "--device", "cpu", "--log-every", "0",
+        "--rig-mode", "rig", "--device", "cpu", "--log-every", "0", "--first-update-epoch", "0",
     ]  # fmt: skip
     env = {**os.environ, "OMP_NUM_THREADS": "1", "NO_ALBUMENTATIONS_UPDATE": "1", "HF_HUB_OFFLINE": "1"}
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=400)
     assert proc.returncode == 0, proc.stderr[-3000:]
     ranks = [json.loads((out / f"bank_rank{r}.jsonl").read_text().splitlines()[-1]) for r in (0, 1)]
     assert ranks[0]["camera_height_m"] == ranks[1]["camera_height_m"]
-    local = [ranks[r]["local_samples"]["2011_01_01"] for r in (0, 1)]
+    local = [ranks[r]["local_samples"]["2030_01_01"] for r in (0, 1)]
     assert [len(x) for x in local] == [1, 1] and local[0] != local[1]  # one different frame per rank
     single_process_median = float(np.median(local[0] + local[1]))
-    assert ranks[0]["camera_height_m"]["2011_01_01"] == pytest.approx(single_process_median, rel=1e-12)
+    assert ranks[0]["camera_height_m"]["2030_01_01"] == pytest.approx(single_process_median, rel=1e-12)
     assert json.loads((out / "metrics.jsonl").read_text())["frames"] == 2

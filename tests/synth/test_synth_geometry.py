@@ -158,3 +158,66 @@ def test_sequences_have_parked_cars_and_frames_without_cars(fumet_dir: Path) -> 
                 assert fr["cars"] == []
     assert max(counts) >= 2 and min(counts) == 0
     assert ROAD_HALF_M > LANE_HALF_M
+
+
+@pytest.mark.parametrize("factor", [2, 3])
+def test_supersampled_camera_tiles_each_pixel_with_its_sub_rays(factor: int) -> None:
+    from synth.scene import supersampled_camera
+
+    K = kitti_intrinsics(64, 32)
+    cam = Camera.on_road(K, 64, 32, 0.0, 0.0, 1.5, 0.1, 0.02)
+    fine = supersampled_camera(cam, factor)
+    assert (fine.width_px, fine.height_px) == (64 * factor, 32 * factor)
+    coarse_rays = cam.pixel_rays()
+    sub = fine.pixel_rays().reshape(32, factor, 64, factor, 3)
+    # Rays are affine in (u, v): the mean of a block's sub-rays is the pixel-centre ray, and the
+    # block spans exactly one pixel (corner sub-rays half a sub-pixel inside the pixel's edges).
+    np.testing.assert_allclose(sub.mean(axis=(1, 3)), coarse_rays, atol=1e-12)
+    du_px = (sub[:, 0, :, -1, 0] - sub[:, 0, :, 0, 0]) * K[0, 0]
+    np.testing.assert_allclose(du_px, (factor - 1) / factor, atol=1e-9)
+    with pytest.raises(ValueError, match="factor"):
+        supersampled_camera(cam, 0)
+
+
+def test_supersampling_changes_colour_only() -> None:
+    world = make_world(np.random.default_rng(4), -20.0, 120.0, seed=3)
+    K = kitti_intrinsics(160, 48)
+    x, z = world.road.point(0.0, LANE_HALF_M)
+    cam = Camera.on_road(K, 160, 48, x, z, 1.6, float(world.road.heading(0.0)), 0.01)
+    cx, cz = world.road.point(12.0, LANE_HALF_M)
+    car = PlacedCar(catalogue()[0], catalogue()[0].palette[0], cx, cz, float(world.road.heading(12.0)), 1)
+    plain, smooth = render_scene(world, [car], cam), render_scene(world, [car], cam, supersample=2)
+    np.testing.assert_array_equal(plain.depth, smooth.depth)
+    np.testing.assert_array_equal(plain.road_mask, smooth.road_mask)
+    np.testing.assert_array_equal(plain.visible, smooth.visible)
+    assert smooth.image.shape == plain.image.shape and not np.array_equal(smooth.image, plain.image)
+    diff = np.abs(smooth.image.astype(int) - plain.image.astype(int))
+    assert diff.mean() < 8  # the same scene, filtered
+    # Fine texture averages out: less pixel-to-pixel variation on the road.
+    road = plain.road_mask[:, 1:] & plain.road_mask[:, :-1]
+
+    def grad(img: np.ndarray) -> float:
+        return float(np.abs(np.diff(img.astype(float).mean(-1), axis=1))[road].mean())
+
+    assert grad(smooth.image) < grad(plain.image)
+
+
+def test_test_frames_span_every_sequence_and_never_touch_training() -> None:
+    from synth.fumet_synth import frame_parts, plan_sequences, split_lines
+
+    plans = plan_sequences(3, 240, 0, [1.4, 1.9])
+    parts = frame_parts(240)
+    assert parts.count("test") == 48 and parts.count("val") == 24
+    lines = split_lines(plans)
+    by_part = {k: {(ln.split()[0], int(ln.split()[1])) for ln in v} for k, v in lines.items()}
+    assert not by_part["train"] & by_part["test"]
+    for folder, f in by_part["train"]:
+        assert (folder, f - 1) not in by_part["test"] and (folder, f + 1) not in by_part["test"]
+    for p in plans:
+        test_frames = sorted(f for folder, f in by_part["test"] if folder == f"{p.date}/{p.drive}")
+        assert test_frames[0] < 60 and test_frames[-1] > 180  # spread over the whole sequence
+    no_cars = {p.index: dict.fromkeys(range(240), 0) for p in plans}
+    assert split_lines(plans, no_cars)["test"] == []
+    assert split_lines(plans, no_cars, test_without_cars=True)["test"] == lines["test"]
+    short = frame_parts(12)
+    assert short == ["train"] * 8 + ["test"] * 2 + ["val"] * 2

@@ -1,0 +1,770 @@
+"""The FUMET proof: metric depth from plain driving video, end to end, on a world a network can learn.
+
+    python -m benchmarks.fumet_proof --out DIR             # the full proof (CPU: at most ~90 min)
+    python -m benchmarks.fumet_proof --out DIR --device cuda --preset gpu
+    make proof
+
+Route: **an encoder and decoder pretrained without metric scale on a separate world**, the stand-in
+for the paper's ImageNet weights (no download is possible here, and a from-scratch Monodepth2 does
+not learn in the steps two CPU cores buy in 90 minutes; see the README). Steps, each through the
+project's real CLIs and reused when its output is already there:
+
+1. ``fumet-synth`` renders two anti-aliased worlds: the *pretraining world* (its own seed, roads,
+   cars and camera heights) and the *proof world* (>= 6 sequences, 3 camera heights).
+2. ``fumet-pretrain`` trains a Monodepth2 depth network on the pretraining world with a
+   scale-invariant log loss whose geometric mean is pinned to 1: it learns scene shape, never the
+   metre. Its encoder also initialises the pose network.
+3. An LSP is trained (``lsp-synth`` -> ``lsp-train`` -> ``lsp-export``) unless ``--lsp-model`` is
+   given, and ``lsp-serve`` serves it on loopback.
+4. From the same initialisation and seed, ``fumet-train`` trains (a) plain Monodepth2 (alpha = beta
+   = 0, auto-masking on every pixel) and (b) FUMET with the official defaults, car heights from the
+   service over HTTP. On CPU the two runs share the cores, one thread each.
+5. ``fumet-eval`` scores both on the proof world's held-out test frames (chunks across every
+   sequence, all with cars, never trained on) without and with per-image median scaling; the
+   benchmark scores two trivial predictions the same way: a constant depth, and the per-pixel mean
+   depth of the training frames.
+6. The oracle: H* from the exact depth of the training frames (divided by a constant) through the
+   same Silhouette Projector, filter and bank, with the LSP's and with the true car heights.
+
+Writes ``DIR/fumet_proof.json``, ``DIR/fumet_proof.md`` and ``DIR/h_star.png``; checkpoints stay in
+``DIR/runs``. ``fumet-eval --data-path DIR/world --checkpoint <checkpoint> --split synth --part test``
+reproduces the JSON's AbsRel figures. ``--report reports/fumet_proof`` also copies the report.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import shutil
+import subprocess
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from benchmarks.common import LspService, child_env, cli, machine_description, md_table, write_report
+from benchmarks.pipeline import (
+    LspSpec,
+    WorldSpec,
+    camera_height_rows,
+    evaluate_depth,
+    fumet_history,
+    make_lsp,
+    make_world,
+    true_camera_heights,
+)
+from fumet.data.splits import read_split_lines, resolve_split_dir
+from fumet.depth_metrics import evaluate_image, summarise
+from lsp.cli import configure_logging
+
+log = logging.getLogger("benchmarks.fumet_proof")
+
+# Targets (issue "FUMET converges").
+BASELINE_ABS_REL_MAX = 0.15
+H_STAR_TOLERANCE = 0.05
+H_STAR_AIM = 0.02
+RAW_OVER_MEDIAN_MAX = 1.10
+FUMET_VS_BASELINE_MAX = 1.05
+
+
+@dataclass
+class TrainSpec:
+    """Settings shared by the baseline and the FUMET run."""
+
+    epochs: int = 6
+    batch_size: int = 4
+    lr: float = 1e-4
+    lr_step_epochs: int = 5
+    lr_gamma: float = 0.1
+    tau_mid: int = 3
+    encoder: str = "resnet18"
+    seed: int = 0
+    max_steps_per_epoch: int | None = None
+
+
+@dataclass
+class PretrainSpec:
+    steps: int = 900
+    batch_size: int = 8
+    lr: float = 2e-4
+
+
+@dataclass
+class ProofSpec:
+    """One proof configuration (a preset, optionally overridden from the command line)."""
+
+    world: WorldSpec
+    pretrain_world: WorldSpec
+    pretrain: PretrainSpec = field(default_factory=PretrainSpec)
+    lsp: LspSpec = field(default_factory=LspSpec)
+    train: TrainSpec = field(default_factory=TrainSpec)
+
+
+def _world(
+    width: int, height: int, sequences: int, frames: int, heights: tuple[float, ...], seed: int
+) -> WorldSpec:
+    return WorldSpec(
+        sequences=sequences, frames=frames, width=width, height=height, camera_heights_m=heights, seed=seed
+    )
+
+
+PROOF_HEIGHTS_M = (1.40, 1.65, 1.90)
+PRETRAIN_HEIGHTS_M = (1.30, 1.55, 1.75, 2.00)
+
+PRESETS: dict[str, ProofSpec] = {
+    # 2 CPU cores, at most ~90 minutes.
+    "cpu": ProofSpec(
+        world=_world(320, 96, 6, 240, PROOF_HEIGHTS_M, 7),
+        pretrain_world=_world(320, 96, 4, 200, PRETRAIN_HEIGHTS_M, 1000),
+        pretrain=PretrainSpec(steps=900, batch_size=8, lr=2e-4),
+        lsp=LspSpec(images=1500, image_size=96, epochs=6, batch_size=32),
+        train=TrainSpec(epochs=6, batch_size=4, lr=1e-4, lr_step_epochs=5, tau_mid=3),
+    ),
+    # One GPU (H100 class), sized for under 10 minutes at 640x192.
+    "gpu": ProofSpec(
+        world=_world(640, 192, 8, 400, PROOF_HEIGHTS_M, 7),
+        pretrain_world=_world(640, 192, 6, 300, PRETRAIN_HEIGHTS_M, 1000),
+        pretrain=PretrainSpec(steps=3000, batch_size=12, lr=2e-4),
+        lsp=LspSpec(images=5000, image_size=160, epochs=8, batch_size=64),
+        train=TrainSpec(epochs=12, batch_size=12, lr=1e-4, lr_step_epochs=10, tau_mid=5),
+    ),
+    # Seconds: the test suite's end-to-end check of the plumbing (learns nothing).
+    "smoke": ProofSpec(
+        world=_world(128, 64, 3, 16, PROOF_HEIGHTS_M, 7),
+        pretrain_world=_world(128, 64, 2, 12, PRETRAIN_HEIGHTS_M, 1000),
+        pretrain=PretrainSpec(steps=2, batch_size=2, lr=2e-4),
+        lsp=LspSpec(images=24, image_size=32, epochs=1, batch_size=8),
+        train=TrainSpec(epochs=2, batch_size=2, lr=1e-4, lr_step_epochs=5, tau_mid=1, max_steps_per_epoch=2),
+    ),
+}
+
+
+# --- steps ---------------------------------------------------------------------------------------
+
+
+def run_pretrain(world: Path, out: Path, spec: ProofSpec, device: str, logs: Path) -> Path:
+    """``fumet-pretrain`` on the pretraining world unless ``out/depth.pt`` exists; returns ``out``."""
+    if (out / "depth.pt").is_file() and (out / "encoder.pth").is_file():
+        log.info("reusing pretrained depth network %s", out)
+        return out
+    argv = [*cli("fumet-pretrain"), "--data-path", str(world), "--split", "synth", "--out", str(out)]
+    argv += [
+        "--encoder",
+        spec.train.encoder,
+        "--width",
+        str(spec.world.width),
+        "--height",
+        str(spec.world.height),
+    ]
+    argv += ["--steps", str(spec.pretrain.steps), "--batch-size", str(spec.pretrain.batch_size)]
+    argv += ["--lr", str(spec.pretrain.lr), "--device", device]
+    if (out / "last.pt").is_file():
+        argv.append("--resume")
+    _run(argv, logs / "fumet-pretrain.log")
+    return out
+
+
+def _run(argv: list[str], log_file: Path, threads: int | None = None) -> None:
+    log.info("$ %s  (log %s)", " ".join(argv), log_file)
+    log_file.parent.mkdir(parents=True, exist_ok=True)
+    with log_file.open("wb") as fh:
+        rc = subprocess.call(argv, stdout=fh, stderr=subprocess.STDOUT, env=child_env(threads))
+    if rc != 0:
+        tail = log_file.read_text(errors="replace")[-3000:]
+        raise RuntimeError(f"{argv[0]} failed with exit code {rc}; last output:\n{tail}")
+
+
+def train_argv(
+    world: Path, out: Path, lsp: str, spec: ProofSpec, pretrained: Path, device: str, fumet: bool
+) -> list[str]:
+    """``fumet-train`` arguments of one proof run (baseline: ``fumet`` False)."""
+    t = spec.train
+    argv = [
+        *cli("fumet-train"),
+        "--data-path",
+        str(world),
+        "--split",
+        "synth",
+        "--lsp",
+        lsp,
+        "--out",
+        str(out),
+    ]
+    argv += ["--encoder", t.encoder, "--width", str(spec.world.width), "--height", str(spec.world.height)]
+    argv += ["--epochs", str(t.epochs), "--batch-size", str(t.batch_size), "--lr", str(t.lr)]
+    argv += [
+        "--lr-step-epochs",
+        str(t.lr_step_epochs),
+        "--lr-gamma",
+        str(t.lr_gamma),
+        "--tau-mid",
+        str(t.tau_mid),
+    ]
+    argv += ["--seed", str(t.seed), "--num-workers", "0", "--log-every", "0", "--device", device]
+    argv += ["--init-depth", str(pretrained / "depth.pt"), "--pretrained", str(pretrained / "encoder.pth")]
+    if t.max_steps_per_epoch is not None:
+        argv += ["--max-steps-per-epoch", str(t.max_steps_per_epoch)]
+    if not fumet:
+        argv += ["--alpha", "0", "--beta", "0", "--road-masking"]  # plain Monodepth2 losses
+    return argv
+
+
+def _finished(run: Path, epochs: int) -> bool:
+    metrics = run / "metrics.jsonl"
+    return (
+        (run / "last.pt").is_file() and metrics.is_file() and len(metrics.read_text().splitlines()) >= epochs
+    )
+
+
+def train_runs(
+    jobs: dict[str, list[str]], runs: Path, logs: Path, epochs: int, parallel: bool
+) -> dict[str, float]:
+    """Run the ``fumet-train`` jobs (in parallel with one thread each, or one after the other).
+
+    A run folder holding a finished run is reused; one holding a partial run resumes from its
+    ``last.pt``. Returns each job's wall seconds.
+    """
+    seconds: dict[str, float] = {}
+    todo = {}
+    for name, argv in jobs.items():
+        run = runs / name
+        if _finished(run, epochs):
+            log.info("reusing finished run %s", run)
+            seconds[name] = 0.0
+            continue
+        if (run / "last.pt").is_file():
+            argv = [*argv, "--resume"]
+        todo[name] = argv
+    if parallel and len(todo) > 1:
+        t0 = time.perf_counter()
+        procs = {}
+        for name, argv in todo.items():
+            log.info("$ %s  (log %s)", " ".join(argv), logs / f"fumet-train-{name}.log")
+            fh = (logs / f"fumet-train-{name}.log").open("wb")
+            procs[name] = (
+                subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, env=child_env(1)),
+                fh,
+                t0,
+            )
+        for name, (proc, fh, start) in procs.items():
+            rc = proc.wait()
+            fh.close()
+            seconds[name] = time.perf_counter() - start
+            if rc != 0:
+                for other, (p, _, _) in procs.items():
+                    if other != name and p.poll() is None:
+                        p.terminate()
+                tail = (logs / f"fumet-train-{name}.log").read_text(errors="replace")[-3000:]
+                raise RuntimeError(f"fumet-train {name} failed with exit code {rc}; last output:\n{tail}")
+    else:
+        for name, argv in todo.items():
+            t0 = time.perf_counter()
+            _run(argv, logs / f"fumet-train-{name}.log")
+            seconds[name] = time.perf_counter() - t0
+    return seconds
+
+
+def split_records(world: Path, part: str) -> list[tuple[str, int]]:
+    """(sequence folder, frame) of every line of the world's ``synth`` split part."""
+    lines = read_split_lines(resolve_split_dir(world, "synth"), part)
+    return [(line[0], int(line[1])) for line in lines]
+
+
+def _gt(world: Path, folder: str, frame: int) -> np.ndarray:
+    return np.load(world / folder / "depth_gt_02" / f"{frame:010d}.npy").astype(np.float32)
+
+
+def trivial_baselines(world: Path, max_depth_m: float = 80.0) -> dict[str, Any]:
+    """Median-scaled metrics on the test frames of two predictions that know nothing of the image.
+
+    ``constant``: the same depth everywhere (after median scaling every constant scores the
+    same). ``mean_depth``: each pixel's mean true depth over the training frames (pixels with
+    ground truth in (0, max] m), the best an image-blind predictor can learn.
+    """
+    train = split_records(world, "train")
+    total = count = None
+    for folder, frame in train:
+        gt = _gt(world, folder, frame)
+        ok = (gt > 1e-3) & (gt <= max_depth_m)
+        total = np.where(ok, gt, 0.0) if total is None else total + np.where(ok, gt, 0.0)
+        count = ok.astype(np.int64) if count is None else count + ok
+    assert total is not None and count is not None
+    mean_map = np.where(count > 0, total / np.maximum(count, 1), max_depth_m).astype(np.float32)
+    out: dict[str, Any] = {}
+    for name, pred_of in (
+        ("constant", lambda gt: np.full_like(gt, 10.0)),
+        ("mean_depth", lambda gt: mean_map),
+    ):
+        results = []
+        for folder, frame in split_records(world, "test"):
+            gt = _gt(world, folder, frame)
+            res = evaluate_image(gt, pred_of(gt))
+            if res is not None:
+                results.append(res)
+        summary = summarise(results)
+        out[name] = {
+            "abs_rel_median": summary["median_scaled"]["abs_rel"],
+            "metrics": summary["median_scaled"],
+        }
+    return out
+
+
+def oracle(world: Path, run: Path, lsp_url: str, truth: dict[str, float]) -> dict[str, Any]:
+    """H* from the exact depth of the training frames, with the LSP's and the true car heights."""
+    from benchmarks.fumet_synthetic import load_training_frames, oracle_geometry
+    from fumet.config import TrainConfig
+    from fumet.lsp_client import make_predictor
+
+    cfg = TrainConfig.load(run / "config.json")
+    cfg.data_path = str(world)
+    predictor = make_predictor(lsp_url, cache_dir=run / "lsp_cache")
+    assert predictor is not None
+    frames = load_training_frames(cfg, predictor)
+    result = oracle_geometry(frames, cfg, truth)
+    return {"rows": result["rows"], "depth_divisor": result["depth_divisor"]}
+
+
+def plot_h_star(history: list[dict[str, Any]], truth: dict[str, float], path: Path) -> Path:
+    """PNG of every rig's H* after each epoch against its true camera height."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.0, 4.2), dpi=110)
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i, (rig, true_m) in enumerate(sorted(truth.items())):
+        c = colours[i % len(colours)]
+        pts = [
+            (h["epoch"], h["camera_height_m"][rig]) for h in history if rig in h.get("camera_height_m", {})
+        ]
+        if pts:
+            ax.plot(*zip(*pts, strict=True), "o-", color=c, label=f"{rig.split('/')[-1]}: H*")
+        ax.axhline(true_m, color=c, ls="--", lw=1.0, label=f"true {true_m:.2f} m")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("camera height (m)")
+    ax.set_title("FUMET: learned camera height H* per sequence vs the truth")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2, loc="best")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def judge(result: dict[str, Any]) -> dict[str, Any]:
+    """Each target with the figure it is judged on."""
+    base, fumet, trivial = result["baseline"], result["fumet"], result["trivial_baselines"]
+    errs = [abs(r["rel_error"]) for r in result["rigs"] if r["rel_error"] is not None]
+    all_rigs = len(errs) == len(result["rigs"]) and bool(errs)
+    best_trivial = min(v["abs_rel_median"] for v in trivial.values())
+    return {
+        "baseline_abs_rel_median_le_0p15": base["abs_rel_median"] <= BASELINE_ABS_REL_MAX,
+        "baseline_beats_trivial": base["abs_rel_median"] < best_trivial,
+        "fumet_beats_trivial": fumet["abs_rel_median"] < best_trivial,
+        "h_star_within_5pct": all_rigs and max(errs) <= H_STAR_TOLERANCE,
+        "h_star_within_2pct": all_rigs and max(errs) <= H_STAR_AIM,
+        "h_star_max_abs_rel_error": max(errs) if errs else None,
+        "fumet_raw_over_median": fumet["abs_rel_raw"] / fumet["abs_rel_median"],
+        "fumet_raw_over_median_le_1p10": fumet["abs_rel_raw"] / fumet["abs_rel_median"]
+        <= RAW_OVER_MEDIAN_MAX,
+        "fumet_over_baseline_median": fumet["abs_rel_median"] / base["abs_rel_median"],
+        "fumet_within_5pct_of_baseline": fumet["abs_rel_median"]
+        <= FUMET_VS_BASELINE_MAX * base["abs_rel_median"],
+        "baseline_scale_ambiguous": abs(np.log(base["scale_ratio_median"])) > np.log(1.5),
+    }
+
+
+# --- report --------------------------------------------------------------------------------------
+
+
+def _pct(v: float | None) -> str:
+    return "–" if v is None else f"{100 * v:+.1f} %"
+
+
+def render_markdown(r: dict[str, Any]) -> str:
+    t = r["targets"]
+    ok = {True: "met", False: "**MISSED**"}
+    w, tr = r["world"], r["spec"]["train"]
+    rigs = md_table(
+        ["sequence (rig)", "true camera height (m)", "learned H* (m)", "error"],
+        [
+            [x["rig"], x["true_camera_height_m"], x["learned_camera_height_m"], _pct(x["rel_error"])]
+            for x in r["rigs"]
+        ],
+    )
+    metrics = md_table(
+        [
+            "prediction",
+            "AbsRel, no scaling",
+            "AbsRel, median scaled",
+            "median GT/pred",
+            "RMSE (m), no scaling",
+        ],
+        [
+            [
+                "plain Monodepth2 (baseline)",
+                r["baseline"]["abs_rel_raw"],
+                r["baseline"]["abs_rel_median"],
+                r["baseline"]["scale_ratio_median"],
+                r["baseline"]["rmse_raw"],
+            ],
+            [
+                "FUMET",
+                r["fumet"]["abs_rel_raw"],
+                r["fumet"]["abs_rel_median"],
+                r["fumet"]["scale_ratio_median"],
+                r["fumet"]["rmse_raw"],
+            ],
+            [
+                "trivial: constant depth",
+                None,
+                r["trivial_baselines"]["constant"]["abs_rel_median"],
+                None,
+                None,
+            ],
+            [
+                "trivial: per-pixel mean training depth",
+                None,
+                r["trivial_baselines"]["mean_depth"]["abs_rel_median"],
+                None,
+                None,
+            ],
+            [
+                "pretrained init (no video training)",
+                r["init"]["abs_rel_raw"],
+                r["init"]["abs_rel_median"],
+                r["init"]["scale_ratio_median"],
+                r["init"]["rmse_raw"],
+            ],
+        ],
+    )
+    diag_rows = []
+    for h in r["fumet_history"]:
+        d = h.get("diagnostics") or {}
+        diag_rows.append(
+            [
+                h["epoch"],
+                h["lam_cam"],
+                h["rec"],
+                h["aux"],
+                h["cam"],
+                f"{h['inliers']}/{h['cars']}",
+                d.get("abs_rel_median"),
+                d.get("scale_ratio"),
+                d.get("road_height_ratio"),
+                d.get("silhouette_ratio"),
+                d.get("translation_ratio"),
+            ]
+        )
+    diag = md_table(
+        [
+            "epoch",
+            "lam_cam",
+            "L_rec",
+            "L_aux",
+            "L_cam",
+            "inliers/cars",
+            "val AbsRel (med.)",
+            "scale GT/pred",
+            "road height (aligned/true)",
+            "silhouettes (aligned/true)",
+            "s|t| / true motion",
+        ],
+        diag_rows,
+    )
+    base_diag = [
+        [
+            h["epoch"],
+            h["rec"],
+            (h.get("diagnostics") or {}).get("abs_rel_median"),
+            (h.get("diagnostics") or {}).get("scale_ratio"),
+            (h.get("diagnostics") or {}).get("road_height_ratio"),
+            (h.get("diagnostics") or {}).get("translation_ratio"),
+        ]
+        for h in r["baseline_history"]
+    ]
+    base_tab = md_table(
+        [
+            "epoch",
+            "L_rec",
+            "val AbsRel (med.)",
+            "scale GT/pred",
+            "road height (aligned/true)",
+            "s|t| / true motion",
+        ],
+        base_diag,
+    )
+    oracle_rows = [
+        [
+            x["rig"],
+            x["true_m"],
+            x["lsp_filtered_m"],
+            _pct(x["lsp_filtered_rel_error"]),
+            x["true_filtered_m"],
+            _pct(x["true_filtered_rel_error"]),
+        ]
+        for x in r["oracle"]["rows"]
+    ]
+    oracle_tab = md_table(
+        ["sequence", "true (m)", "H* with LSP heights (m)", "error", "H* with true heights (m)", "error"],
+        oracle_rows,
+    )
+    secs = r["seconds"]
+    heights = ", ".join(f"{h:g}" for h in w["camera_heights_m"])
+    pre_heights = ", ".join(f"{h:g}" for h in r["pretrain_world"]["camera_heights_m"])
+    stages = ", ".join(f"{k} {secs.get(k, 0):.0f} s" for k in ("render", "pretrain", "lsp", "train", "eval"))
+    lines = [
+        "# FUMET proof: metric depth from plain driving video on the synthetic world",
+        "",
+        f"Machine: {r['machine']}; device `{r['device']}`; load average at start "
+        f"{r['load_average'][0]:.2f}. Wall time {r['wall_s'] / 60:.1f} min ({stages}; stages already "
+        f"done in `{r['out']}` are reused and count 0).",
+        "",
+        f"Proof world `{w['path']}`: {w['sequences']} sequences x {w['frames']} frames at "
+        f"{w['width']}x{w['height']}, 2x2 supersampled, camera heights {heights} m, seed {w['seed']}; "
+        f"{r['split']['train_frames']} training and {r['split']['test_frames']} test frames (test = chunks "
+        "across every sequence, each frame with cars, never trained on). Pretraining world: seed "
+        f"{r['pretrain_world']['seed']}, heights {pre_heights} m.",
+        "Route: depth network pretrained with a scale-invariant loss on the pretraining world "
+        f"({r['spec']['pretrain']['steps']} steps), then Monodepth2 {tr['encoder']} trained "
+        f"{tr['epochs']} epochs, batch {tr['batch_size']}, lr {tr['lr']:g} (x{tr['lr_gamma']:g} after "
+        f"epoch {tr['lr_step_epochs']}), tau_mid {tr['tau_mid']}, twice from the same initialisation and "
+        f"seed. LSP `{r['lsp_model']}` over HTTP.",
+        "",
+        "## Learned camera heights (FUMET)",
+        "",
+        rigs,
+        "",
+        "![H* per epoch](h_star.png)",
+        "",
+        "## Depth on the test frames",
+        "",
+        metrics,
+        "",
+        "## Targets",
+        "",
+        f"- Plain Monodepth2 median-scaled AbsRel <= {BASELINE_ABS_REL_MAX}: "
+        f"{ok[t['baseline_abs_rel_median_le_0p15']]} ({r['baseline']['abs_rel_median']:.3f}).",
+        f"- Both networks beat both trivial predictions: baseline {ok[t['baseline_beats_trivial']]}, "
+        f"FUMET {ok[t['fumet_beats_trivial']]}.",
+        f"- FUMET H* within 5 % of the truth for every rig: {ok[t['h_star_within_5pct']]} (largest "
+        f"error {_pct(t['h_star_max_abs_rel_error'])}; 2 % aim: {ok[t['h_star_within_2pct']]}).",
+        f"- FUMET AbsRel without scaling <= {RAW_OVER_MEDIAN_MAX}x with median scaling: "
+        f"{ok[t['fumet_raw_over_median_le_1p10']]} ({t['fumet_raw_over_median']:.3f}x).",
+        "- FUMET median-scaled AbsRel within 5 % of the baseline's: "
+        f"{ok[t['fumet_within_5pct_of_baseline']]} ({t['fumet_over_baseline_median']:.3f}x).",
+        "- The baseline stays scale-ambiguous (median GT/pred far from 1): "
+        f"{ok[t['baseline_scale_ambiguous']]} ({r['baseline']['scale_ratio_median']:.2f}).",
+        "",
+        "## Per-epoch diagnostics",
+        "",
+        "FUMET (val frames, after per-frame median alignment; 1.0 is right):",
+        "",
+        diag,
+        "",
+        "Baseline:",
+        "",
+        base_tab,
+        "",
+        "## Oracle: the scale pipeline on exact geometry",
+        "",
+        f"H* from the exact depth of the training frames divided by {r['oracle']['depth_divisor']:g} (no "
+        "metric unit), through the trainer's Silhouette Projector, outlier filter and bank (two epochs): "
+        "what the LSP's heights alone allow.",
+        "",
+        oracle_tab,
+        "",
+        "Reproduce the AbsRel figures: "
+        f"`fumet-eval --data-path {w['path']} --checkpoint {r['fumet']['checkpoint']} --split synth "
+        "--part test`.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+# --- the run -------------------------------------------------------------------------------------
+
+
+def build_spec(args: argparse.Namespace) -> ProofSpec:
+    spec = PRESETS[args.preset]
+    train = spec.train
+    if args.epochs is not None:
+        train = replace(train, epochs=args.epochs, lr_step_epochs=max(1, args.epochs - 1))
+    if args.max_steps_per_epoch is not None:
+        train = replace(train, max_steps_per_epoch=args.max_steps_per_epoch)
+    return replace(spec, train=train)
+
+
+def _eval_summary(ev: dict[str, Any], checkpoint: Path, out: Path) -> dict[str, Any]:
+    return {
+        "abs_rel_raw": ev["raw"]["abs_rel"],
+        "abs_rel_median": ev["median_scaled"]["abs_rel"],
+        "rmse_raw": ev["raw"]["rmse"],
+        "scale_ratio_median": ev["scale_ratio_median"],
+        "metrics_raw": ev["raw"],
+        "metrics_median": ev["median_scaled"],
+        "n_images": ev["n_images"],
+        "checkpoint": str(checkpoint.relative_to(out)) if checkpoint.is_relative_to(out) else str(checkpoint),
+    }
+
+
+def init_checkpoint(pretrained: Path, run: Path, out: Path) -> Path:
+    """A ``fumet-train``-format checkpoint of the pretrained depth network (for ``fumet-eval``)."""
+    import torch
+
+    from fumet.config import TrainConfig
+
+    path = out / "runs" / "init.pt"
+    if path.is_file():
+        return path
+    cfg = TrainConfig.load(run / "config.json")
+    depth = torch.load(pretrained / "depth.pt", map_location="cpu", weights_only=False)["depth"]
+    torch.save({"config": cfg.to_dict(), "depth": depth, "format": "fumet-pretrain-init"}, path)
+    return path
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    t_start = time.perf_counter()
+    spec = build_spec(args)
+    out: Path = args.out.resolve()
+    logs, runs = out / "logs", out / "runs"
+    runs.mkdir(parents=True, exist_ok=True)
+    load = os.getloadavg()
+    seconds: dict[str, float] = {}
+
+    t0 = time.perf_counter()
+    pre_world = make_world(out / "pretrain_world", spec.pretrain_world, logs)
+    world = make_world(out / "world", spec.world, logs)
+    seconds["render"] = time.perf_counter() - t0
+    truth = true_camera_heights(world)
+
+    t0 = time.perf_counter()
+    pretrained = run_pretrain(pre_world, out / "pretrain", spec, args.device, logs)
+    seconds["pretrain"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    if args.lsp_model is not None:
+        lsp_model = args.lsp_model.resolve()
+    else:
+        lsp_model, _ = make_lsp(out / "lsp", replace(spec.lsp, seed=spec.train.seed), logs)
+    seconds["lsp"] = time.perf_counter() - t0
+
+    with LspService(lsp_model, logs / "lsp-serve.log", threads=1) as service:
+        t0 = time.perf_counter()
+        jobs = {
+            name: train_argv(
+                world, runs / name, service.url, spec, pretrained, args.device, fumet=name == "fumet"
+            )
+            for name in ("baseline", "fumet")
+        }
+        train_s = train_runs(jobs, runs, logs, spec.train.epochs, parallel=args.device == "cpu")
+        seconds["train"] = time.perf_counter() - t0
+        seconds.update({f"train_{k}": v for k, v in train_s.items()})
+        t0 = time.perf_counter()
+        oracle_result = oracle(world, runs / "fumet", service.url, truth)
+        seconds["oracle"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    evals = {
+        name: evaluate_depth(world, runs / name / "last.pt", out / f"eval_{name}", logs) for name in jobs
+    }
+    init_ckpt = init_checkpoint(pretrained, runs / "baseline", out)
+    evals["init"] = evaluate_depth(world, init_ckpt, out / "eval_init", logs)
+    trivial = trivial_baselines(world)
+    seconds["eval"] = time.perf_counter() - t0
+
+    history = fumet_history(runs / "fumet")
+    learned = history[-1]["camera_height_m"] if history else {}
+    rigs = [
+        {
+            "rig": row["rig"],
+            "true_camera_height_m": row["true_m"],
+            "learned_camera_height_m": row["learned_m"],
+            "rel_error": row["rel_error"],
+        }
+        for row in camera_height_rows(learned, truth)
+    ]
+    plot_h_star(history, truth, out / "h_star.png")
+    result: dict[str, Any] = {
+        "out": str(out),
+        "rigs": rigs,
+        "fumet": _eval_summary(evals["fumet"], runs / "fumet" / "last.pt", out),
+        "baseline": _eval_summary(evals["baseline"], runs / "baseline" / "last.pt", out),
+        "init": _eval_summary(evals["init"], init_ckpt, out),
+        "trivial_baselines": trivial,
+        "world": {**asdict(spec.world), "path": str((out / "world").relative_to(out))},
+        "pretrain_world": {
+            **asdict(spec.pretrain_world),
+            "path": str((out / "pretrain_world").relative_to(out)),
+        },
+        "split": {
+            "name": "synth",
+            "part": "test",
+            "train_frames": len(split_records(world, "train")),
+            "test_frames": len(split_records(world, "test")),
+        },
+        "spec": {"preset": args.preset, **asdict(spec)},
+        "device": args.device,
+        "machine": machine_description(),
+        "load_average": list(load),
+        "lsp_model": str(lsp_model),
+        "oracle": oracle_result,
+        "fumet_history": history,
+        "baseline_history": fumet_history(runs / "baseline"),
+        "seconds": seconds,
+        "wall_s": time.perf_counter() - t_start,
+        "h_star_png": "h_star.png",
+    }
+    result["targets"] = judge(result)
+    return result
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="python -m benchmarks.fumet_proof",
+        description="The FUMET proof: baseline and FUMET from a scale-free initialisation, "
+        "evaluated on held-out frames.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    ap.add_argument(
+        "--out", type=Path, required=True, help="proof folder (worlds, runs, reports); reused if present"
+    )
+    ap.add_argument(
+        "--preset", choices=sorted(PRESETS), default="cpu", help="sizes and budgets (see PRESETS)"
+    )
+    ap.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
+    ap.add_argument(
+        "--lsp-model", type=Path, default=None, help="an exported LSP .onnx (default: train a small one)"
+    )
+    ap.add_argument("--epochs", type=int, default=None, help="override the preset's training epochs")
+    ap.add_argument("--max-steps-per-epoch", type=int, default=None, help="cap steps per epoch (smoke runs)")
+    ap.add_argument(
+        "--report", type=Path, default=None, help="also copy the report to REPORT.md/.json and its PNG"
+    )
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    configure_logging()
+    args = build_parser().parse_args(argv)
+    if args.preset == "gpu" and not str(args.device).startswith("cuda"):
+        raise SystemExit("--preset gpu needs --device cuda")
+    result = run(args)
+    markdown = render_markdown(result)
+    md, js = write_report(args.out.resolve() / "fumet_proof", markdown, result)
+    print(markdown)
+    print(f"wrote {md} and {js}")
+    if args.report is not None:
+        write_report(
+            args.report, markdown.replace("](h_star.png)", f"]({args.report.name}_h_star.png)"), result
+        )
+        shutil.copyfile(args.out / "h_star.png", args.report.parent / f"{args.report.name}_h_star.png")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
