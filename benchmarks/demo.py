@@ -6,7 +6,7 @@
 2. ``lsp-synth`` writes a DVM-CAR-layout car set; ``lsp-train`` trains a small LSP; ``lsp-export``
    exports it to ONNX;
 3. ``lsp-bench table`` scores it (and the fixed 1.59 m prior) on the synthetic KITTI-format set and,
-   when present, the real KITTI frame of ``shared/fixtures/kitti_object``;
+   when present, the real KITTI frame of ``tests/data/kitti_object``;
 4. ``lsp-serve`` serves the model on loopback; ``fumet-train`` trains Monodepth2 ResNet-18 with FUMET
    for a few epochs, asking the service for every car's height over HTTP; the service is stopped
    at the end, also on error;
@@ -45,7 +45,7 @@ from lsp.cli import configure_logging
 log = logging.getLogger("benchmarks.demo")
 
 REPO = Path(__file__).resolve().parents[1]
-FIXTURE_KITTI = REPO.parent / "shared" / "fixtures" / "kitti_object"
+FIXTURE_KITTI = REPO / "tests" / "data" / "kitti_object"
 
 
 def lsp_table(onnx: Path, world: Path, out: Path, logs: Path) -> dict[str, Any]:

@@ -80,6 +80,8 @@ class TrainSpec:
     lr_step_epochs: int = 5
     lr_gamma: float = 0.1
     tau_mid: int = 3
+    pose_lr_scale: float = 10.0
+    freeze_depth_epochs: int = 1
     encoder: str = "resnet18"
     seed: int = 0
     max_steps_per_epoch: int | None = None
@@ -205,6 +207,7 @@ def train_argv(
     ]
     argv += ["--seed", str(t.seed), "--num-workers", "0", "--log-every", "0", "--device", device]
     argv += ["--init-depth", str(pretrained / "depth.pt"), "--pretrained", str(pretrained / "encoder.pth")]
+    argv += ["--pose-lr-scale", str(t.pose_lr_scale), "--freeze-depth-epochs", str(t.freeze_depth_epochs)]
     if t.max_steps_per_epoch is not None:
         argv += ["--max-steps-per-epoch", str(t.max_steps_per_epoch)]
     if not fumet:
@@ -533,8 +536,9 @@ def render_markdown(r: dict[str, Any]) -> str:
         "Route: depth network pretrained with a scale-invariant loss on the pretraining world "
         f"({r['spec']['pretrain']['steps']} steps), then Monodepth2 {tr['encoder']} trained "
         f"{tr['epochs']} epochs, batch {tr['batch_size']}, lr {tr['lr']:g} (x{tr['lr_gamma']:g} after "
-        f"epoch {tr['lr_step_epochs']}), tau_mid {tr['tau_mid']}, twice from the same initialisation and "
-        f"seed. LSP `{r['lsp_model']}` over HTTP.",
+        f"epoch {tr['lr_step_epochs']}), pose lr x{tr['pose_lr_scale']:g}, the first "
+        f"{tr['freeze_depth_epochs']} epoch(s) training the pose only, tau_mid {tr['tau_mid']}, twice from "
+        f"the same initialisation and seed. LSP `{r['lsp_model']}` over HTTP.",
         "",
         "## Learned camera heights (FUMET)",
         "",
@@ -584,6 +588,114 @@ def render_markdown(r: dict[str, Any]) -> str:
         "--part test`.",
     ]
     return "\n".join(lines) + "\n"
+
+
+# --- ablation of the differences from the official code ---------------------------------------
+
+ABLATIONS: dict[str, tuple[str, list[str]]] = {
+    "official": ("official defaults (reference)", []),
+    "aux_cars": ("L_aux averaged over cars only (ours)", ["--aux-normalisation", "cars"]),
+    "first_update_0": ("first epoch's samples kept in H* (ours)", ["--first-update-epoch", "0"]),
+    "road_masking": ("road pixels auto-masked like any other", ["--road-masking"]),
+}
+
+
+def run_ablations(args: argparse.Namespace, spec: ProofSpec, out: Path) -> dict[str, Any]:
+    """FUMET once per option of ``ABLATIONS``, same init, seed and budget; returns the table's data.
+
+    Needs the proof's worlds, pretrained network, LSP and FUMET run (for its LSP cache); with
+    ``--ablation-steps`` every run (the reference included) is capped to that many steps an epoch.
+    """
+    logs, world, pretrained = out / "logs", out / "world", out / "pretrain"
+    spec = replace(spec, train=replace(spec.train, max_steps_per_epoch=args.ablation_steps))
+    lsp_model = args.lsp_model.resolve() if args.lsp_model is not None else out / "lsp" / "lsp.onnx"
+    cache = out / "runs" / "fumet" / "lsp_cache"
+    runs = out / "ablation"
+    runs.mkdir(parents=True, exist_ok=True)
+    truth = true_camera_heights(world)
+    t0 = time.perf_counter()
+    with LspService(lsp_model, logs / "lsp-serve-ablation.log", threads=1) as service:
+        jobs = {
+            name: [
+                *train_argv(world, runs / name, service.url, spec, pretrained, args.device, fumet=True),
+                "--lsp-cache",
+                str(cache),
+                *extra,
+            ]
+            for name, (_, extra) in ABLATIONS.items()
+        }
+        train_runs(jobs, runs, logs, spec.train.epochs, parallel=args.device == "cpu")
+    rows = []
+    for name, (label, extra) in ABLATIONS.items():
+        ev = evaluate_depth(world, runs / name / "last.pt", runs / f"eval_{name}", logs)
+        learned = fumet_history(runs / name)[-1]["camera_height_m"]
+        heights = camera_height_rows(learned, truth)
+        errs = [r["rel_error"] for r in heights]
+        rows.append(
+            {
+                "variant": name,
+                "label": label,
+                "flags": " ".join(extra) or "(none)",
+                "h_star_rel_errors": errs,
+                "h_star_max_abs_rel_error": max((abs(e) for e in errs if e is not None), default=None),
+                **_eval_summary(ev, runs / name / "last.pt", out),
+            }
+        )
+    return {
+        "rows": rows,
+        "rigs": sorted(truth),
+        "steps_per_epoch_cap": args.ablation_steps,
+        "epochs": spec.train.epochs,
+        "wall_s": time.perf_counter() - t0,
+        "machine": machine_description(),
+    }
+
+
+def render_ablation(data: dict[str, Any]) -> str:
+    cap = data["steps_per_epoch_cap"]
+    budget = f"{data['epochs']} epochs" + (f" of at most {cap} steps" if cap else "")
+    table = md_table(
+        [
+            "variant",
+            "flags",
+            "H* error per rig",
+            "largest |H* error|",
+            "AbsRel raw",
+            "AbsRel median",
+            "raw / median",
+            "median GT/pred",
+        ],
+        [
+            [
+                r["label"],
+                f"`{r['flags']}`",
+                " / ".join(_pct(e) for e in r["h_star_rel_errors"]),
+                _pct(r["h_star_max_abs_rel_error"]),
+                r["abs_rel_raw"],
+                r["abs_rel_median"],
+                r["abs_rel_raw"] / r["abs_rel_median"],
+                r["scale_ratio_median"],
+            ]
+            for r in data["rows"]
+        ],
+    )
+    return (
+        "\n".join(
+            [
+                "# FUMET: where we differ from the official code, measured",
+                "",
+                f"Machine: {data['machine']}. Each row is one FUMET run from the proof's "
+                f"initialisation and seed ({budget}), changing one setting from the official default; "
+                f"evaluated on the proof world's test frames. Wall time {data['wall_s'] / 60:.1f} min. "
+                "One seed each: differences smaller than the run-to-run spread (unmeasured here) are "
+                "not evidence.",
+                "",
+                table,
+                "",
+            ]
+        )
+        + "\n"
+    )
 
 
 # --- the run -------------------------------------------------------------------------------------
@@ -763,6 +875,13 @@ def main(argv: list[str] | None = None) -> int:
             args.report, markdown.replace("](h_star.png)", f"]({args.report.name}_h_star.png)"), result
         )
         shutil.copyfile(args.out / "h_star.png", args.report.parent / f"{args.report.name}_h_star.png")
+    if args.ablations:
+        data = run_ablations(args, build_spec(args), args.out.resolve())
+        text = render_ablation(data)
+        print(text)
+        write_report(args.out.resolve() / "fumet_ablation", text, data)
+        if args.report is not None:
+            write_report(args.report.parent / "fumet_ablation", text, data)
     return 0
 
 

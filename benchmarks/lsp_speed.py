@@ -38,7 +38,7 @@ from lsp.runtime import SizePrior
 
 log = logging.getLogger("benchmarks.lsp_speed")
 REPO = Path(__file__).resolve().parents[1]
-DEFAULT_KITTI = REPO.parent / "shared" / "fixtures" / "kitti_object"
+DEFAULT_KITTI = REPO / "tests" / "data" / "kitti_object"
 
 
 def prepare_models(

@@ -84,6 +84,8 @@ class TrainConfig:
     lr: float = 5e-5
     lr_step_epochs: int = 15
     lr_gamma: float = 0.5
+    pose_lr_scale: float = 1.0
+    freeze_depth_epochs: int = 0
     seed: int = 0
     amp: bool = True
     device: str = "auto"
@@ -124,6 +126,8 @@ class TrainConfig:
             raise ValueError("camera_height_mode offline needs --init-checkpoint or --initial-camera-height")
         if self.aux_normalisation not in ("official", "cars"):
             raise ValueError(f"aux_normalisation must be official or cars, got {self.aux_normalisation!r}")
+        if self.pose_lr_scale <= 0 or self.freeze_depth_epochs < 0:
+            raise ValueError("pose_lr_scale must be > 0 and freeze_depth_epochs >= 0")
         if self.first_update_epoch < 0:
             raise ValueError(f"first_update_epoch must be >= 0, got {self.first_update_epoch}")
         if self.aux_space not in ("height", "depth"):

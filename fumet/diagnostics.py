@@ -44,7 +44,9 @@ def _camera_positions(cars_json: Path) -> dict[int, np.ndarray] | None:
         return None
     doc = json.loads(cars_json.read_text())
     frames = doc.get("frames", []) if isinstance(doc, dict) else []
-    out = {int(f["frame"]): np.asarray(f["t_world_cam_m"], np.float64) for f in frames if "t_world_cam_m" in f}
+    out = {
+        int(f["frame"]): np.asarray(f["t_world_cam_m"], np.float64) for f in frames if "t_world_cam_m" in f
+    }
     return out or None
 
 

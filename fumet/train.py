@@ -221,8 +221,19 @@ def build_models(cfg: TrainConfig, info: DistInfo) -> Models:
 
 
 def build_optimizer(cfg: TrainConfig, models: Models) -> tuple[torch.optim.Optimizer, Any]:
-    """Adam (lr 5e-5 by default) with the learning rate times ``lr_gamma`` every ``lr_step_epochs``."""
-    optimizer = torch.optim.Adam(models.parameters(), lr=cfg.lr)
+    """Adam (lr 5e-5 by default) with the learning rate times ``lr_gamma`` every ``lr_step_epochs``.
+
+    The pose network's learning rate is ``lr * pose_lr_scale`` (1 in Monodepth2): when the depth
+    network starts from pretrained weights, a faster pose lets the translation catch up with the
+    depth's scale before the photometric loss bends the depth to fit a too-short translation.
+    """
+    optimizer = torch.optim.Adam(
+        [
+            {"params": list(models.depth_module.parameters()), "lr": cfg.lr},
+            {"params": list(models.pose_module.parameters()), "lr": cfg.lr * cfg.pose_lr_scale},
+        ],
+        lr=cfg.lr,
+    )
     scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.lr_step_epochs, gamma=cfg.lr_gamma)
     return optimizer, scheduler
 
@@ -257,15 +268,20 @@ def car_tensors(segms: Tensor, car_heights_m: Tensor) -> CarTensors:
     return CarTensors(road, cars, heights, valid)
 
 
-def forward_batch(batch: dict[str, Tensor], models: Models, cfg: TrainConfig) -> dict[str, Any]:
+def forward_batch(
+    batch: dict[str, Tensor], models: Models, cfg: TrainConfig, frozen_depth: bool = False
+) -> dict[str, Any]:
     """Networks on one batch: disparities per scale and target->source transforms per source frame.
+
+    With ``frozen_depth`` the depth network runs without gradients (pose warm-up epochs).
 
     Returns:
         ``{"disp": {s: (B, 1, H/2^s, W/2^s)}, "T": {j: (B, 4, 4)}}`` with j the index of a source in
         ``cfg.frame_offsets``.
     """
     images = batch["image"]
-    outputs = models.depth(images[:, 0])
+    with torch.set_grad_enabled(torch.is_grad_enabled() and not frozen_depth):
+        outputs = models.depth(images[:, 0])
     transforms = {}
     for j, offset in enumerate(cfg.frame_offsets[1:], start=1):
         if offset < 0:
@@ -421,6 +437,7 @@ def train_one_epoch(state: TrainState, loader: DataLoader, sampler: DistributedS
     cfg, info = state.cfg, state.info
     epoch_index = state.epoch  # 0-based index of the epoch being run
     lam_cam, lam_aux = lambda_schedule(epoch_index, cfg.tau_mid, cfg.aux_eps)
+    frozen = epoch_index < cfg.freeze_depth_epochs  # pose warm-up: the depth network is not updated
     sampler.set_epoch(epoch_index)
     state.dataset.set_epoch(epoch_index)
     state.models.train()
@@ -443,7 +460,7 @@ def train_one_epoch(state: TrainState, loader: DataLoader, sampler: DistributedS
         frame_rigs = [rig_ids[int(r)] for r in batch["rig_index"].cpu()]
         h_star, has = state.bank.lookup(frame_rigs, device=info.device)
         with torch.autocast(info.device.type, dtype=torch.float16, enabled=use_amp(cfg, info)):
-            outputs = forward_batch(batch, state.models, cfg)
+            outputs = forward_batch(batch, state.models, cfg, frozen_depth=frozen)
         out = compute_losses(batch, outputs, h_star, has, lam_cam, lam_aux, cfg, noise)
         state.optimizer.zero_grad(set_to_none=True)
         state.scaler.scale(out.total).backward()
@@ -869,6 +886,8 @@ HELP = {
     "lr": "Adam learning rate",
     "lr_step_epochs": "multiply the learning rate by --lr-gamma every N epochs",
     "lr_gamma": "learning-rate decay factor",
+    "pose_lr_scale": "pose network learning rate = --lr times this (1 in Monodepth2)",
+    "freeze_depth_epochs": "first N epochs train the pose network only (warm-up from a pretrained depth net)",
     "seed": "seed of init, shuffling and augmentation",
     "amp": "mixed precision on CUDA",
     "device": "auto | cpu | cuda | cuda:N",

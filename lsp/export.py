@@ -12,7 +12,7 @@ by more than ``--tolerance-m``. ``--int8`` also writes ``<out stem>.int8.onnx`` 
 quantisation of MatMul/Gemm weights) and prints its change against fp32.
 
     lsp-export --checkpoint runs/lsp/best.pt --out models/lsp.onnx --int8 \
-        --parity-kitti ../shared/fixtures/kitti_object
+        --parity-kitti tests/data/kitti_object
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-FIXTURE_KITTI = Path(__file__).resolve().parents[2].parent / "shared" / "fixtures" / "kitti_object"
+FIXTURE_KITTI = Path(__file__).resolve().parents[1] / "data" / "kitti_object"
 TINY_INPUT_PX = 32
 
 

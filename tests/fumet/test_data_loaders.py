@@ -1,4 +1,4 @@
-"""FUMET data loaders: KITTI-raw layout (a tiny fumet-synth world), masks, flips, jitter, rig ids, Cityscapes."""
+"""FUMET data loaders: KITTI-raw layout (a tiny fumet-synth world), masks, flips, jitter, rigs, Cityscapes."""
 
 from __future__ import annotations
 

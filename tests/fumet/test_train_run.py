@@ -175,7 +175,8 @@ def test_offline_mode_keeps_a_given_height(world: Path, oracle_run: dict, tmp_pa
 
 
 def test_plain_monodepth2_run_has_no_metric_terms(world: Path, tmp_path: Path) -> None:
-    record = train(config(world, tmp_path, epochs=1, alpha=0.0, beta=0.0, max_steps_per_epoch=1))["history"][0]
+    cfg = config(world, tmp_path, epochs=1, alpha=0.0, beta=0.0, max_steps_per_epoch=1)
+    record = train(cfg)["history"][0]
     assert record["aux"] == 0.0 and record["cam"] == 0.0 and record["frames_with_scale"] == 0
     assert record["camera_height_m"] == {} and record["rec"] > 0
 

@@ -18,10 +18,7 @@ from PIL import Image
 from service.testing import LiveServer
 
 REPO = Path(__file__).resolve().parents[2]
-KITTI_CANDIDATES = (
-    REPO / "tests" / "data" / "kitti_object",
-    REPO.parent / "shared" / "fixtures" / "kitti_object",
-)
+KITTI_CANDIDATES = (REPO / "tests" / "data" / "kitti_object",)
 INPUT_SIZE = 64
 
 

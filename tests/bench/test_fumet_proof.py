@@ -1,0 +1,67 @@
+"""``benchmarks.fumet_proof`` end to end at its smoke size (learns nothing; checks the plumbing)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from benchmarks import fumet_proof
+from fumet.evaluate import run_eval
+
+
+@pytest.fixture(scope="module")
+def proof(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("proof")
+    report = out / "copy" / "fumet_proof"
+    argv = ["--out", str(out), "--preset", "smoke", "--report", str(report), "--ablations"]
+    assert fumet_proof.main([*argv, "--ablation-steps", "1"]) == 0
+    return out
+
+
+def test_report_carries_the_contract(proof: Path) -> None:
+    data = json.loads((proof / "fumet_proof.json").read_text())
+    assert [r["rig"].split("/")[0] for r in data["rigs"]] == ["2030_01_01", "2030_01_02", "2030_01_03"]
+    for row in data["rigs"]:
+        assert set(row) >= {"rig", "true_camera_height_m", "learned_camera_height_m"}
+    for name in ("fumet", "baseline"):
+        assert set(data[name]) >= {"abs_rel_raw", "abs_rel_median", "checkpoint"}
+        assert (proof / data[name]["checkpoint"]).is_file()  # a path inside DIR
+    assert "scale_ratio_median" in data["baseline"]
+    assert set(data) >= {"world", "split", "device", "wall_s", "trivial_baselines", "targets"}
+    assert (proof / data["world"]["path"] / "fumet_synth_config.json").is_file()
+    assert set(data["trivial_baselines"]) == {"constant", "mean_depth"}
+    assert len(data["fumet_history"]) == data["spec"]["train"]["epochs"]
+    assert all("diagnostics" in h for h in data["fumet_history"])
+    assert (proof / "h_star.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    text = (proof / "fumet_proof.md").read_text()
+    assert "## Targets" in text and "trivial: constant depth" in text and "Per-epoch diagnostics" in text
+    copy = proof / "copy"
+    assert (copy / "fumet_proof.md").is_file() and (copy / "fumet_proof_h_star.png").is_file()
+    assert "fumet_proof_h_star.png" in (copy / "fumet_proof.md").read_text()
+
+
+def test_fumet_eval_reproduces_the_json(proof: Path, tmp_path: Path) -> None:
+    data = json.loads((proof / "fumet_proof.json").read_text())
+    for name in ("fumet", "baseline"):
+        argv = ["--data-path", str(proof / data["world"]["path"]), "--checkpoint"]
+        argv += [str(proof / data[name]["checkpoint"]), "--split", "synth", "--part", "test"]
+        summary = run_eval([*argv, "--out", str(tmp_path / name)])
+        assert summary["raw"]["abs_rel"] == pytest.approx(data[name]["abs_rel_raw"], rel=1e-9)
+        assert summary["median_scaled"]["abs_rel"] == pytest.approx(data[name]["abs_rel_median"], rel=1e-9)
+
+
+def test_ablation_rows(proof: Path) -> None:
+    data = json.loads((proof / "fumet_ablation.json").read_text())
+    assert [r["variant"] for r in data["rows"]] == list(fumet_proof.ABLATIONS)
+    flags = {r["variant"]: r["flags"] for r in data["rows"]}
+    assert flags["official"] == "(none)" and flags["road_masking"] == "--road-masking"
+    runs = proof / "ablation"
+    configs = {n: json.loads((runs / n / "config.json").read_text()) for n in fumet_proof.ABLATIONS}
+    official = configs["official"]
+    assert official["aux_normalisation"] == "official" and official["first_update_epoch"] == 1
+    assert configs["aux_cars"]["aux_normalisation"] == "cars"
+    assert configs["first_update_0"]["first_update_epoch"] == 0
+    assert configs["road_masking"]["road_masking"] is True and not configs["official"]["road_masking"]
+    assert "where we differ from the official code" in (proof / "fumet_ablation.md").read_text()
