@@ -210,8 +210,12 @@ def train_argv(
     argv += ["--pose-lr-scale", str(t.pose_lr_scale), "--freeze-depth-epochs", str(t.freeze_depth_epochs)]
     if t.max_steps_per_epoch is not None:
         argv += ["--max-steps-per-epoch", str(t.max_steps_per_epoch)]
+    # Road pixels are auto-masked in both runs (Monodepth2's rule): with the official
+    # --disable_road_masking the pose warm-up of this route diverged (see the README), and this
+    # way the two runs differ in the FUMET terms alone.
+    argv.append("--road-masking")
     if not fumet:
-        argv += ["--alpha", "0", "--beta", "0", "--road-masking"]  # plain Monodepth2 losses
+        argv += ["--alpha", "0", "--beta", "0"]  # plain Monodepth2 losses
     return argv
 
 

@@ -268,3 +268,17 @@ def test_torchrun_two_ranks_agree_on_camera_height(world: Path, tmp_path: Path) 
     single_process_median = float(np.median(local[0] + local[1]))
     assert ranks[0]["camera_height_m"]["2030_01_01"] == pytest.approx(single_process_median, rel=1e-12)
     assert json.loads((out / "metrics.jsonl").read_text())["frames"] == 2
+
+
+def test_frozen_depth_epochs_train_only_the_pose(world: Path, tmp_path: Path) -> None:
+    from fumet.networks import create_depth_net, create_pose_net
+
+    cfg = config(world, tmp_path, epochs=1, freeze_depth_epochs=1, max_steps_per_epoch=1, pose_lr_scale=3.0)
+    train(cfg)
+    ckpt = torch.load(tmp_path / "last.pt", weights_only=False)
+    torch.manual_seed(cfg.seed)
+    depth0, pose0 = create_depth_net("resnet18"), create_pose_net("resnet18")
+    for name, p in depth0.named_parameters():  # weights untouched (BatchNorm statistics may adapt)
+        assert torch.equal(ckpt["depth"][name], p.detach()), name
+    assert any(not torch.equal(ckpt["pose"][n], p.detach()) for n, p in pose0.named_parameters())
+    assert [g["lr"] for g in ckpt["optimizer"]["param_groups"]] == pytest.approx([cfg.lr, 3.0 * cfg.lr])
