@@ -34,6 +34,7 @@ reproduces the JSON's AbsRel figures. ``--report reports/fumet_proof`` also copi
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import os
 import shutil
@@ -341,7 +342,7 @@ def plot_h_star(history: list[dict[str, Any]], truth: dict[str, float], path: Pa
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7.0, 4.2), dpi=110)
+    fig, ax = plt.subplots(figsize=(9.0, 4.2), dpi=110)
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for i, (rig, true_m) in enumerate(sorted(truth.items())):
         c = colours[i % len(colours)]
@@ -351,11 +352,15 @@ def plot_h_star(history: list[dict[str, Any]], truth: dict[str, float], path: Pa
         if pts:
             ax.plot(*zip(*pts, strict=True), "o-", color=c, label=f"{rig.split('/')[-1]}: H*")
         ax.axhline(true_m, color=c, ls="--", lw=1.0, label=f"true {true_m:.2f} m")
-    ax.set_xlabel("epoch")
+    epochs = [h["epoch"] for h in history]
+    if epochs:
+        ax.set_xlim(0.5, max(epochs) + 0.5)
+        ax.set_xticks(range(1, max(epochs) + 1))
+    ax.set_xlabel("epoch (H* after it; none before the first update)")
     ax.set_ylabel("camera height (m)")
-    ax.set_title("FUMET: learned camera height H* per sequence vs the truth")
+    ax.set_title("FUMET: learned camera height H* per sequence (solid) vs the truth (dashed)")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, ncol=2, loc="best")
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
@@ -387,6 +392,10 @@ def judge(result: dict[str, Any]) -> dict[str, Any]:
 
 
 # --- report --------------------------------------------------------------------------------------
+
+
+def _min(seconds: float | None) -> str:
+    return "–" if seconds is None else f"{seconds / 60:.1f} min"
 
 
 def _pct(v: float | None) -> str:
@@ -522,6 +531,7 @@ def render_markdown(r: dict[str, Any]) -> str:
         oracle_rows,
     )
     secs = r["seconds"]
+    sc = r.get("stage_compute_s", {})
     heights = ", ".join(f"{h:g}" for h in w["camera_heights_m"])
     pre_heights = ", ".join(f"{h:g}" for h in r["pretrain_world"]["camera_heights_m"])
     stages = ", ".join(f"{k} {secs.get(k, 0):.0f} s" for k in ("render", "pretrain", "lsp", "train", "eval"))
@@ -530,7 +540,10 @@ def render_markdown(r: dict[str, Any]) -> str:
         "",
         f"Machine: {r['machine']}; device `{r['device']}`; load average at start "
         f"{r['load_average'][0]:.2f}. Wall time {r['wall_s'] / 60:.1f} min ({stages}; stages already "
-        f"done in `{r['out']}` are reused and count 0).",
+        f"done in `{r['out']}` are reused and count 0). When they ran: pretraining "
+        f"{_min(sc.get('pretrain'))}, training epochs {_min(sc.get('train_baseline_epochs'))}"
+        f" (baseline) and {_min(sc.get('train_fumet_epochs'))} (FUMET), the two runs side by "
+        "side on one core each.",
         "",
         f"Proof world `{w['path']}`: {w['sequences']} sequences x {w['frames']} frames at "
         f"{w['width']}x{w['height']}, 2x2 supersampled, camera heights {heights} m, seed {w['seed']}; "
@@ -588,8 +601,8 @@ def render_markdown(r: dict[str, Any]) -> str:
         oracle_tab,
         "",
         "Reproduce the AbsRel figures: "
-        f"`fumet-eval --data-path {w['path']} --checkpoint {r['fumet']['checkpoint']} --split synth "
-        "--part test`.",
+        f"`fumet-eval --data-path {r['out']}/{w['path']} --checkpoint {r['out']}/{r['fumet']['checkpoint']} "
+        "--split synth --part test` (and the same with the baseline's checkpoint).",
     ]
     return "\n".join(lines) + "\n"
 
@@ -597,10 +610,10 @@ def render_markdown(r: dict[str, Any]) -> str:
 # --- ablation of the differences from the official code ---------------------------------------
 
 ABLATIONS: dict[str, tuple[str, list[str]]] = {
-    "official": ("official defaults (reference)", []),
+    "proof": ("the proof's FUMET settings (reference)", []),
     "aux_cars": ("L_aux averaged over cars only (ours)", ["--aux-normalisation", "cars"]),
     "first_update_0": ("first epoch's samples kept in H* (ours)", ["--first-update-epoch", "0"]),
-    "road_masking": ("road pixels auto-masked like any other", ["--road-masking"]),
+    "official_road": ("road pixels never auto-masked (official)", ["--no-road-masking"]),
 }
 
 
@@ -835,8 +848,24 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "wall_s": time.perf_counter() - t_start,
         "h_star_png": "h_star.png",
     }
+    result["stage_compute_s"] = stage_compute_seconds(out)
     result["targets"] = judge(result)
     return result
+
+
+def stage_compute_seconds(out: Path) -> dict[str, float | None]:
+    """Seconds the reused stages took when they ran, read from their own logs (None if unknown)."""
+
+    def last_json(path: Path) -> dict[str, Any] | None:
+        lines = path.read_text().splitlines() if path.is_file() else []
+        return json.loads(lines[-1]) if lines else None
+
+    pre = last_json(out / "pretrain" / "metrics.jsonl")
+    seconds: dict[str, float | None] = {"pretrain": pre["elapsed_s"] if pre else None}
+    for name in ("baseline", "fumet"):
+        hist = fumet_history(out / "runs" / name) if (out / "runs" / name / "metrics.jsonl").is_file() else []
+        seconds[f"train_{name}_epochs"] = sum(h["epoch_s"] for h in hist) if hist else None
+    return seconds
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -860,6 +889,14 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--max-steps-per-epoch", type=int, default=None, help="cap steps per epoch (smoke runs)")
     ap.add_argument(
         "--report", type=Path, default=None, help="also copy the report to REPORT.md/.json and its PNG"
+    )
+    ap.add_argument(
+        "--ablations",
+        action="store_true",
+        help="after the proof, run FUMET once per difference from the official code (fumet_ablation.md)",
+    )
+    ap.add_argument(
+        "--ablation-steps", type=int, default=None, help="cap steps per epoch of the ablation runs"
     )
     return ap
 

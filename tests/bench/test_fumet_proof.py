@@ -56,12 +56,12 @@ def test_ablation_rows(proof: Path) -> None:
     data = json.loads((proof / "fumet_ablation.json").read_text())
     assert [r["variant"] for r in data["rows"]] == list(fumet_proof.ABLATIONS)
     flags = {r["variant"]: r["flags"] for r in data["rows"]}
-    assert flags["official"] == "(none)" and flags["road_masking"] == "--road-masking"
+    assert flags["proof"] == "(none)" and flags["official_road"] == "--no-road-masking"
     runs = proof / "ablation"
     configs = {n: json.loads((runs / n / "config.json").read_text()) for n in fumet_proof.ABLATIONS}
-    official = configs["official"]
-    assert official["aux_normalisation"] == "official" and official["first_update_epoch"] == 1
+    reference = configs["proof"]
+    assert reference["aux_normalisation"] == "official" and reference["first_update_epoch"] == 1
     assert configs["aux_cars"]["aux_normalisation"] == "cars"
     assert configs["first_update_0"]["first_update_epoch"] == 0
-    assert configs["road_masking"]["road_masking"] is True and not configs["official"]["road_masking"]
+    assert reference["road_masking"] is True and configs["official_road"]["road_masking"] is False
     assert "where we differ from the official code" in (proof / "fumet_ablation.md").read_text()

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import torch
 from torch import Tensor
@@ -150,3 +151,20 @@ def render(
 def plane_depth(camera: Camera, dtype: torch.dtype = torch.float64) -> Tensor:
     """(H, W) depth of the bare ground (SKY_DEPTH above the horizon)."""
     return render(camera, dtype=dtype).depth
+
+
+def write_world(
+    out: Path, sequences: int = 2, frames: int = 6, size: tuple[int, int] = (320, 96), heights: str = "1.65",
+    seed: int = 0,
+) -> Path:
+    """A tiny ``fumet-synth`` world (the project's one renderer) in the KITTI raw layout, split ``synth``.
+
+    Sequences of one camera height share the date folder ``2030_01_01`` (one rig); a 6-frame
+    sequence has training frames 1 and 2 (both neighbours exist, neither is a test frame).
+    """
+    from synth import fumet_synth
+
+    argv = ["--out", str(out), "--sequences", str(sequences), "--frames", str(frames), "--seed", str(seed)]
+    argv += ["--width", str(size[0]), "--height", str(size[1]), "--camera-heights", heights]
+    assert fumet_synth.main(argv) == 0
+    return out

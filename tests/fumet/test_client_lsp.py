@@ -15,12 +15,11 @@ from typing import Any
 
 import numpy as np
 import pytest
+from fumet_scenes import write_world
 
 from fumet.data import KittiRawDataset, resolve_split_dir
 from fumet.lsp_client import LocalLSP, LSPClient, LSPRequestError, LSPUnavailableError, collect_car_heights
 from service.testing import LiveServer
-
-from .conftest import write_world
 
 INPUT_SIZE = 32
 
@@ -195,7 +194,7 @@ def test_trainer_heights_source(
     live, app = service
     root = write_world(tmp_path / "world", sequences=1, frames=6, size=(160, 64))
     cfg = TrainConfig(data_path=str(root), split="synth", out=str(tmp_path / "run"), width=160, height=64,
-                      lsp=live.url if source == "url" else str(onnx_model))  # fmt: skip
+                      lsp=live.url if source == "url" else str(onnx_model), lsp_batch_size=8)  # fmt: skip
     info = DistInfo(0, 1, 0, torch.device("cpu"))
     ds = make_dataset(cfg, "train", None)
     stats = load_car_heights(cfg, ds, info)

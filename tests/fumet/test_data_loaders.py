@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from fumet_scenes import write_world
 from PIL import Image
 
 from fumet.data import (
@@ -22,8 +23,6 @@ from fumet.data import (
 from fumet.data.kitti_raw import camera_intrinsics
 from fumet.data.masks import ROAD_LABEL, car_ids, heights_by_id, load_mask_file, save_mask_file
 from lsp.data.kitti_object import read_calib_entries
-
-from .conftest import write_world
 
 FULL_SIZE = (320, 96)
 
@@ -218,6 +217,6 @@ def test_mixed_kitti_and_cityscapes(world: Path, tmp_path: Path) -> None:
     assert last["image"].shape == (3, 3, 64, 192) and int(last["index"]) == 4
     assert ds.rig_ids[int(last["rig_index"])] == "cityscapes"
     assert float(last["car_heights_m"][0]) == pytest.approx(1.5)
-    assert ds.rig_ids[int(ds[0]["rig_index"])] == "2011_01_01/2011_01_01_drive_0001_sync"
+    assert ds.rig_ids[int(ds[0]["rig_index"])] == "2030_01_01/2030_01_01_drive_0001_sync"
     with pytest.raises(ValueError, match="KIND:DATA_PATH:SPLIT"):
         TrainConfig(data_path="d", split="s", out="o", lsp="npz", mix=["lidar:x:y"]).validate()

@@ -34,12 +34,14 @@ def test_scale_invariant_loss_ignores_the_unit() -> None:
     gen = torch.Generator().manual_seed(0)
     gt = torch.rand(2, 1, 8, 8, generator=gen) * 30 + 1
     gt[0, 0, :2] = 0  # no ground truth there
-    pred = gt * torch.exp(0.1 * torch.randn(2, 1, 8, 8, generator=gen))
+    pred = gt.clamp_min(1.0) * torch.exp(0.1 * torch.randn(2, 1, 8, 8, generator=gen))
     base = scale_invariant_loss(pred, gt, anchor=0.0)
     for c in (1e-3, 0.5, 7.0):
         assert torch.allclose(scale_invariant_loss(pred * c, gt, anchor=0.0), base, rtol=1e-4)
     assert scale_invariant_loss(gt * 3.0, gt, anchor=0.0).item() < 1e-3  # exact up to scale
-    unit = pred / torch.exp(torch.log(pred).mean(dim=(1, 2, 3), keepdim=True))  # geometric mean 1 ...
+    valid = gt > 0
+    log_mean = torch.stack([torch.log(p[v]).mean() for p, v in zip(pred, valid, strict=True)])
+    unit = pred / torch.exp(log_mean).view(-1, 1, 1, 1)  # geometric mean 1 over the valid pixels ...
     assert scale_invariant_loss(unit, gt, anchor=1.0).item() == pytest.approx(base.item(), abs=0.05)
     assert scale_invariant_loss(unit * 5, gt, anchor=1.0).item() > base.item() + 1.0  # ... the anchor
 
