@@ -126,7 +126,8 @@ PRESETS: dict[str, ProofSpec] = {
         lsp=LspSpec(images=1500, image_size=96, epochs=6, batch_size=32),
         train=TrainSpec(epochs=6, batch_size=4, lr=1e-4, lr_step_epochs=5, tau_mid=3),
     ),
-    # One GPU (H100 class), sized for under 10 minutes at 640x192.
+    # One GPU at 640x192: a first sizing for the "under 10 minutes on one H100", never run (no GPU
+    # was lent to the session that wrote it); time it before trusting it.
     "gpu": ProofSpec(
         world=_world(640, 192, 8, 400, PROOF_HEIGHTS_M, 7),
         pretrain_world=_world(640, 192, 6, 300, PRETRAIN_HEIGHTS_M, 1000),
