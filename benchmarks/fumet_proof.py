@@ -216,7 +216,12 @@ def train_argv(
     # --disable_road_masking the pose warm-up of this route diverged (see the README), and this
     # way the two runs differ in the FUMET terms alone.
     argv.append("--road-masking")
-    if not fumet:
+    if fumet:
+        # The Silhouette Projector measured from the road plane: with the official form the
+        # proof's H* drifted 41-57 % low (cars placed too far against their road inflate their
+        # silhouettes, H* falls, L_cam shrinks the road, and so on); see the README.
+        argv += ["--silhouette", "top"]
+    else:
         argv += ["--alpha", "0", "--beta", "0"]  # plain Monodepth2 losses
     return argv
 
@@ -615,6 +620,7 @@ ABLATIONS: dict[str, tuple[str, list[str]]] = {
     "aux_cars": ("L_aux averaged over cars only (ours)", ["--aux-normalisation", "cars"]),
     "first_update_0": ("first epoch's samples kept in H* (ours)", ["--first-update-epoch", "0"]),
     "official_road": ("road pixels never auto-masked (official)", ["--no-road-masking"]),
+    "official_silhouette": ("official Silhouette Projector, max - min(0, min)", ["--silhouette", "official"]),
 }
 
 

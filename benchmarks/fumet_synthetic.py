@@ -408,6 +408,7 @@ def bank_estimates(
         "car_valid": masks.valid,
         "min_road_fraction": cfg.min_road_fraction,
         "rel_tol": cfg.outlier_rel_tol,
+        "silhouette": cfg.silhouette,
     }
     args = (depth, frames.K, frames.inv_K, masks.road, masks.cars, masks.heights_m)
     bank = CameraHeightBank()

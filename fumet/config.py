@@ -108,6 +108,7 @@ class TrainConfig:
     min_road_fraction: float = 0.01
     outlier_rel_tol: float = 0.2
     first_update_epoch: int = 1
+    silhouette: str = "official"
     # logging and diagnostics
     log_every: int = 50
     diagnose_frames: int = 32
@@ -124,6 +125,8 @@ class TrainConfig:
             raise ValueError("camera_height_mode fine-tune needs --init-checkpoint")
         if self.camera_height_mode == "offline" and not (self.init_checkpoint or self.initial_camera_height):
             raise ValueError("camera_height_mode offline needs --init-checkpoint or --initial-camera-height")
+        if self.silhouette not in ("official", "top"):
+            raise ValueError(f"silhouette must be official or top, got {self.silhouette!r}")
         if self.aux_normalisation not in ("official", "cars"):
             raise ValueError(f"aux_normalisation must be official or cars, got {self.aux_normalisation!r}")
         if self.pose_lr_scale <= 0 or self.freeze_depth_epochs < 0:

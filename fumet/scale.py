@@ -25,6 +25,7 @@ from torch import Tensor
 from fumet import geometry as G
 
 __all__ = [
+    "SILHOUETTE_MODES",
     "CameraHeightBank",
     "FrameSamples",
     "FrameScale",
@@ -51,25 +52,45 @@ def _masked_max(values: Tensor, masks: Tensor) -> Tensor:
     return torch.where(masks, values, neg).amax(dim=(2, 3))
 
 
+SILHOUETTE_MODES = ("official", "top")
+
+
 def silhouette_heights(
-    points: Tensor, road_normal: Tensor, camera_height: Tensor, car_masks: Tensor
+    points: Tensor,
+    road_normal: Tensor,
+    camera_height: Tensor,
+    car_masks: Tensor,
+    mode: str = "official",
+    fy_px: Tensor | float | None = None,
 ) -> Tensor:
     """The Silhouette Projector: each car's height from its mask pixels' heights above the road.
 
-    For each mask pixel the height above ground is ``a = n . P + h``; the silhouette height is
-    ``H_sil = max(a) - min(0, min(a))``. A car whose bottom is hidden (occluded, cut by the image
-    edge) still measures its top against the road plane; a car whose lowest pixel lies below the
-    estimated plane is measured from that pixel instead.
+    For each mask pixel the height above ground is ``a = n . P + h``.
+
+    - ``mode="official"`` (the paper and the official code): ``H_sil = max(a) - min(0, min(a))``.
+      A car whose bottom is hidden still measures its top against the road plane; a car whose
+      lowest pixel lies below the estimated plane is measured from that pixel instead.
+    - ``mode="top"``: ``H_sil = max(a + Z / (2 f_y))``, the road plane to the upper edge of the
+      car's top pixel. A car the network places k > 1 times too far relative to its road measures
+      ``k H`` in the official mode (its bottom sinks below the plane by ``(k - 1) h``), which makes
+      the camera-height estimate ``h / k`` and, through L_cam, a feedback loop; here it measures
+      ``h (1 - k) + k H``, nearly independent of k for cars about as tall as the camera. The half
+      pixel removes the sampling bias of pixel-centre masks (the true top lies on average half
+      a pixel above the top pixel's centre), as the inclusive pixel count does for L_aux.
 
     Args:
         points: (B, 3, H, W) camera-frame points (any consistent unit).
         road_normal: (B, 3) upward unit road normal (:func:`fumet.geometry.road_normal`).
         camera_height: (B,) unscaled camera height above the road, same unit as ``points``.
         car_masks: (B, N, H, W) bool instance masks (N may be 0; padding masks may be empty).
+        mode: ``"official"`` or ``"top"``.
+        fy_px: (B,) or scalar vertical focal length in pixels at H x W; required for ``"top"``.
 
     Returns:
         (B, N) silhouette heights in the points' unit; 0 for empty masks (never NaN or inf).
     """
+    if mode not in SILHOUETTE_MODES:
+        raise ValueError(f"silhouette mode must be one of {SILHOUETTE_MODES}, got {mode!r}")
     G._check_points(points)
     B, _, H, W = points.shape
     car_masks = _check_car_masks(car_masks, B, H, W)
@@ -80,9 +101,15 @@ def silhouette_heights(
         )
     above = (road_normal.to(points.dtype).reshape(B, 3, 1, 1) * points).sum(1, keepdim=True)
     above = above + camera_height.to(points.dtype).reshape(B, 1, 1, 1)  # (B, 1, H, W)
-    top = _masked_max(above, car_masks)
-    bottom = -_masked_max(-above, car_masks)
-    sil = top - torch.clamp(bottom, max=0.0)
+    if mode == "top":
+        if fy_px is None:
+            raise ValueError("silhouette mode 'top' needs fy_px")
+        fy = torch.as_tensor(fy_px, device=points.device, dtype=points.dtype).reshape(-1, 1, 1, 1)
+        sil = _masked_max(above + points[:, 2:3] / (2.0 * fy), car_masks)
+    else:
+        top = _masked_max(above, car_masks)
+        bottom = -_masked_max(-above, car_masks)
+        sil = top - torch.clamp(bottom, max=0.0)
     return torch.where(car_masks.any(dim=(2, 3)) & torch.isfinite(sil), sil, torch.zeros_like(sil))
 
 
@@ -209,6 +236,7 @@ def compute_frame_samples(
     interior_road_normal: bool = True,
     points: Tensor | None = None,
     normals: Tensor | None = None,
+    silhouette: str = "official",
 ) -> FrameSamples:
     """Batched scale estimation for the trainer: one metric camera-height sample per frame.
 
@@ -230,6 +258,7 @@ def compute_frame_samples(
         interior_road_normal: sum only interior road normals (see
             :func:`fumet.geometry.road_normal`); False is the paper's plain sum.
         points, normals: optional precomputed (B, 3, H, W) tensors for ``depth``.
+        silhouette: the Silhouette Projector's mode (see :func:`silhouette_heights`).
 
     Returns:
         :class:`FrameSamples`, all detached.
@@ -245,7 +274,8 @@ def compute_frame_samples(
         G.pixel_camera_height(points, normals), road_mask, min_road_fraction
     )
     normal = G.road_normal(normals, road_mask, interior_only=interior_road_normal)
-    sil = silhouette_heights(points, normal, heights, car_masks)
+    fy = G._batched_matrix(K, B, "K")[:, 1, 1]
+    sil = silhouette_heights(points, normal, heights, car_masks, mode=silhouette, fy_px=fy)
     valid = car_masks.any(dim=(2, 3))
     if car_valid is not None:
         valid = valid & car_valid.bool()
@@ -307,6 +337,7 @@ def estimate_frame_scale(
     car_masks: Tensor,
     car_heights_m: Tensor,
     camera_height_prior_m: float | None = None,
+    silhouette: str = "official",
 ) -> FrameScale:
     """Single-frame scale estimation (for tools and checks).
 
@@ -317,6 +348,7 @@ def estimate_frame_scale(
         car_masks: (N, H, W) bool (N may be 0).
         car_heights_m: (N,) LSP heights, metres.
         camera_height_prior_m: optional ``H*`` in metres; enables the outlier filter.
+        silhouette: the Silhouette Projector's mode (see :func:`silhouette_heights`).
 
     Returns:
         :class:`FrameScale`.
@@ -341,6 +373,7 @@ def estimate_frame_scale(
         car_masks[None].to(depth.device),
         heights_m[None],
         camera_height_prior_m=camera_height_prior_m,
+        silhouette=silhouette,
     )
     sil = s.silhouette_heights[0]
     usable = (sil > 1e-9) & (heights_m > 0)

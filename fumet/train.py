@@ -364,7 +364,7 @@ def compute_losses(
                 camera_height_prior_m=prior if bool(has_camera_height.any()) else None,
                 car_valid=masks.valid, prior_valid=has_camera_height,
                 min_road_fraction=cfg.min_road_fraction, rel_tol=cfg.outlier_rel_tol,
-                points=points, normals=normals,
+                points=points, normals=normals, silhouette=cfg.silhouette,
             )  # fmt: skip
         if use_cam:
             pixel_heights = G.pixel_camera_height(points, normals)
@@ -578,6 +578,7 @@ def estimate_camera_heights(
             masks.heights_m,
             car_valid=masks.valid,
             min_road_fraction=cfg.min_road_fraction,
+            silhouette=cfg.silhouette,
         )
         for r, h, ok in zip(
             batch["rig_index"].tolist(), s.scaled_height.tolist(), s.has_scale.tolist(), strict=True
@@ -875,6 +876,8 @@ HELP = {
     "aux_normalisation": "L_aux normalisation: official (mean over cars / frames holding cars) or cars "
     "(mean over cars)",
     "road_masking": "auto-mask road pixels like any other (off: the official --disable_road_masking)",
+    "silhouette": "Silhouette Projector: official (max - min(0, min) of heights above the road) or top "
+    "(road plane to the top pixel's upper edge; no feedback from cars misplaced against the road)",
     "first_update_epoch": "0-based epoch whose samples first enter H* (official 1: epoch 1's are dropped)",
     "diagnose_frames": "val frames with ground-truth depth used for the per-epoch diagnostics (0: off)",
     "tensorboard": "write TensorBoard events to <out>/tb (when tensorboard is installed)",
@@ -938,6 +941,8 @@ def build_parser() -> argparse.ArgumentParser:
             kwargs["choices"] = CAMERA_HEIGHT_MODES
         if f.name in ("aux_space",):
             kwargs["choices"] = ("height", "depth")
+        if f.name in ("silhouette", "aux_normalisation"):
+            kwargs["choices"] = ("official", "top") if f.name == "silhouette" else ("official", "cars")
         if f.name == "rig_mode":
             kwargs["choices"] = ("sequence", "rig")
         if f.name == "dataset":

@@ -12,4 +12,3 @@ if _HERE not in sys.path:
     sys.path.insert(0, _HERE)
 
 torch.set_num_threads(1)
-

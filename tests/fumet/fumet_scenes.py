@@ -154,7 +154,11 @@ def plane_depth(camera: Camera, dtype: torch.dtype = torch.float64) -> Tensor:
 
 
 def write_world(
-    out: Path, sequences: int = 2, frames: int = 6, size: tuple[int, int] = (320, 96), heights: str = "1.65",
+    out: Path,
+    sequences: int = 2,
+    frames: int = 6,
+    size: tuple[int, int] = (320, 96),
+    heights: str = "1.65",
     seed: int = 0,
 ) -> Path:
     """A tiny ``fumet-synth`` world (the project's one renderer) in the KITTI raw layout, split ``synth``.

@@ -67,6 +67,53 @@ def test_car_cut_by_image_edge(car: Box, edge: str) -> None:
     assert torch.allclose(_true_silhouettes(scene), torch.tensor([1.5], dtype=torch.float64), rtol=1e-9)
 
 
+def _silhouettes(scene: Scene, depth: torch.Tensor, mode: str) -> torch.Tensor:
+    """Silhouettes of ``depth`` against the true road plane (height scaled like the road), (N,)."""
+    points = G.backproject(depth[None, None], torch.linalg.inv(scene.intrinsics)[None])
+    n = scene.camera.up_normal()[None]
+    h = torch.tensor([scene.camera.camera_height_m], dtype=torch.float64)
+    fy = scene.intrinsics[1, 1].reshape(1)
+    return S.silhouette_heights(points, n, h, scene.car_masks[None], mode=mode, fy_px=fy)[0]
+
+
+@pytest.mark.parametrize("k", [0.7, 1.0, 1.6])
+def test_car_misplaced_against_its_road(k: float) -> None:
+    """A car at k times its true depth: official measures k H for k >= 1, top h (1 - k) + k top(1)."""
+    scene = render(CAM, cars=[Box(x_m=1.0, z_m=12.0, height_m=1.5, yaw_rad=0.4)])
+    car = scene.car_masks[0]
+    moved = torch.where(car, scene.depth * k, scene.depth)
+    official = _silhouettes(scene, moved, "official")
+    h = CAM.camera_height_m
+    # Farther (k > 1): the bottom sinks (k - 1) h below the plane and counts; nearer, it floats.
+    assert math.isclose(official.item(), k * 1.5 if k >= 1 else h * (1 - k) + k * 1.5, rel_tol=2e-3)
+    top_true = _silhouettes(scene, scene.depth, "top").item()
+    top = _silhouettes(scene, moved, "top").item()
+    assert math.isclose(top, h * (1 - k) + k * top_true, rel_tol=1e-9)
+    # The camera-height estimate each mode gives, against the truth 1.65 m.
+    est_official = h * 1.5 / official.item()
+    est_top = h * 1.5 / top
+    assert abs(est_top / h - 1) <= 0.1 * abs(k - 1) + 0.03
+    if k > 1:
+        assert math.isclose(est_official, h / k, rel_tol=2e-3)  # the feedback loop's start
+
+
+def test_top_silhouette_reaches_the_upper_pixel_edge() -> None:
+    """A car taller than the camera shows no roof: the top pixel's centre lies up to a pixel low."""
+    low = Camera(camera_height_m=1.2)
+    for z_m in (8.0, 11.0, 15.5, 21.0):
+        scene = render(low, cars=[Box(x_m=0.0, z_m=z_m, height_m=1.9, yaw_rad=0.0)])
+        pixel_m = z_m / low.fy  # one pixel row on the car's back, metres
+        official = _silhouettes(scene, scene.depth, "official").item()
+        top = _silhouettes(scene, scene.depth, "top").item()
+        assert 1.9 - pixel_m <= official <= 1.9 + 1e-9  # pixel centres: up to a row short
+        assert abs(top - 1.9) <= 0.5 * pixel_m + 1e-9  # the upper edge: within half a row
+    args = (torch.ones(1, 3, 4, 4), torch.tensor([[0.0, -1.0, 0.0]]), torch.ones(1), torch.ones(1, 1, 4, 4))
+    with pytest.raises(ValueError, match="fy_px"):
+        S.silhouette_heights(*args, mode="top")
+    with pytest.raises(ValueError, match="silhouette mode"):
+        S.silhouette_heights(*args, mode="x")
+
+
 def test_scale_of_depth_times_c_is_one_over_c() -> None:
     scene = render(CAM, cars=[Box(1.0, 10.0, yaw_rad=0.7), Box(-4.0, 16.0, height_m=1.6, yaw_rad=2.0)])
     base = S.estimate_frame_scale(
