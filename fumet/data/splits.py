@@ -2,8 +2,10 @@
 
 A split is a folder with ``train_files.txt``, ``val_files.txt`` and ``test_files.txt``. Each KITTI
 line is ``<date>/<drive> <frame> <l|r>`` (Monodepth2); each Cityscapes line is ``<city> <name>``.
-``resolve_split_dir`` looks for ``<data-path>/splits/NAME`` first, then for the project's
-``splits/NAME`` folder, then takes NAME as a path.
+``resolve_split_dir`` looks for ``<data-path>/splits/NAME`` first, then for the shipped standard
+lists (package data ``fumet/data/split_lists/NAME``: ``eigen_zhou``, ``eigen``, ``eigen_benchmark``,
+``benchmark``, ``cityscapes_preprocessed``, ``cityscapes``; origins in its README), then takes NAME
+as a path.
 
 Rig ids say which frames share one camera height (DESIGN section 6): per sequence (``<date>/<drive>``),
 per rig (``<date>``: KITTI recorded every drive of a day with one mounting), or from a mapping file
@@ -12,6 +14,7 @@ with lines ``<sequence-or-date> <rig id>`` (the longest matching prefix wins; ``
 
 from __future__ import annotations
 
+import importlib.resources
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,11 +39,26 @@ class FrameRecord:
         return f"{self.folder} {self.frame_index} {self.side}"
 
 
+SHIPPED_SPLITS = (
+    "benchmark",
+    "cityscapes",
+    "cityscapes_preprocessed",
+    "eigen",
+    "eigen_benchmark",
+    "eigen_zhou",
+)
+
+
+def shipped_split_dir(split: str) -> Path:
+    """Where the shipped list ``split`` lives in this install (it may not exist for other names)."""
+    return Path(str(importlib.resources.files("fumet.data") / "split_lists" / split))
+
+
 def resolve_split_dir(data_path: Path, split: str) -> Path:
     """Folder holding ``{train,val,test}_files.txt`` for ``split``; raises naming every place tried."""
     candidates = [
         Path(data_path) / "splits" / split,
-        Path(__file__).resolve().parents[2] / "splits" / split,
+        shipped_split_dir(split),
         Path(split),
     ]
     for cand in candidates:
