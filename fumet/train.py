@@ -725,10 +725,21 @@ def load_depth_weights(path: Path) -> dict[str, Tensor]:
 
 
 def load_depth_model(checkpoint: Path, device: str | torch.device = "cpu") -> tuple[DepthNet, TrainConfig]:
-    """The trained depth network (eval mode) and the run's config from a ``fumet-train`` checkpoint."""
-    ckpt = torch.load(checkpoint, map_location=device, weights_only=False)
-    if "depth" not in ckpt or "config" not in ckpt:
-        raise ValueError(f"{checkpoint} is not a fumet-train checkpoint (keys: {sorted(ckpt)})")
+    """The trained depth network (eval mode) and the run's config from a ``fumet-train`` checkpoint.
+
+    Raises ``FileNotFoundError`` or ``ValueError`` with one line naming the file.
+    """
+    if not Path(checkpoint).is_file():
+        raise FileNotFoundError(f"checkpoint {checkpoint}: no such file")
+    try:
+        ckpt = torch.load(checkpoint, map_location=device, weights_only=False)
+    except Exception as e:  # pickle, zip and torch errors alike: the file is not a checkpoint
+        raise ValueError(
+            f"checkpoint {checkpoint}: not a readable torch file ({type(e).__name__}: {e})"
+        ) from None
+    if not isinstance(ckpt, dict) or "depth" not in ckpt or "config" not in ckpt:
+        keys = sorted(ckpt) if isinstance(ckpt, dict) else type(ckpt).__name__
+        raise ValueError(f"checkpoint {checkpoint}: not a fumet-train checkpoint (keys: {keys})")
     cfg = TrainConfig.from_dict(ckpt["config"])
     net = create_depth_net(cfg.encoder, scales=tuple(cfg.scales))
     net.load_state_dict(ckpt["depth"])

@@ -284,3 +284,53 @@ def test_frozen_depth_epochs_train_only_the_pose(world: Path, tmp_path: Path) ->
         assert torch.equal(ckpt["depth"][name], p.detach()), name
     assert any(not torch.equal(ckpt["pose"][n], p.detach()) for n, p in pose0.named_parameters())
     assert [g["lr"] for g in ckpt["optimizer"]["param_groups"]] == pytest.approx([cfg.lr, 3.0 * cfg.lr])
+
+
+def test_predict_writes_metric_depth_maps(world: Path, full_run: dict, tmp_path: Path) -> None:
+    from PIL import Image
+
+    from fumet.predict import colour_map, main
+
+    frames = sorted(world.glob("*/*/image_02/data/*.jpg"))[:2]
+    assert len(frames) == 2
+    folder = tmp_path / "in"
+    folder.mkdir()
+    for f in frames:
+        (folder / f"{f.parent.parent.parent.name}_{f.name}").write_bytes(f.read_bytes())
+    (folder / "notes.txt").write_text("not an image, skipped by suffix")
+    out = tmp_path / "out"
+    main([str(folder), "--checkpoint", str(full_run["out"] / "last.pt"), "--out", str(out), "--figure"])
+    cfg = TrainConfig.from_dict(torch.load(full_run["out"] / "last.pt", weights_only=False)["config"])
+    for f in sorted(folder.glob("*.jpg")):
+        w, h = Image.open(f).size
+        depth = np.load(out / f"{f.stem}_depth.npy")
+        assert depth.shape == (h, w) and depth.dtype == np.float32
+        assert np.isfinite(depth).all()
+        assert cfg.min_depth_m * 0.99 <= depth.min() and depth.max() <= cfg.max_depth_m * 1.01
+        png = Image.open(out / f"{f.stem}_depth.png")
+        assert png.mode == "RGB" and png.size == (w, h)
+        assert Image.open(out / f"{f.stem}_figure.png").size[0] > 100
+    # Near is bright, far is dark (magma on inverse depth).
+    ramp = colour_map(np.linspace(2.0, 50.0, 64, dtype=np.float32).reshape(1, 64)).astype(float).sum(-1)[0]
+    assert ramp[0] > ramp[-1] and np.all(np.diff(ramp) <= 1e-9)
+
+
+def test_predict_errors_are_one_line(full_run: dict, tmp_path: Path) -> None:
+    from fumet.predict import main
+
+    image = tmp_path / "a.png"
+    image.write_bytes(b"\x89PNG broken")
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"garbage")
+    cases = [
+        ([str(image), "--checkpoint", str(tmp_path / "missing.pt")], "missing.pt: no such file"),
+        ([str(image), "--checkpoint", str(bad)], "bad.pt: not a readable torch file"),
+        ([str(tmp_path / "nowhere")], "nowhere: no such file or folder"),
+        ([str(image), "--checkpoint", str(full_run["out"] / "last.pt")], "a.png: not a readable image"),
+    ]
+    for argv, message in cases:
+        if "--checkpoint" not in argv:
+            argv += ["--checkpoint", str(full_run["out"] / "last.pt")]
+        with pytest.raises(SystemExit) as e:
+            main([*argv, "--out", str(tmp_path / "out")])
+        assert message in str(e.value) and "\n" not in str(e.value)
