@@ -48,7 +48,7 @@ from tqdm.auto import tqdm
 from fumet.data import NO_AUGMENT, KittiRawDataset, resolve_split_dir
 from fumet.networks import create_depth_net, disp_to_depth
 from lsp.cli import configure_logging
-from lsp.utils.state import atomic_save, capture_rng, restore_rng
+from lsp.utils.state import atomic_save, capture_rng, load_torch_file, restore_rng
 
 log = logging.getLogger("fumet.pretrain")
 MAX_GT_DEPTH_M = 80.0
@@ -168,9 +168,7 @@ def pretrain(cfg: PretrainConfig, resume: bool = False) -> dict[str, Any]:
     step = 0
     ckpt_path = out / "last.pt"
     if resume:
-        if not ckpt_path.is_file():
-            raise FileNotFoundError(f"--resume: no checkpoint {ckpt_path}")
-        ckpt = torch.load(ckpt_path, map_location=device, weights_only=False)
+        ckpt = load_torch_file(ckpt_path, "--resume: checkpoint", device, keys=("depth", "optimizer", "step"))
         net.load_state_dict(ckpt["depth"])
         optimizer.load_state_dict(ckpt["optimizer"])
         scheduler.load_state_dict(ckpt["scheduler"])
@@ -262,7 +260,7 @@ HELP = {
     "height": "input height (px, multiple of 32)",
     "steps": "optimisation steps",
     "batch_size": "frames per step",
-    "lr": "Adam learning rate (cosine decay to 5 %)",
+    "lr": "Adam learning rate (cosine decay to 5 %%)",
     "anchor": "weight pinning the geometric-mean predicted depth to 1 (no metric unit)",
     "flip_prob": "probability of a horizontal flip",
     "min_depth": "depth range lower bound of disp_to_depth",

@@ -17,6 +17,7 @@ import torch
 from torch import nn
 
 from lsp.preprocess import DEFAULT_INPUT_SIZE, CropSpec
+from lsp.utils.state import load_torch_file
 
 ALL_DIMS: tuple[str, ...] = ("height", "width", "length")
 
@@ -128,12 +129,7 @@ def create_model(
 
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> tuple[SizePriorNet, dict]:
     """Rebuild a trained model from an ``lsp-train`` checkpoint; returns (model in eval mode, checkpoint)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"LSP checkpoint not found: {path}")
-    ckpt = torch.load(path, map_location=map_location, weights_only=False)
-    if "model_config" not in ckpt or "model" not in ckpt:
-        raise ValueError(f"{path} is not an lsp-train checkpoint (needs 'model_config' and 'model')")
+    ckpt = load_torch_file(path, "LSP checkpoint", map_location, keys=("model_config", "model"))
     model = SizePriorNet(ModelConfig.from_dict(ckpt["model_config"]))
     model.load_state_dict(ckpt["model"])
     model.eval()

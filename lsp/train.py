@@ -55,7 +55,7 @@ from lsp.model import ModelConfig, SizePriorNet
 from lsp.preprocess import CropSpec
 from lsp.utils.config import config_hash
 from lsp.utils.distributed import DistInfo, all_reduce_sum, barrier, init_distributed, shutdown
-from lsp.utils.state import atomic_save, capture_rng, restore_rng
+from lsp.utils.state import atomic_save, capture_rng, load_torch_file, restore_rng
 
 log = logging.getLogger("lsp.train")
 
@@ -373,10 +373,7 @@ def evaluate(
 
 def load_for_resume(path: str | Path) -> dict[str, Any]:
     """Read a ``last.pt``/``best.pt`` for resumption, checking it has the training state."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"--resume checkpoint not found: {path}")
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    ckpt = load_torch_file(path, "--resume checkpoint")
     missing = [
         k
         for k in ("model_config", "model", "optimizer", "scheduler", "scaler", "rng", "epoch")

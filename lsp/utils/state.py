@@ -38,3 +38,27 @@ def atomic_save(obj: Any, path: str | Path) -> None:
     tmp = path.with_name(path.name + ".tmp")
     torch.save(obj, tmp)
     os.replace(tmp, path)
+
+
+def load_torch_file(
+    path: str | Path, what: str, map_location: str | torch.device = "cpu", keys: tuple[str, ...] = ()
+) -> dict[str, Any]:
+    """``torch.load`` a checkpoint dict, with one-line errors naming ``what`` and the file.
+
+    Raises ``FileNotFoundError`` when ``path`` is missing and ``ValueError`` when it is not a torch
+    file (truncated, corrupt, another format) or lacks one of ``keys``.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} {path}: no such file")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=False)
+    except Exception as exc:  # pickle, zip and torch errors alike: not a readable checkpoint
+        reason = " ".join(f"{type(exc).__name__}: {exc}".split())[:200]
+        raise ValueError(f"{what} {path}: not a readable torch file ({reason})") from None
+    if not isinstance(ckpt, dict):
+        raise ValueError(f"{what} {path}: holds a {type(ckpt).__name__}, not a checkpoint dict")
+    missing = [k for k in keys if k not in ckpt]
+    if missing:
+        raise ValueError(f"{what} {path}: missing {', '.join(missing)} (keys: {', '.join(map(str, ckpt))})")
+    return ckpt
