@@ -9,7 +9,7 @@ export HF_HUB_OFFLINE := 1
 DEMO_DIR ?= runs/demo
 PROOF_DIR ?= runs/proof
 
-.PHONY: setup demo proof test lint format bench clean
+.PHONY: setup demo proof test lint format bench clean image
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -36,5 +36,14 @@ format: $(STAMP)
 	$(BIN)/ruff check --fix .
 	$(BIN)/ruff format .
 
+IMAGE ?= lsp-serve:latest
+# The service image with whichever builder exists (docker, podman, buildah); BUILD_ARGS for a digest.
+image: ## build docker/Dockerfile.service (docker, podman or buildah)
+	@if command -v docker >/dev/null; then b="docker build"; \
+	elif command -v podman >/dev/null; then b="podman build"; \
+	elif command -v buildah >/dev/null; then b="buildah bud"; \
+	else echo "make image: no docker, podman or buildah on PATH" >&2; exit 1; fi; \
+	set -x; $$b -f docker/Dockerfile.service -t $(IMAGE) $(BUILD_ARGS) .
+
 clean:
-	rm -rf $(VENV) runs .pytest_cache
+	rm -rf $(VENV) runs .pytest_cache build
