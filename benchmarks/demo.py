@@ -40,7 +40,7 @@ from benchmarks.pipeline import (
     train_fumet,
     true_camera_heights,
 )
-from lsp.cli import configure_logging
+from lsp.cli import HelpFormatter, configure_logging
 
 log = logging.getLogger("benchmarks.demo")
 
@@ -184,7 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m benchmarks.demo",
         description="End-to-end demo on the synthetic world: LSP -> service -> FUMET -> metrics.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument("--out", type=Path, default=Path("runs/demo"), help="output folder")
     p.add_argument("--camera-heights", default="1.35,1.85", help="one sequence per camera height (m)")

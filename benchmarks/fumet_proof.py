@@ -59,7 +59,7 @@ from benchmarks.pipeline import (
 )
 from fumet.data.splits import read_split_lines, resolve_split_dir
 from fumet.depth_metrics import evaluate_image, summarise
-from lsp.cli import configure_logging
+from lsp.cli import HelpFormatter, configure_logging
 
 log = logging.getLogger("benchmarks.fumet_proof")
 
@@ -880,7 +880,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m benchmarks.fumet_proof",
         description="The FUMET proof: baseline and FUMET from a scale-free initialisation, "
         "evaluated on held-out frames.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     ap.add_argument(
         "--out", type=Path, required=True, help="proof folder (worlds, runs, reports); reused if present"

@@ -57,7 +57,7 @@ from fumet.lsp_client import LSPClient, SizePredictor, collect_car_heights
 from fumet.networks import disp_to_depth
 from fumet.scale import CameraHeightBank, compute_frame_samples
 from fumet.train import car_tensors, load_depth_model, make_dataset
-from lsp.cli import configure_logging
+from lsp.cli import HelpFormatter, configure_logging
 
 log = logging.getLogger("benchmarks.fumet_synthetic")
 
@@ -630,7 +630,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m benchmarks.fumet_synthetic",
         description="FUMET vs plain Monodepth2 on synthetic sequences with known camera heights.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument("--out", type=Path, default=Path("runs/fumet_synthetic"), help="run folder")
     p.add_argument(

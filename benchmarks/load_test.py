@@ -21,7 +21,7 @@ from typing import Any
 from benchmarks.common import LspService, machine_description, md_table, write_report
 from benchmarks.http_load import rss_mb, run_load
 from benchmarks.lsp_speed import DEFAULT_KITTI, REPO, benchmark_crops, prepare_models
-from lsp.cli import configure_logging
+from lsp.cli import HelpFormatter, configure_logging
 
 log = logging.getLogger("benchmarks.load_test")
 
@@ -52,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m benchmarks.load_test",
         description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument("--model", type=Path, default=None, help="ONNX model (default: export a random-init one)")
     p.add_argument("--backbone", default="convnextv2_atto", help="backbone of the random-init model")

@@ -30,7 +30,7 @@ import torch
 
 from benchmarks.common import LspService, machine_description, md_table, write_report
 from benchmarks.http_load import run_load
-from lsp.cli import configure_logging
+from lsp.cli import HelpFormatter, configure_logging
 from lsp.export import crops_from_kitti_frame, export_onnx, random_masked_crops
 from lsp.model import create_model, load_checkpoint
 from lsp.preprocess import Crop, prepare_batch
@@ -200,7 +200,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m benchmarks.lsp_speed",
         description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument("--backbone", default="convnextv2_atto", help="timm convnextv2_* backbone")
     p.add_argument("--input-size", type=int, default=300, help="network input side, pixels")

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lsp.cli import HelpFormatter
 from lsp.preprocess import whiten_and_letterbox
 from synth import fumet_synth
 from synth.camera import kitti_intrinsics
@@ -115,7 +116,7 @@ def to_markdown(results: dict[str, object]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     ap.add_argument("--crops", type=int, default=40, help="car crops to time")
     ap.add_argument("--frames", type=int, default=12, help="640x192 frames to time (1242x375: a quarter)")
     ap.add_argument("--out", type=Path, default=Path("reports"), help="report folder")

@@ -35,7 +35,7 @@ from typing import Any
 
 from benchmarks.common import LspService, machine_description, md_table, write_report
 from benchmarks.pipeline import WorldSpec, make_world
-from lsp.cli import configure_logging
+from lsp.cli import HelpFormatter, configure_logging
 
 log = logging.getLogger("benchmarks.speed")
 
@@ -305,7 +305,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m benchmarks.speed",
         description="LSP, service, renderer and FUMET speed figures in one run.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument("--out", type=Path, default=REPO / "reports" / "speed", help="report stem (.md/.json)")
     p.add_argument("--workdir", type=Path, default=None, help="scratch folder (default: a temporary one)")

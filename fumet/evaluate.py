@@ -35,7 +35,7 @@ from fumet.data.kitti_raw import parse_kitti_split
 from fumet.data.splits import read_split_lines, resolve_split_dir
 from fumet.depth_metrics import METRIC_NAMES, CropName, ImageResult, evaluate_image, summarise
 from fumet.networks import DepthNet, disp_to_depth
-from lsp.cli import configure_logging
+from lsp.cli import HelpFormatter, configure_logging
 
 log = logging.getLogger("fumet.evaluate")
 
@@ -174,7 +174,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="fumet-eval",
         description="Depth metrics of a fumet-train checkpoint, without and with median scaling.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument("--data-path", type=Path, required=True, help="dataset root")
     p.add_argument("--checkpoint", type=Path, required=True, help="fumet-train checkpoint (last.pt)")
@@ -244,7 +244,7 @@ def build_export_parser() -> argparse.ArgumentParser:
         prog="fumet-export-gt",
         description="Ground-truth depth of a KITTI split from velodyne scans (Monodepth2's export_gt_depth), "
         "or from the synthetic depth_gt_02 maps.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument(
         "--data-path", type=Path, required=True, help="KITTI raw root (with calib and velodyne_points)"

@@ -27,7 +27,7 @@ from PIL import Image, UnidentifiedImageError
 from tqdm.auto import tqdm
 
 from fumet.evaluate import predict_depth, resize_depth
-from lsp.cli import configure_logging
+from lsp.cli import HelpFormatter, configure_logging
 
 log = logging.getLogger("fumet.predict")
 
@@ -160,7 +160,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="fumet-predict",
         description="Metric depth maps (.npy in metres, colour-mapped .png) of images, from a fumet-train "
         "checkpoint.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument("inputs", nargs="+", type=Path, help="image files or folders of images")
     p.add_argument(

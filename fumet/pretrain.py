@@ -47,7 +47,7 @@ from tqdm.auto import tqdm
 
 from fumet.data import NO_AUGMENT, KittiRawDataset, resolve_split_dir
 from fumet.networks import create_depth_net, disp_to_depth
-from lsp.cli import configure_logging
+from lsp.cli import HelpFormatter, configure_logging
 from lsp.utils.state import atomic_save, capture_rng, load_torch_file, restore_rng
 
 log = logging.getLogger("fumet.pretrain")
@@ -276,7 +276,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="fumet-pretrain",
         description=__doc__.split("\n\n")[0].split(": ", 1)[1],
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     defaults = PretrainConfig()
     for f in fields(PretrainConfig):

@@ -28,7 +28,7 @@ from lsp.augment import (
     build_augmentations,
     reseed,
 )
-from lsp.cli import configure_logging
+from lsp.cli import HelpFormatter, configure_logging
 from lsp.data.dvmcar import DvmCarDataset, load_records, sample_seed
 from lsp.preprocess import whiten_and_letterbox
 
@@ -84,7 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="lsp-augment-preview",
         description="Write a PNG grid of examples of each LSP augmentation on DVM-CAR images.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument("--data-root", type=Path, required=True, help="unzipped DVM-CAR release")
     p.add_argument("--out", type=Path, required=True, help="output PNG path")

@@ -31,7 +31,7 @@ from lsp.bench_table import (
     report_markdown,
     write_report,
 )
-from lsp.cli import configure_logging
+from lsp.cli import HelpFormatter, configure_logging
 from lsp.data import cityscapes3d, kitti_object
 
 log = logging.getLogger("lsp.bench")
@@ -144,7 +144,7 @@ def run_speed(argv: list[str]) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    fmt = argparse.ArgumentDefaultsHelpFormatter
+    fmt = HelpFormatter
     p = argparse.ArgumentParser(prog="lsp-bench", description=__doc__.split("\n")[0], formatter_class=fmt)
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = p.add_subparsers(dest="command", required=True)

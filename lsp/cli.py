@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import logging
 
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
@@ -10,3 +11,21 @@ LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 def configure_logging(level: int | str = logging.INFO, prefix: str = "") -> None:
     """Log to stderr as ``time LEVEL logger: message``; ``prefix`` (e.g. ``[rank 1] ``) goes first."""
     logging.basicConfig(level=level, format=f"%(asctime)s %(levelname)s {prefix}%(name)s: %(message)s")
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """``--help`` with each flag's default, said once.
+
+    argparse's defaults formatter appends ``(default: X)`` to every option; this one leaves out
+    what would mislead or repeat: a help text that already states its default, a ``None`` default
+    (nothing set), and on/off switches (``store_true``/``store_false``: the flag's presence is the
+    value, so ``--no-progress (default: True)`` would read backwards).
+    """
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        if "%(default)" in text or "(default" in text or action.default in (None, argparse.SUPPRESS):
+            return text
+        if isinstance(action, argparse._StoreTrueAction | argparse._StoreFalseAction):
+            return text
+        return super()._get_help_string(action)

@@ -34,7 +34,7 @@ import onnx
 import torch
 from PIL import Image
 
-from lsp.cli import configure_logging
+from lsp.cli import HelpFormatter, configure_logging
 from lsp.data.kitti_object import box_mask, read_label
 from lsp.model import SizePriorNet, load_checkpoint
 from lsp.preprocess import Crop, CropSpec, prepare_batch
@@ -294,7 +294,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="lsp-export",
         description="Export an LSP checkpoint to ONNX (metres out, metadata inside), checked against torch.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument("--checkpoint", required=True, type=Path, help="lsp-train checkpoint (.pt)")
     p.add_argument("--out", required=True, type=Path, help="output ONNX model (fp32)")

@@ -40,7 +40,7 @@ from torch.utils.data import DataLoader, DistributedSampler, Sampler
 from tqdm import tqdm
 
 from lsp.augment import AugmentConfig, build_augmentations
-from lsp.cli import configure_logging
+from lsp.cli import HelpFormatter, configure_logging
 from lsp.data.dvmcar import (
     DIMS,
     DvmCarDataset,
@@ -563,7 +563,7 @@ def build_parser(defaults: TrainConfig | None = None) -> argparse.ArgumentParser
     p = argparse.ArgumentParser(
         prog="lsp-train",
         description="Train the learned size prior (ConvNeXt V2 -> height/width/length in metres) on DVM-CAR.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument(
         "--config", type=Path, default=None, help="a saved config.json to replay (flags override it)"

@@ -56,7 +56,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from lsp.cli import configure_logging
+from lsp.cli import HelpFormatter, configure_logging
 from synth.camera import Camera, kitti_intrinsics
 from synth.catalogue import catalogue, get_model
 from synth.io import rounded, save_jpeg, save_json, save_npz
@@ -408,7 +408,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="fumet-synth",
         description="Render synthetic driving sequences with exact depth, masks and car sizes (KITTI raw).",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     ap.add_argument("--out", type=Path, required=True, help="output root")
     ap.add_argument("--sequences", type=int, default=3, help="number of sequences (drives)")

@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from lsp.cli import configure_logging
+from lsp.cli import HelpFormatter, configure_logging
 from lsp.preprocess import whiten_and_letterbox
 from synth.catalogue import DVM_BODYTYPE, CarModel, catalogue, get_model
 from synth.io import save_jpeg
@@ -225,7 +225,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="lsp-synth",
         description="Render a synthetic car photo set with exact dimensions in the DVM-CAR release layout.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     ap.add_argument("--out", type=Path, required=True, help="output root (the DVM-CAR root)")
     ap.add_argument("--images", type=int, default=2000, help="number of photos")
