@@ -561,7 +561,9 @@ def render_markdown(r: dict[str, Any]) -> str:
         f"{tr['epochs']} epochs, batch {tr['batch_size']}, lr {tr['lr']:g} (x{tr['lr_gamma']:g} after "
         f"epoch {tr['lr_step_epochs']}), pose lr x{tr['pose_lr_scale']:g}, the first "
         f"{tr['freeze_depth_epochs']} epoch(s) training the pose only, tau_mid {tr['tau_mid']}, twice from "
-        f"the same initialisation and seed. LSP `{r['lsp_model']}` over HTTP.",
+        f"the same initialisation and seed; FUMET with `--silhouette top` (the Silhouette Projector "
+        "measured from the road plane; the official form is the ablation `official_silhouette`). "
+        f"LSP `{r['lsp_model']}` over HTTP.",
         "",
         "## Learned camera heights (FUMET)",
         "",
