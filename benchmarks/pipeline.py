@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.common import run_cli
+from lsp.utils.state import RUN_MARKERS
 
 log = logging.getLogger("benchmarks.pipeline")
 
@@ -94,6 +95,8 @@ def make_lsp(out: Path, spec: LspSpec, logs: Path) -> tuple[Path, Path]:
         argv += ["--image-size", str(spec.image_size), "--epochs", str(spec.epochs)]
         argv += ["--batch-size", str(spec.batch_size), "--workers", "0", "--seed", str(spec.seed)]
         argv += ["--warmup-epochs", "0.5"]
+        if any((run / m).exists() for m in RUN_MARKERS):
+            argv.append("--overwrite")  # a partial earlier run (no last.pt): start afresh
         run_cli(argv, logs / "lsp-train.log")
     onnx = out / "lsp.onnx"
     if not onnx.is_file():
@@ -137,8 +140,8 @@ def train_fumet(
         argv += ["--max-steps-per-epoch", str(spec.max_steps_per_epoch)]
     if not spec.fumet:
         argv += ["--alpha", "0", "--beta", "0"]
-    if out.exists() and (out / "metrics.jsonl").is_file():
-        (out / "metrics.jsonl").unlink()  # a partial earlier run: start again cleanly
+    if any((out / m).exists() for m in RUN_MARKERS):
+        argv.append("--overwrite")  # an earlier run with other settings, or a partial one: start afresh
     run_cli(argv, logs / f"fumet-train-{out.name}.log")
     return ckpt
 

@@ -68,7 +68,14 @@ from fumet.lsp_client import collect_car_heights, make_predictor, official_car_h
 from fumet.networks import DepthNet, PoseNet, create_depth_net, create_pose_net, disp_to_depth
 from fumet.scale import CameraHeightBank, FrameSamples, all_gather_samples, compute_frame_samples
 from lsp.utils.distributed import DistInfo, barrier, init_distributed, shutdown
-from lsp.utils.state import atomic_save, capture_rng, restore_rng
+from lsp.utils.state import (
+    atomic_save,
+    capture_rng,
+    load_torch_file,
+    prepare_run_folder,
+    resolve_resume,
+    restore_rng,
+)
 
 log = logging.getLogger("fumet.train")
 TrainData = MonoFrameDataset | MixedFrameDataset
@@ -76,7 +83,7 @@ CHECKPOINT_NAME = "last.pt"
 # Settings a resumed run may change without breaking exactness.
 RESUME_MUTABLE = (
     "epochs", "num_workers", "log_every", "lsp", "lsp_token", "lsp_cache", "device", "diagnose_frames",
-    "tensorboard",
+    "tensorboard", "out",
 )  # fmt: skip
 
 
@@ -203,7 +210,7 @@ def build_models(cfg: TrainConfig, info: DistInfo) -> Models:
     if cfg.init_depth:
         depth.load_state_dict(load_depth_weights(Path(cfg.init_depth)))
     if cfg.init_checkpoint and cfg.camera_height_mode == "fine-tune":
-        ckpt = torch.load(cfg.init_checkpoint, map_location=info.device, weights_only=False)
+        ckpt = load_torch_file(cfg.init_checkpoint, "--init-checkpoint", info.device, keys=("depth", "pose"))
         depth.load_state_dict(ckpt["depth"])
         pose.load_state_dict(ckpt["pose"])
     if cfg.channels_last:  # NHWC convolutions: ~1.6x faster on CPU (oneDNN), the fast path with AMP on GPUs
@@ -699,7 +706,7 @@ def check_resumable(saved: dict[str, Any], cfg: TrainConfig) -> None:
 
 def restore_checkpoint(state: TrainState, path: Path) -> None:
     """Load a ``last.pt`` into ``state`` for an exact resume."""
-    ckpt = torch.load(path, map_location=state.info.device, weights_only=False)
+    ckpt = load_torch_file(path, "--resume checkpoint", state.info.device, keys=("config", "depth", "epoch"))
     check_resumable(ckpt["config"], state.cfg)
     state.models.depth_module.load_state_dict(ckpt["depth"])
     state.models.pose_module.load_state_dict(ckpt["pose"])
@@ -716,12 +723,7 @@ def restore_checkpoint(state: TrainState, path: Path) -> None:
 
 def load_depth_weights(path: Path) -> dict[str, Tensor]:
     """Depth-network weights from a ``fumet-pretrain`` file or a ``fumet-train`` checkpoint."""
-    if not path.is_file():
-        raise FileNotFoundError(f"--init-depth: no such file {path}")
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    if not isinstance(ckpt, dict) or "depth" not in ckpt:
-        raise ValueError(f"--init-depth {path}: not a fumet-pretrain or fumet-train file (no 'depth' entry)")
-    return ckpt["depth"]
+    return load_torch_file(path, "--init-depth", keys=("depth",))["depth"]
 
 
 def load_depth_model(checkpoint: Path, device: str | torch.device = "cpu") -> tuple[DepthNet, TrainConfig]:
@@ -765,15 +767,20 @@ def setup_logging(out: Path, info: DistInfo) -> None:
         log.addHandler(fh)
 
 
-def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
+def train(cfg: TrainConfig, resume: str | bool | None = None, overwrite: bool = False) -> dict[str, Any]:
     """Run (or with ``resume`` continue) a training; returns the per-epoch history and final H*.
 
-    Python callers (benchmarks) use this directly; ``main`` parses the CLI into a ``TrainConfig``.
+    ``resume``: None for a fresh run, ``"auto"`` (or True) for ``<out>/last.pt``, or a checkpoint
+    path; a missing checkpoint is an error. A fresh run refuses an ``--out`` that already holds a
+    run unless ``overwrite``. Python callers (benchmarks) use this directly; ``main`` parses the CLI.
     """
     cfg.validate()
+    resume_path = resolve_resume(resume, cfg.out, CHECKPOINT_NAME)
     info = init_distributed(cfg.device)
     out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+    if info.is_main:
+        prepare_run_folder(out, resuming=resume_path is not None, overwrite=overwrite)
+    barrier(info)
     setup_logging(out, info)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
@@ -794,9 +801,11 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     state = TrainState(cfg, info, dataset, models, optimizer, scheduler, scaler,
                        CameraHeightBank(initial), bank_fixed=cfg.camera_height_mode == "offline")  # fmt: skip
     ckpt_path = out / CHECKPOINT_NAME
-    if resume and ckpt_path.is_file():
-        restore_checkpoint(state, ckpt_path)
-        log.info("resumed from %s at epoch %d (step %d)", ckpt_path, state.epoch, state.step)
+    if resume_path is not None:
+        restore_checkpoint(state, resume_path)
+        log.info("resumed from %s at epoch %d (step %d)", resume_path, state.epoch, state.step)
+        if info.is_main:  # the log holds exactly the checkpoint's epochs (a crash may have cut one)
+            (out / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in state.history))
     elif cfg.camera_height_mode in ("offline", "fine-tune") and cfg.init_checkpoint and not initial:
         init_net, _ = load_depth_model(Path(cfg.init_checkpoint), info.device)
         heights = estimate_camera_heights(init_net, cfg, info, dataset.car_heights_table)
@@ -962,11 +971,19 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--config", type=Path, default=None, help="replay a saved config.json (flags override)"
     )
-    parser.add_argument("--resume", action="store_true", help="continue from <out>/last.pt exactly")
+    parser.add_argument(
+        "--resume",
+        nargs="?",
+        const="auto",
+        default=None,
+        metavar="CHECKPOINT|auto",
+        help="continue exactly from a last.pt (auto, or the flag alone: <out>/last.pt)",
+    )
+    parser.add_argument("--overwrite", action="store_true", help="replace a run already in --out")
     return parser
 
 
-def config_from_args(argv: Sequence[str] | None = None) -> tuple[TrainConfig, bool]:
+def config_from_args(argv: Sequence[str] | None = None) -> tuple[TrainConfig, str | None, bool]:
     """Parse the CLI: ``--config`` gives the base, flags given explicitly override it."""
     parser = build_parser()
     unset = object()
@@ -975,17 +992,17 @@ def config_from_args(argv: Sequence[str] | None = None) -> tuple[TrainConfig, bo
     given = {f.name: getattr(args, f.name) for f in fields(TrainConfig) if getattr(args, f.name) is not unset}
     base = TrainConfig.load(args.config).to_dict() if args.config else TrainConfig().to_dict()
     base.update(given)
-    return TrainConfig.from_dict(base), bool(args.resume)
+    return TrainConfig.from_dict(base), args.resume, bool(args.overwrite)
 
 
 def main(argv: list[str] | None = None) -> None:
     """Entry point of ``fumet-train``."""
-    cfg, resume = config_from_args(argv)
+    cfg, resume, overwrite = config_from_args(argv)
     try:
         cfg.validate()
     except ValueError as exc:
         raise SystemExit(f"fumet-train: {exc}") from exc
-    result = train(cfg, resume=resume)
+    result = train(cfg, resume=resume, overwrite=overwrite)
     if int(os.environ.get("RANK", "0")) == 0:
         print(json.dumps({"camera_height_m": result["camera_height_m"], "checkpoint": result["checkpoint"]}))
 

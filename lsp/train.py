@@ -4,13 +4,15 @@ The paper's recipe is the default: AdamW, learning rate 5e-4 decreasing linearly
 warm-up epochs, weight decay 0.05, 15 epochs, batch 32, L1 loss per dimension on standardised targets,
 300x300 input, 80/20 split grouped by advert. Each epoch ends with a validation pass (AbsRel and L1
 per dimension), a line in ``<out>/metrics.jsonl`` and atomic checkpoints ``<out>/last.pt`` and (when
-the validation mean AbsRel improves) ``<out>/best.pt``. ``--resume <out>/last.pt`` continues exactly:
-same batches, same augmentations, same optimiser and scheduler state, same RNG streams.
+the validation mean AbsRel improves) ``<out>/best.pt``. ``--resume auto`` (or ``--resume`` alone:
+``<out>/last.pt``) or ``--resume PATH`` continues exactly: same batches, same augmentations, same
+optimiser and scheduler state, same RNG streams; nothing to resume is an error. A folder that
+already holds a run is never overwritten without ``--overwrite``.
 
     lsp-train --data-root /data/DVM-CAR --out runs/lsp_atto
     torchrun --nproc_per_node 8 -m lsp.train --data-root /data/DVM-CAR --out runs/lsp_tiny \\
         --backbone convnextv2_tiny
-    lsp-train --config runs/lsp_atto/config.json --resume runs/lsp_atto/last.pt
+    lsp-train --config runs/lsp_atto/config.json --resume auto
 
 ``--batch-size`` is the global batch: under DDP each of the N processes takes batch/N samples.
 From Python: ``train(TrainConfig(data_root=..., out=...)) -> TrainResult``.
@@ -55,13 +57,20 @@ from lsp.model import ModelConfig, SizePriorNet
 from lsp.preprocess import CropSpec
 from lsp.utils.config import config_hash
 from lsp.utils.distributed import DistInfo, all_reduce_sum, barrier, init_distributed, shutdown
-from lsp.utils.state import atomic_save, capture_rng, load_torch_file, restore_rng
+from lsp.utils.state import (
+    atomic_save,
+    capture_rng,
+    load_torch_file,
+    prepare_run_folder,
+    resolve_resume,
+    restore_rng,
+)
 
 log = logging.getLogger("lsp.train")
 
 # Fields that do not change what is trained: ignored when comparing a resumed run's config.
 RUN_LOCAL_FIELDS: frozenset[str] = frozenset(
-    {"out", "resume", "workers", "device", "progress", "data_root", "keep_every"}
+    {"out", "resume", "overwrite", "workers", "device", "progress", "data_root", "keep_every"}
 )
 
 
@@ -90,6 +99,7 @@ class TrainConfig:
     device: str = "auto"
     amp: str = "auto"
     resume: str | None = None
+    overwrite: bool = False
     progress: bool = True
     keep_every: int = 0
     validate_at_start: bool = False
@@ -426,8 +436,9 @@ def _train(config: TrainConfig, info: DistInfo) -> TrainResult:
     device = info.device
     amp_dtype = resolve_amp(config.amp, device)
     out = Path(config.out)
+    resume_path = resolve_resume(config.resume, out)
     if info.is_main:
-        out.mkdir(parents=True, exist_ok=True)
+        prepare_run_folder(out, resuming=resume_path is not None, overwrite=config.overwrite)
     cfg_dict = config.to_dict()
     chash = config_hash(cfg_dict)
 
@@ -458,8 +469,8 @@ def _train(config: TrainConfig, info: DistInfo) -> TrainResult:
 
     metrics: list[dict[str, Any]] = []
     start_epoch, step, best = 1, 0, math.inf
-    if config.resume:
-        ckpt = load_for_resume(config.resume)
+    if resume_path is not None:
+        ckpt = load_for_resume(resume_path)
         _check_resume_config(ckpt.get("config", {}), cfg_dict)
         net.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
@@ -473,7 +484,7 @@ def _train(config: TrainConfig, info: DistInfo) -> TrainResult:
         restore_rng(rng[info.rank] if info.rank < len(rng) else rng[0])
         start_epoch, step, best = int(ckpt["epoch"]) + 1, int(ckpt["step"]), float(ckpt["best"])
         metrics = list(ckpt.get("metrics", []))
-        log.info("resumed from %s at epoch %d (step %d)", config.resume, start_epoch, step)
+        log.info("resumed from %s at epoch %d (step %d)", resume_path, start_epoch, step)
 
     model: nn.Module = _Standardised(net)
     if info.enabled:
@@ -602,7 +613,15 @@ def build_parser(defaults: TrainConfig | None = None) -> argparse.ArgumentParser
     p.add_argument("--max-images", type=int, default=d.max_images, help="use a subset of N images (0 = all)")
     p.add_argument("--device", default=d.device, help="auto, cpu, cuda")
     p.add_argument("--amp", default=d.amp, choices=["auto", "none", "bf16", "fp16"], help="autocast on CUDA")
-    p.add_argument("--resume", default=None, help="continue exactly from a last.pt/best.pt checkpoint")
+    p.add_argument(
+        "--resume",
+        nargs="?",
+        const="auto",
+        default=None,
+        metavar="CHECKPOINT|auto",
+        help="continue exactly from a last.pt/best.pt (auto, or the flag alone: <out>/last.pt)",
+    )
+    p.add_argument("--overwrite", action="store_true", help="replace a run already in --out")
     p.add_argument(
         "--keep-every",
         type=int,
@@ -665,6 +684,7 @@ def parse_config(argv: list[str] | None = None) -> TrainConfig:
         device=args.device,
         amp=args.amp,
         resume=args.resume,
+        overwrite=args.overwrite,
         progress=args.progress,
         keep_every=args.keep_every,
         validate_at_start=args.validate_at_start,

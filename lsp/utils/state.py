@@ -62,3 +62,45 @@ def load_torch_file(
     if missing:
         raise ValueError(f"{what} {path}: missing {', '.join(missing)} (keys: {', '.join(map(str, ckpt))})")
     return ckpt
+
+
+#: Files whose presence means a folder holds a run (checkpoints, the metrics log).
+RUN_MARKERS = ("last.pt", "best.pt", "metrics.jsonl")
+
+
+def resolve_resume(resume: str | bool | None, out: str | Path, name: str = "last.pt") -> Path | None:
+    """The checkpoint a ``--resume`` value names: None (a fresh run), ``auto`` (``<out>/<name>``) or a path.
+
+    Both trainers share this meaning. ``True`` is ``auto``. Raises ``FileNotFoundError`` when the
+    checkpoint to resume from does not exist: nothing is silently started from scratch.
+    """
+    if resume is None or resume is False or resume == "":
+        return None
+    path = Path(out) / name if resume is True or resume == "auto" else Path(resume)
+    if not path.is_file():
+        raise FileNotFoundError(f"--resume {resume}: no checkpoint {path} to resume from")
+    return path
+
+
+def prepare_run_folder(out: str | Path, resuming: bool, overwrite: bool) -> Path:
+    """Create ``out``; refuse to start a fresh run over an existing one unless ``overwrite``.
+
+    A folder holds a run when it has one of :data:`RUN_MARKERS`. With ``overwrite`` those files
+    (and ``tb/``) are removed first, so two runs never mix in one ``metrics.jsonl``.
+    """
+    out = Path(out)
+    held = [m for m in RUN_MARKERS if (out / m).exists()]
+    if held and not resuming:
+        if not overwrite:
+            raise FileExistsError(
+                f"{out} already holds a run ({', '.join(held)}): pass --resume auto to continue it, "
+                "--overwrite to replace it, or another --out"
+            )
+        for marker in held:
+            (out / marker).unlink()
+        if (out / "tb").is_dir():
+            import shutil
+
+            shutil.rmtree(out / "tb")
+    out.mkdir(parents=True, exist_ok=True)
+    return out

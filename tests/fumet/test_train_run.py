@@ -167,6 +167,23 @@ def test_resume_is_exact(world: Path, full_run: dict, tmp_path: Path) -> None:
         train(config(world, tmp_path, epochs=3, lr=1e-3), resume=True)
 
 
+def test_run_folders_are_never_mixed(world: Path, full_run: dict, tmp_path: Path) -> None:
+    """Nothing to resume is an error; a folder holding a run is replaced only with overwrite."""
+    with pytest.raises(FileNotFoundError, match=r"no checkpoint .*last\.pt to resume from"):
+        train(config(world, tmp_path / "empty", epochs=1), resume="auto")
+    with pytest.raises(FileExistsError, match="already holds a run"):
+        train(config(world, full_run["out"], epochs=1))
+    out = tmp_path / "again"
+    train(config(world, out, epochs=1, max_steps_per_epoch=1))
+    train(config(world, out, epochs=1, max_steps_per_epoch=1), overwrite=True)
+    assert len((out / "metrics.jsonl").read_text().splitlines()) == 1  # one run, not two appended
+    # Resume from an explicit checkpoint of another folder; the metrics log is the checkpoint's.
+    other = tmp_path / "continued"
+    result = train(config(world, other, epochs=2, max_steps_per_epoch=1), resume=str(out / "last.pt"))
+    lines = (other / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(x)["epoch"] for x in lines] == [1, 2] == [r["epoch"] for r in result["history"]]
+
+
 def test_offline_mode_keeps_a_given_height(world: Path, oracle_run: dict, tmp_path: Path) -> None:
     cfg = config(world, tmp_path, epochs=1, camera_height_mode="offline", initial_camera_height="1.5",
                  max_steps_per_epoch=1, **ORACLE)  # fmt: skip
@@ -227,8 +244,13 @@ def test_cli_defaults_and_config_replay(tmp_path: Path, capsys: pytest.CaptureFi
     saved.write_text(
         json.dumps(TrainConfig(data_path="d", split="s", out="o", lsp="npz", epochs=7).to_dict())
     )
-    cfg, resume = config_from_args(["--config", str(saved), "--batch-size", "3", "--no-amp", "--resume"])
-    assert (cfg.epochs, cfg.batch_size, cfg.amp, cfg.data_path, resume) == (7, 3, False, "d", True)
+    argv = ["--config", str(saved), "--batch-size", "3", "--no-amp", "--resume"]
+    cfg, resume, overwrite = config_from_args(argv)
+    assert (cfg.epochs, cfg.batch_size, cfg.amp, cfg.data_path, resume) == (7, 3, False, "d", "auto")
+    assert not overwrite
+    _, resume, overwrite = config_from_args(["--resume", "runs/x/last.pt", "--overwrite"])
+    assert (resume, overwrite) == ("runs/x/last.pt", True)
+    assert config_from_args([])[1] is None
 
 
 def free_port() -> int:

@@ -80,6 +80,21 @@ def test_resume_from_epoch_one_reproduces_epoch_two(two_epoch_run, tmp_path) -> 
     assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
 
 
+def test_run_folder_safety_and_resume_auto(two_epoch_run, tmp_path) -> None:
+    config, _ = two_epoch_run
+    with pytest.raises(FileExistsError, match="already holds a run"):
+        train(_config(config.data_root, config.out))
+    with pytest.raises(FileNotFoundError, match="to resume from"):
+        train(_config(config.data_root, tmp_path / "empty", resume="auto"))
+    # resume auto on a finished run: <out>/last.pt, nothing left to train, the log unchanged.
+    before = (Path(config.out) / "metrics.jsonl").read_text()
+    again = train(_config(config.data_root, config.out, resume="auto"))
+    assert [m["epoch"] for m in again.metrics] == [0, 1, 2]
+    assert (Path(config.out) / "metrics.jsonl").read_text() == before
+    assert parse_config(["--data-root", "d", "--resume"]).resume == "auto"
+    assert parse_config(["--data-root", "d", "--overwrite"]).overwrite
+
+
 def test_lr_schedule_warms_up_then_decays_linearly() -> None:
     f = [lr_factor(s, warmup_steps=5, total_steps=15, end_ratio=0.8) for s in range(15)]
     assert f[0] == pytest.approx(0.2) and f[4] == pytest.approx(1.0)
