@@ -6,9 +6,13 @@ Both predictors have one interface::
     predictor.model_version  -> str                  # changes whenever the model does
 
 ``LSPClient`` sends batches of crops asynchronously (``httpx.AsyncClient``) with bounded concurrency,
-retries with exponential backoff on 5xx answers and connection errors (honouring ``Retry-After``),
-never on 4xx (``LSPRequestError`` carries the RFC 9457 problem detail), and caches answers on disk
-keyed by (sha256 of the crop's pixels and mask, model version), so a second run asks for nothing.
+retries with exponential backoff (tenacity) on 5xx answers and connection errors (honouring
+``Retry-After``), never on 4xx (``LSPRequestError`` carries the RFC 9457 problem detail), checks that
+every answer comes from the model version it started with (``LSPModelChangedError`` otherwise), and
+caches answers on disk keyed by (sha256 of the crop's pixels and mask, model version) as they
+arrive, so a second run, or a retry after a failure, asks only for what is missing. Cache rows carry
+a checksum; damaged rows and files are detected, logged and recomputed (``PredictionCache``).
+``predict`` works with or without a running event loop; ``apredict`` is its async form.
 ``LocalLSP`` wraps ``lsp.runtime.SizePrior`` and shares the cache.
 
 ``collect_car_heights`` is the pre-training pass: every car of the training frames, cut from the
@@ -20,28 +24,42 @@ from __future__ import annotations
 
 import asyncio
 import base64
+import concurrent.futures
+import datetime
+import email.utils
 import hashlib
 import io
+import json
 import logging
 import math
+import os
 import sqlite3
 import threading
-from collections.abc import Iterable, Mapping, Sequence
+import time
+from collections.abc import Awaitable, Callable, Coroutine, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, TypeVar
 
 import httpx
 import numpy as np
+import tenacity
 from PIL import Image
 from tqdm.auto import tqdm
 
 from lsp.preprocess import Crop, as_image_and_mask, mask_bbox
 
+try:
+    import fcntl
+except ImportError:  # Windows: no advisory lock around the cache repair
+    fcntl = None  # type: ignore[assignment]
+
 log = logging.getLogger(__name__)
 
+T = TypeVar("T")
 DIM_NAMES = ("height_m", "width_m", "length_m")
 CACHE_FILE = "lsp_cache.sqlite"
+MAX_DELAY_S = 30.0  # cap of the retry backoff and of a Retry-After, seconds
 
 
 class SizePredictor(Protocol):
@@ -72,6 +90,19 @@ class LSPUnavailableError(RuntimeError):
     """The service kept failing (5xx or connection errors) after every retry."""
 
 
+class LSPModelChangedError(RuntimeError):
+    """An answer came from another model version than the one this client started with."""
+
+    def __init__(self, message: str, expected: str, got: str) -> None:
+        super().__init__(message)
+        self.expected = expected
+        self.got = got
+
+
+class LSPCacheError(RuntimeError):
+    """The on-disk cache cannot be opened or rebuilt; the message names the file."""
+
+
 def crop_key(crop: Crop) -> str:
     """sha256 (hex) of a crop's RGB pixels, mask and shape: the cache key, independent of encoding."""
     image, mask = as_image_and_mask(crop)
@@ -91,53 +122,213 @@ def encode_png_rgba(crop: Crop) -> bytes:
     return buf.getvalue()
 
 
+def _checksum(version: str, key: str, dims: Sequence[float | None]) -> str:
+    """sha256 (hex) of one cache row: version, key and the three values (``None`` for NaN/NULL).
+
+    The values enter as their shortest round-trip ``repr`` (what ``json`` writes), which sqlite's
+    REAL columns return bit for bit, so a row reads back with the checksum it was written with.
+    """
+    text = json.dumps([version, key, list(dims)], separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _stored_values(dims: np.ndarray) -> list[float | None]:
+    """The three values as sqlite gives them back: float, ``None`` (SQL NULL) where not finite, and
+    -0.0 as 0.0 (a REAL column stores integral values as integers, losing the sign of zero)."""
+    values = [float(v) for v in np.asarray(dims, np.float64).reshape(3)]
+    return [(v + 0.0 if v else 0.0) if math.isfinite(v) else None for v in values]
+
+
+def _is_corruption(exc: sqlite3.DatabaseError) -> bool:
+    """True if sqlite says the file is damaged (SQLITE_CORRUPT, SQLITE_NOTADB), not e.g. locked."""
+    code = getattr(exc, "sqlite_errorcode", None)  # Python >= 3.11
+    if code is not None:
+        return code & 0xFF in (11, 26)
+    return type(exc) is sqlite3.DatabaseError
+
+
 class PredictionCache:
     """On-disk cache of dimensions, keyed by (model version, crop key): one sqlite file.
 
-    Safe for repeated runs and for several processes (sqlite locking; writes are idempotent).
+    Every row carries a sha256 checksum of (version, key, values); a row whose checksum does not
+    match (a bit flip, a NULLed value) is logged, deleted and reported missing, so it is recomputed
+    and never returned. A file sqlite calls damaged (garbage, truncated, malformed pages), found by
+    ``PRAGMA quick_check`` at open or by any later query, is moved aside as
+    ``lsp_cache.sqlite.corrupt-<UTC time>-<pid>[-n]`` and a fresh cache is started; when that is not
+    possible (the path is not a regular file, the folder is not writable) ``LSPCacheError`` names
+    the file. A cache of the old layout (rows without checksum) is emptied once.
+
+    Safe for repeated runs and for several processes (sqlite locking; writes are idempotent; the
+    open-and-repair step holds an advisory lock on ``lsp_cache.sqlite.lock``).
     ``None`` as directory keeps the cache in memory only.
     """
 
     def __init__(self, cache_dir: Path | None) -> None:
         self.path = None if cache_dir is None else Path(cache_dir) / CACHE_FILE
-        if self.path is not None:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.damaged_rows = 0
+        self.rebuilds = 0
         self._lock = threading.Lock()
-        self._conn = sqlite3.connect(
+        self._conn = self._open()
+
+    # -- opening and repair ------------------------------------------------------------------
+
+    def _error(self, why: str) -> LSPCacheError:
+        return LSPCacheError(
+            f"LSP cache {self.path} cannot be used: {why}; move it away or pick another cache folder"
+        )
+
+    def _connect(self) -> sqlite3.Connection:
+        """A connection whose file passed ``quick_check`` and holds the current table layout."""
+        conn = sqlite3.connect(
             ":memory:" if self.path is None else str(self.path), timeout=60, check_same_thread=False
         )
-        self._conn.execute(
-            "CREATE TABLE IF NOT EXISTS dims (version TEXT NOT NULL, key TEXT NOT NULL, "
-            "height_m REAL, width_m REAL, length_m REAL, PRIMARY KEY (version, key))"
-        )
-        self._conn.commit()
+        try:
+            result = [row[0] for row in conn.execute("PRAGMA quick_check").fetchall()]
+            if result != ["ok"]:
+                raise sqlite3.DatabaseError(f"quick_check: {'; '.join(map(str, result[:3]))}")
+            columns = [row[1] for row in conn.execute("PRAGMA table_info(dims)").fetchall()]
+            if columns and "checksum" not in columns:
+                log.warning("LSP cache %s has rows without checksums (old layout): emptied once", self.path)
+                conn.execute("DROP TABLE dims")
+            conn.execute(
+                "CREATE TABLE IF NOT EXISTS dims (version TEXT NOT NULL, key TEXT NOT NULL, "
+                "height_m REAL, width_m REAL, length_m REAL, checksum TEXT NOT NULL, "
+                "PRIMARY KEY (version, key))"
+            )
+            conn.commit()
+        except BaseException:
+            conn.close()
+            raise
+        return conn
+
+    def _move_aside(self) -> Path:
+        """Rename the damaged file (and its journal, if any) out of the way; returns the new name."""
+        assert self.path is not None
+        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+        aside = self.path.with_name(f"{self.path.name}.corrupt-{stamp}-{os.getpid()}")
+        n = 1
+        while aside.exists():
+            aside = self.path.with_name(f"{self.path.name}.corrupt-{stamp}-{os.getpid()}-{n}")
+            n += 1
+        os.replace(self.path, aside)
+        for suffix in ("-journal", "-wal", "-shm"):
+            side = self.path.with_name(self.path.name + suffix)
+            if side.exists():
+                os.replace(side, aside.with_name(aside.name + suffix))
+        return aside
+
+    def _open(self) -> sqlite3.Connection:
+        """Open (creating, or rebuilding a damaged file) under the cross-process repair lock."""
+        if self.path is None:
+            return self._connect()
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            lock_file = open(self.path.with_name(self.path.name + ".lock"), "a+b")  # noqa: SIM115
+        except OSError as exc:
+            raise self._error(f"{type(exc).__name__}: {exc}") from exc
+        with lock_file:
+            if fcntl is not None:
+                fcntl.flock(lock_file.fileno(), fcntl.LOCK_EX)
+            if self.path.exists() and not self.path.is_file():
+                raise self._error("it is not a regular file")
+            try:
+                return self._connect()
+            except sqlite3.DatabaseError as exc:
+                if not _is_corruption(exc):
+                    raise self._error(f"sqlite: {exc}") from exc
+                reason = str(exc)
+            try:
+                aside = self._move_aside()
+                conn = self._connect()
+            except (OSError, sqlite3.DatabaseError) as exc:
+                raise self._error(f"it is damaged ({reason}) and could not be rebuilt: {exc}") from exc
+            self.rebuilds += 1
+            log.warning(
+                "LSP cache %s was damaged (%s): moved aside to %s, starting afresh",
+                self.path,
+                reason,
+                aside.name,
+            )
+            return conn
+
+    def _recover(self, exc: sqlite3.DatabaseError) -> None:
+        """After a query failed on a damaged file: reopen (rebuilding it); other errors are raised."""
+        if not _is_corruption(exc):
+            raise self._error(f"sqlite: {exc}") from exc
+        log.warning("LSP cache %s: %s during a query; reopening", self.path, exc)
+        self._conn.close()
+        self._conn = self._open()
+
+    # -- rows ----------------------------------------------------------------------------------
+
+    def _select(self, version: str, keys: Sequence[str]) -> tuple[dict[str, np.ndarray], list[tuple]]:
+        found: dict[str, np.ndarray] = {}
+        bad: list[tuple] = []
+        wanted = set(keys)
+        for start in range(0, len(keys), 500):
+            chunk = keys[start : start + 500]
+            marks = ",".join("?" * len(chunk))
+            rows = self._conn.execute(
+                "SELECT version, key, height_m, width_m, length_m, checksum FROM dims "
+                f"WHERE version = ? AND key IN ({marks})",
+                [version, *chunk],
+            ).fetchall()
+            for row_version, key, h, w, length, checksum in rows:
+                dims = (h, w, length)
+                ok = (
+                    row_version == version
+                    and key in wanted
+                    and all(d is None or isinstance(d, float) for d in dims)
+                    and checksum == _checksum(row_version, key, dims)
+                )
+                if ok:
+                    found[key] = np.array([np.nan if d is None else d for d in dims], np.float64)
+                else:
+                    bad.append((row_version, key, checksum))
+        return found, bad
 
     def get_many(self, version: str, keys: Sequence[str]) -> dict[str, np.ndarray]:
-        """Cached dims (3,) for those of ``keys`` that are present."""
-        found: dict[str, np.ndarray] = {}
+        """Cached dims (3,) in metres for those of ``keys`` whose rows are present and intact.
+
+        Damaged rows (checksum mismatch) are logged and deleted: the caller sees them as missing.
+        """
         unique = list(dict.fromkeys(keys))
         with self._lock:
-            for start in range(0, len(unique), 500):
-                chunk = unique[start : start + 500]
-                marks = ",".join("?" * len(chunk))
-                rows = self._conn.execute(
-                    "SELECT key, height_m, width_m, length_m FROM dims "
-                    f"WHERE version = ? AND key IN ({marks})",
-                    [version, *chunk],
-                ).fetchall()
-                for key, *dims in rows:
-                    found[key] = np.array([np.nan if d is None else d for d in dims], np.float64)
+            try:
+                found, bad = self._select(version, unique)
+                if bad:
+                    self._conn.executemany(
+                        "DELETE FROM dims WHERE version IS ? AND key IS ? AND checksum IS ?", bad
+                    )
+                    self._conn.commit()
+            except sqlite3.DatabaseError as exc:
+                self._recover(exc)
+                return {}
+            if bad:
+                self.damaged_rows += len(bad)
+                log.warning(
+                    "LSP cache %s: %d damaged row(s) (checksum mismatch) dropped, to be recomputed",
+                    self.path,
+                    len(bad),
+                )
         return found
 
     def put_many(self, version: str, items: Mapping[str, np.ndarray]) -> None:
-        """Store dims (3,) per key (NaN stored as NULL)."""
-        rows = [
-            (version, key, *[None if not math.isfinite(float(v)) else float(v) for v in dims])
-            for key, dims in items.items()
-        ]
+        """Store dims (3,) in metres per key, with their checksum (NaN stored as NULL)."""
+        rows = []
+        for key, dims in items.items():
+            values = _stored_values(dims)
+            rows.append((version, key, *values, _checksum(version, key, values)))
         with self._lock:
-            self._conn.executemany("INSERT OR REPLACE INTO dims VALUES (?, ?, ?, ?, ?)", rows)
-            self._conn.commit()
+            for attempt in range(2):
+                try:
+                    self._conn.executemany("INSERT OR REPLACE INTO dims VALUES (?, ?, ?, ?, ?, ?)", rows)
+                    self._conn.commit()
+                    return
+                except sqlite3.DatabaseError as exc:
+                    if attempt:
+                        raise self._error(f"sqlite: {exc}") from exc
+                    self._recover(exc)
 
     def close(self) -> None:
         with self._lock:
@@ -147,7 +338,8 @@ class PredictionCache:
 @dataclass
 class ClientStats:
     """Counters of one predictor: HTTP requests sent (retries included; ``predict_requests`` only
-    those to the predict route, the rest fetch ``/v1/model``), retries, cache hits/misses."""
+    those to the predict route, the rest fetch ``/v1/model``), retries, cache hits/misses, damaged
+    cache rows dropped (``cache_damaged``) and damaged cache files rebuilt (``cache_rebuilds``)."""
 
     requests_sent: int = 0
     predict_requests: int = 0
@@ -155,6 +347,8 @@ class ClientStats:
     cache_hits: int = 0
     cache_misses: int = 0
     crops_predicted: int = 0
+    cache_damaged: int = 0
+    cache_rebuilds: int = 0
     status_counts: dict[int, int] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
@@ -165,6 +359,8 @@ class ClientStats:
             "cache_hits": self.cache_hits,
             "cache_misses": self.cache_misses,
             "crops_predicted": self.crops_predicted,
+            "cache_damaged": self.cache_damaged,
+            "cache_rebuilds": self.cache_rebuilds,
             "status_counts": dict(self.status_counts),
         }
 
@@ -182,30 +378,40 @@ class _CachedPredictor:
     def _predict_uncached(self, crops: Sequence[Crop]) -> np.ndarray:
         raise NotImplementedError
 
+    def _lookup(self, version: str, keys: Sequence[str]) -> tuple[np.ndarray, dict[str, list[int]]]:
+        """(N, 3) filled from the cache (NaN elsewhere), and key -> positions of what is missing."""
+        cached = self.cache.get_many(version, keys)
+        self.stats.cache_damaged = self.cache.damaged_rows
+        self.stats.cache_rebuilds = self.cache.rebuilds
+        out = np.full((len(keys), 3), np.nan, np.float64)
+        todo: dict[str, list[int]] = {}
+        for i, key in enumerate(keys):
+            if key in cached:
+                out[i] = cached[key]
+                self.stats.cache_hits += 1
+            else:
+                todo.setdefault(key, []).append(i)
+        self.stats.cache_misses += len(todo)
+        return out, todo
+
+    def _store(self, version: str, new: Mapping[str, np.ndarray]) -> None:
+        self.cache.put_many(version, new)
+        self.stats.crops_predicted += len(new)
+        self.stats.cache_rebuilds = self.cache.rebuilds
+
     def predict(self, crops: Sequence[Crop]) -> np.ndarray:
         """Dimensions (N, 3) in metres of ``crops`` in order; cached crops are not asked again."""
         if len(crops) == 0:
             return np.zeros((0, 3), np.float64)
         version = self.model_version
         keys = [crop_key(c) for c in crops]
-        cached = self.cache.get_many(version, keys)
-        out = np.full((len(crops), 3), np.nan, np.float64)
-        todo: dict[str, int] = {}
-        for i, key in enumerate(keys):
-            if key in cached:
-                out[i] = cached[key]
-                self.stats.cache_hits += 1
-            elif key not in todo:
-                todo[key] = i
-        self.stats.cache_misses += len(todo)
+        out, todo = self._lookup(version, keys)
         if todo:
-            fresh = self._predict_uncached([crops[i] for i in todo.values()])
-            self.stats.crops_predicted += len(todo)
+            fresh = self._predict_uncached([crops[pos[0]] for pos in todo.values()])
             new = dict(zip(todo.keys(), fresh, strict=True))
-            self.cache.put_many(version, new)
-            for i, key in enumerate(keys):
-                if key in new:
-                    out[i] = new[key]
+            self._store(version, new)
+            for key, positions in todo.items():
+                out[positions] = new[key]
         return out
 
 
@@ -213,18 +419,63 @@ def _dims_from_prediction(pred: Mapping[str, Any]) -> np.ndarray:
     return np.array([float(pred[name]) if pred.get(name) is not None else np.nan for name in DIM_NAMES])
 
 
+def _retry_after_s(value: str | None) -> float | None:
+    """Seconds a ``Retry-After`` header asks for (delta-seconds or an HTTP date), None if absent/bad."""
+    if not value:
+        return None
+    value = value.strip()
+    if value.isdigit():
+        return float(value)
+    try:
+        when = email.utils.parsedate_to_datetime(value)
+    except (TypeError, ValueError):
+        return None
+    if when.tzinfo is None:
+        when = when.replace(tzinfo=datetime.timezone.utc)
+    return max(0.0, (when - datetime.datetime.now(datetime.timezone.utc)).total_seconds())
+
+
+class _RetryableHTTPError(Exception):
+    """A 5xx answer: worth another try (after ``retry_after_s`` if the service said so)."""
+
+    def __init__(self, message: str, retry_after_s: float | None) -> None:
+        super().__init__(message)
+        self.retry_after_s = retry_after_s
+
+
+def _run_sync(coro: Coroutine[Any, Any, T]) -> T:
+    """Run a coroutine to completion from synchronous code, with or without a running event loop.
+
+    Inside a running loop (Jupyter, an async application) the coroutine runs on its own loop in a
+    worker thread while the caller waits; the calling loop is blocked for that time. Async callers
+    that must not block should ``await`` the ``a``-methods instead.
+    """
+    try:
+        asyncio.get_running_loop()
+    except RuntimeError:
+        return asyncio.run(coro)
+    with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="lsp-client") as pool:
+        return pool.submit(asyncio.run, coro).result()
+
+
 class LSPClient(_CachedPredictor):
     """HTTP client of the LSP service (``POST /v1/predict_dims``, ``GET /v1/model``).
+
+    The model version is read once from ``GET /v1/model`` (``model_version``) and keys the cache;
+    every predict answer names the version that produced it (``model.version``) and is checked
+    against it: an answer of another model is cached under its own version, never under this one,
+    and the pass stops with ``LSPModelChangedError``. Answers are cached batch by batch as they
+    arrive, so a pass that fails keeps what it got and a retry asks only for the rest.
 
     Args:
         base_url: service root, e.g. ``http://127.0.0.1:8000``.
         token: bearer token, if the service requires one.
         batch_size: crops per request.
         max_concurrency: requests in flight at once.
-        retries: extra attempts after a 5xx answer or a connection error.
-        backoff_s: first retry delay; doubled each attempt (a ``Retry-After`` header, capped at 30 s,
-            wins when longer).
-        timeout_s: per-request timeout.
+        retries: extra attempts after a 5xx answer or a connection error (tenacity).
+        backoff_s: first retry delay, seconds; doubled each attempt up to 30 s (a ``Retry-After``
+            header, capped at 30 s, wins when longer).
+        timeout_s: per-request timeout, seconds.
         cache_dir: folder of the on-disk cache (``None``: in memory for this object only).
         show_progress: tqdm bar over requests.
         transport: an ``httpx.AsyncBaseTransport`` (tests), else real networking.
@@ -258,10 +509,11 @@ class LSPClient(_CachedPredictor):
         self.timeout_s = timeout_s
         self.show_progress = show_progress
         self.cache = PredictionCache(cache_dir)
-        self.stats = ClientStats()
+        self.stats = ClientStats(cache_rebuilds=self.cache.rebuilds)
         self._transport = transport
         self.request_format = request_format
         self._model_info: dict[str, Any] | None = None
+        self._backoff = tenacity.wait_exponential(multiplier=backoff_s, max=MAX_DELAY_S)
 
     def _headers(self) -> dict[str, str]:
         return {"Authorization": f"Bearer {self.token}"} if self.token else {}
@@ -271,106 +523,237 @@ class LSPClient(_CachedPredictor):
             base_url=self.base_url, headers=self._headers(), timeout=self.timeout_s, transport=self._transport
         )
 
-    @property
-    def model_info(self) -> dict[str, Any]:
-        """``GET /v1/model`` (fetched once, with the same retry policy)."""
+    # -- the model -----------------------------------------------------------------------------
+
+    async def amodel_info(self) -> dict[str, Any]:
+        """``GET /v1/model`` (fetched once per client, with the same retry policy)."""
         if self._model_info is None:
-
-            async def fetch() -> dict[str, Any]:
-                async with self._client() as client:
-                    return (await self._send(client, "GET", "/v1/model")).json()
-
-            self._model_info = _run(fetch())
+            async with self._client() as client:
+                response = await self._send(client, "GET", "/v1/model")
+            self._model_info = _json_body(response, "GET /v1/model")
         return self._model_info
 
     @property
-    def model_version(self) -> str:
-        info = self.model_info
+    def model_info(self) -> dict[str, Any]:
+        """``GET /v1/model`` (fetched once per client, with the same retry policy)."""
+        if self._model_info is None:
+            self._model_info = _run_sync(self.amodel_info())
+        return self._model_info
+
+    @staticmethod
+    def _version_of(info: Mapping[str, Any]) -> str:
         version = info.get("version") or (info.get("model") or {}).get("version")
         if not version:
             raise LSPRequestError(200, f"GET /v1/model answered without a version: {info}")
         return str(version)
 
-    async def _send(self, client: httpx.AsyncClient, method: str, url: str, **kwargs: Any) -> httpx.Response:
-        """One request with retries on 5xx and connection errors; raises on 4xx at once."""
-        last_error = ""
-        for attempt in range(self.retries + 1):
-            if attempt:
-                self.stats.retries += 1
-            self.stats.requests_sent += 1
-            if url.endswith("predict_dims"):
-                self.stats.predict_requests += 1
-            delay = self.backoff_s * (2**attempt)
+    async def amodel_version(self) -> str:
+        """The version this client's answers are cached under (read once, see ``model_version``)."""
+        return self._version_of(await self.amodel_info())
+
+    @property
+    def model_version(self) -> str:
+        """The served model's version when this client first asked; every answer is checked against it."""
+        return self._version_of(self.model_info)
+
+    # -- HTTP ----------------------------------------------------------------------------------
+
+    async def _send_once(
+        self, client: httpx.AsyncClient, method: str, url: str, **kwargs: Any
+    ) -> httpx.Response:
+        self.stats.requests_sent += 1
+        if url.endswith("predict_dims"):
+            self.stats.predict_requests += 1
+        response = await client.request(method, url, **kwargs)
+        code = response.status_code
+        self.stats.status_counts[code] = self.stats.status_counts.get(code, 0) + 1
+        if code < 400:
+            return response
+        if code < 500:
             try:
-                response = await client.request(method, url, **kwargs)
-            except (httpx.TransportError, httpx.TimeoutException) as exc:
-                last_error = f"{type(exc).__name__}: {exc}"
-            else:
-                code = response.status_code
-                self.stats.status_counts[code] = self.stats.status_counts.get(code, 0) + 1
-                if code < 400:
-                    return response
-                if code < 500:
-                    try:
-                        problem: dict[str, Any] | str = response.json()
-                    except ValueError:
-                        problem = response.text
-                    raise LSPRequestError(code, problem)
-                last_error = f"HTTP {code}: {response.text[:200]}"
-                retry_after = response.headers.get("Retry-After")
-                if retry_after and retry_after.isdigit():
-                    delay = max(delay, min(float(retry_after), 30.0))
-            if attempt < self.retries:
-                log.warning(
-                    "LSP %s %s failed (%s); retry %d in %.2fs", method, url, last_error, attempt + 1, delay
-                )
-                await asyncio.sleep(delay)
-        raise LSPUnavailableError(
-            f"LSP {method} {self.base_url}{url} failed after {self.retries + 1} tries: {last_error}"
+                problem: dict[str, Any] | str = response.json()
+            except ValueError:
+                problem = response.text
+            raise LSPRequestError(code, problem)
+        raise _RetryableHTTPError(
+            f"HTTP {code}: {response.text[:200]}", _retry_after_s(response.headers.get("Retry-After"))
         )
 
-    async def _predict_batch(self, client: httpx.AsyncClient, crops: Sequence[Crop]) -> np.ndarray:
+    def _wait_s(self, state: tenacity.RetryCallState) -> float:
+        """Exponential backoff, or the service's ``Retry-After`` (capped at 30 s) when longer."""
+        delay = self._backoff(state)
+        exc = state.outcome.exception() if state.outcome is not None else None
+        if isinstance(exc, _RetryableHTTPError) and exc.retry_after_s is not None:
+            delay = max(delay, min(exc.retry_after_s, MAX_DELAY_S))
+        return delay
+
+    async def _send(self, client: httpx.AsyncClient, method: str, url: str, **kwargs: Any) -> httpx.Response:
+        """One request with retries on 5xx and connection errors; raises on 4xx at once."""
+
+        def before_sleep(state: tenacity.RetryCallState) -> None:
+            self.stats.retries += 1
+            exc = state.outcome.exception() if state.outcome is not None else None
+            log.warning(
+                "LSP %s %s failed (%s); retry %d in %.2fs",
+                method,
+                url,
+                _describe(exc),
+                state.attempt_number,
+                state.upcoming_sleep,
+            )
+
+        retrying = tenacity.AsyncRetrying(
+            stop=tenacity.stop_after_attempt(self.retries + 1),
+            wait=self._wait_s,
+            retry=tenacity.retry_if_exception_type((_RetryableHTTPError, httpx.TransportError)),
+            before_sleep=before_sleep,
+        )
+        try:
+            return await retrying(self._send_once, client, method, url, **kwargs)
+        except tenacity.RetryError as exc:
+            last = exc.last_attempt.exception()
+            raise LSPUnavailableError(
+                f"LSP {method} {self.base_url}{url} failed after {self.retries + 1} tries: {_describe(last)}"
+            ) from last
+
+    async def _predict_batch(
+        self, client: httpx.AsyncClient, crops: Sequence[Crop]
+    ) -> tuple[np.ndarray, str]:
+        """Dimensions (n, 3) in metres of one request's crops, and the model version that answered."""
         if self.request_format == "json":
             response = await self._send(client, "POST", "/v1/predict_dims", json=encode_json_instances(crops))
         else:
             files = [("image", (f"{i}.png", encode_png_rgba(c), "image/png")) for i, c in enumerate(crops)]
             response = await self._send(client, "POST", "/v1/predict_dims", files=files)
-        body = response.json()
+        body = _json_body(response, "POST /v1/predict_dims")
+        version = (body.get("model") or {}).get("version") if isinstance(body.get("model"), dict) else None
+        if not version:
+            raise LSPRequestError(
+                response.status_code, "the predict answer names no model version (model.version)"
+            )
         preds = body.get("predictions", [])
         if len(preds) != len(crops):
             raise LSPRequestError(response.status_code, f"{len(preds)} predictions for {len(crops)} crops")
-        return np.stack([_dims_from_prediction(p) for p in preds])
+        return np.stack([_dims_from_prediction(p) for p in preds]), str(version)
 
-    async def apredict_uncached(self, crops: Sequence[Crop]) -> np.ndarray:
-        """Ask the service for every crop (no cache): ceil(N / batch_size) requests, bounded concurrency."""
-        batches = [crops[i : i + self.batch_size] for i in range(0, len(crops), self.batch_size)]
+    def _changed(self, expected: str, got: str) -> LSPModelChangedError:
+        return LSPModelChangedError(
+            f"the LSP at {self.base_url} now serves model version {got}, but this run started with "
+            f"{expected}: answers are never mixed, so the pass stops (the answers it got are cached under "
+            f"their own versions); run again to use {got} throughout",
+            expected=expected,
+            got=got,
+        )
+
+    async def _gather_batches(self, batches: Sequence[Any], work: Callable[[Any], Awaitable[None]]) -> None:
+        """Run ``work`` on every batch with bounded concurrency; on the first failure cancel the rest
+        (what finished stays done) and raise it."""
         semaphore = asyncio.Semaphore(self.max_concurrency)
         bar = tqdm(total=len(batches), desc="LSP requests", unit="req", disable=not self.show_progress)
 
+        async def one(batch: Any) -> None:
+            async with semaphore:
+                await work(batch)
+            bar.update(1)
+
+        tasks = [asyncio.ensure_future(one(b)) for b in batches]
+        try:
+            _, pending = await asyncio.wait(tasks, return_when=asyncio.FIRST_EXCEPTION)
+            for task in pending:
+                task.cancel()
+            await asyncio.gather(*pending, return_exceptions=True)
+            for task in tasks:
+                if task.done() and not task.cancelled() and task.exception() is not None:
+                    raise task.exception()  # type: ignore[misc]
+        finally:
+            for task in tasks:
+                task.cancel()
+            bar.close()
+
+    # -- predictions ---------------------------------------------------------------------------
+
+    async def apredict(self, crops: Sequence[Crop]) -> np.ndarray:
+        """Dimensions (N, 3) in metres of ``crops`` in order, through the cache (the async ``predict``).
+
+        Misses go out in ceil(misses / batch_size) requests with bounded concurrency; each answer
+        is checked for the client's model version and cached as soon as it arrives.
+
+        Raises:
+            LSPModelChangedError: an answer came from another model version than ``model_version``.
+            LSPRequestError: the service refused a request (4xx).
+            LSPUnavailableError: a request kept failing (5xx, connection errors) after every retry.
+        """
+        if len(crops) == 0:
+            return np.zeros((0, 3), np.float64)
+        version = await self.amodel_version()
+        keys = [crop_key(c) for c in crops]
+        out, todo = await asyncio.to_thread(self._lookup, version, keys)
+        if not todo:
+            return out
+        missing = list(todo)
+        batches = [missing[i : i + self.batch_size] for i in range(0, len(missing), self.batch_size)]
         async with self._client() as client:
 
-            async def one(batch: Sequence[Crop]) -> np.ndarray:
-                async with semaphore:
-                    result = await self._predict_batch(client, batch)
-                bar.update(1)
-                return result
+            async def work(batch_keys: list[str]) -> None:
+                dims, got = await self._predict_batch(client, [crops[todo[k][0]] for k in batch_keys])
+                new = dict(zip(batch_keys, dims, strict=True))
+                if got != version:
+                    await asyncio.to_thread(self.cache.put_many, got, new)
+                    raise self._changed(version, got)
+                await asyncio.to_thread(self._store, version, new)
+                for key in batch_keys:
+                    out[todo[key]] = new[key]
 
-            try:
-                results = await asyncio.gather(*(one(b) for b in batches))
-            finally:
-                bar.close()
-        return np.concatenate(results, axis=0)
+            await self._gather_batches(batches, work)
+        return out
+
+    def predict(self, crops: Sequence[Crop]) -> np.ndarray:
+        """Dimensions (N, 3) in metres of ``crops`` in order; cached crops are not asked again.
+
+        Works with or without a running event loop (in a notebook it runs on a worker thread).
+        """
+        return _run_sync(self.apredict(crops))
+
+    async def apredict_uncached(self, crops: Sequence[Crop]) -> np.ndarray:
+        """Ask the service for every crop (no cache): ceil(N / batch_size) requests, bounded concurrency.
+
+        Every answer must come from ``model_version`` (else ``LSPModelChangedError``).
+        """
+        version = await self.amodel_version()
+        batches = [
+            list(range(i, min(i + self.batch_size, len(crops))))
+            for i in range(0, len(crops), self.batch_size)
+        ]
+        out = np.full((len(crops), 3), np.nan, np.float64)
+        async with self._client() as client:
+
+            async def work(idx: list[int]) -> None:
+                dims, got = await self._predict_batch(client, [crops[i] for i in idx])
+                if got != version:
+                    raise self._changed(version, got)
+                out[idx] = dims
+
+            await self._gather_batches(batches, work)
+        return out
 
     def _predict_uncached(self, crops: Sequence[Crop]) -> np.ndarray:
-        return _run(self.apredict_uncached(crops))
+        return _run_sync(self.apredict_uncached(crops))
 
 
-def _run(coro: Any) -> Any:
+def _json_body(response: httpx.Response, what: str) -> dict[str, Any]:
     try:
-        asyncio.get_running_loop()
-    except RuntimeError:
-        return asyncio.run(coro)
-    raise RuntimeError("LSPClient.predict is synchronous; inside an event loop await apredict_uncached()")
+        body = response.json()
+    except ValueError as exc:
+        raise LSPRequestError(response.status_code, f"{what} answered with a body that is not JSON") from exc
+    if not isinstance(body, dict):
+        raise LSPRequestError(response.status_code, f"{what} answered with JSON that is not an object")
+    return body
+
+
+def _describe(exc: BaseException | None) -> str:
+    if isinstance(exc, httpx.TransportError):
+        return f"{type(exc).__name__}: {exc}"
+    return str(exc)
 
 
 class LocalLSP(_CachedPredictor):
@@ -387,7 +770,7 @@ class LocalLSP(_CachedPredictor):
 
         self.prior = SizePrior(onnx_path, threads=threads)
         self.cache = PredictionCache(cache_dir)
-        self.stats = ClientStats()
+        self.stats = ClientStats(cache_rebuilds=self.cache.rebuilds)
 
     @property
     def model_version(self) -> str:

@@ -2,13 +2,20 @@
 
 A small ASGI wrapper in front of the real app counts the predict requests and injects faults
 (a 503 with Retry-After, or a 422 problem+json) on demand; everything else is the service itself.
+Another puts two real service apps (two models) behind one port, to play a restart on another model.
+The cache tests damage real sqlite files byte by byte.
 """
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import json
+import logging
 import math
 import socket
+import sqlite3
+import struct
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -18,25 +25,38 @@ import pytest
 from fumet_scenes import write_world
 
 from fumet.data import KittiRawDataset, resolve_split_dir
-from fumet.lsp_client import LocalLSP, LSPClient, LSPRequestError, LSPUnavailableError, collect_car_heights
+from fumet.lsp_client import (
+    CACHE_FILE,
+    LocalLSP,
+    LSPCacheError,
+    LSPClient,
+    LSPModelChangedError,
+    LSPRequestError,
+    LSPUnavailableError,
+    PredictionCache,
+    collect_car_heights,
+    crop_key,
+)
 from service.testing import LiveServer
 
 INPUT_SIZE = 32
+pytestmark = pytest.mark.timeout(120)
 
 
 class FaultInjector:
-    """ASGI middleware: counts POSTs to a predict route; answers the next ``fail_next`` with a fault."""
+    """ASGI middleware: counts POSTs to a predict route; answers the next ``fail_next`` with a fault
+    (an entry ``None`` lets that request through to the service)."""
 
     def __init__(self, app: Any) -> None:
         self.app = app
         self.predict_posts = 0
-        self.fail_next: list[int] = []
+        self.fail_next: list[int | None] = []
 
     async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
         if scope["type"] == "http" and scope["method"] == "POST" and scope["path"].endswith("predict_dims"):
             self.predict_posts += 1
-            if self.fail_next:
-                status = self.fail_next.pop(0)
+            status = self.fail_next.pop(0) if self.fail_next else None
+            if status is not None:
                 body = json.dumps({"type": "about:blank", "title": "injected", "status": status,
                                    "detail": f"injected {status}"}).encode()  # fmt: skip
                 headers = [(b"content-type", b"application/problem+json")]
@@ -50,21 +70,24 @@ class FaultInjector:
         await self.app(scope, receive, send)
 
 
-@pytest.fixture(scope="module")
-def onnx_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def export_tiny_model(root: Path, seed: int) -> Path:
     """A random-init ConvNeXt V2 atto LSP at 32 px, exported by lsp-export (numbers mean nothing)."""
     import torch
 
     from lsp.export import export_onnx, random_masked_crops
     from lsp.model import create_model
 
-    torch.manual_seed(0)
-    root = tmp_path_factory.mktemp("lsp")
+    torch.manual_seed(seed)
     model = create_model("convnextv2_atto", input_size=INPUT_SIZE)
-    ckpt = root / "tiny.pt"
+    ckpt = root / f"tiny{seed}.pt"
     torch.save({"model_config": model.config.to_dict(), "model": model.state_dict(), "config": {},
                 "config_hash": "000000000000", "epoch": 0, "step": 0}, ckpt)  # fmt: skip
-    return export_onnx(ckpt, root / "tiny.onnx", crops=random_masked_crops(2)).onnx_path
+    return export_onnx(ckpt, root / f"tiny{seed}.onnx", crops=random_masked_crops(2)).onnx_path
+
+
+@pytest.fixture(scope="module")
+def onnx_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return export_tiny_model(tmp_path_factory.mktemp("lsp"), seed=0)
 
 
 @pytest.fixture(scope="module")
@@ -207,3 +230,294 @@ def test_trainer_heights_source(
     before = app.predict_posts
     again = load_car_heights(cfg, make_dataset(cfg, "train", None), info)
     assert again["cache_misses"] == 0 and again["predict_requests"] == 0 and app.predict_posts == before
+
+
+# --- the model version of every answer ----------------------------------------------------------
+
+
+class ModelSwitch:
+    """Two real service apps (two models) behind one port, as a service restarted on another model.
+
+    Requests go to ``apps[active]``; once ``switch_after`` predict POSTs have been answered, the
+    second app answers everything (``GET /v1/model`` included). The lifespan starts both apps.
+    """
+
+    def __init__(self, first: Any, second: Any) -> None:
+        self.apps = [first, second]
+        self.active = 0
+        self.switch_after: int | None = None
+        self.predict_posts = 0
+
+    async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
+        if scope["type"] == "lifespan":
+            async with contextlib.AsyncExitStack() as stack:
+                await receive()  # lifespan.startup
+                for app in self.apps:
+                    await stack.enter_async_context(app.router.lifespan_context(app))
+                await send({"type": "lifespan.startup.complete"})
+                await receive()  # lifespan.shutdown
+            await send({"type": "lifespan.shutdown.complete"})
+            return
+        if scope["type"] == "http" and scope["method"] == "POST" and scope["path"].endswith("predict_dims"):
+            if self.switch_after is not None and self.predict_posts >= self.switch_after:
+                self.active = 1
+            self.predict_posts += 1
+        await self.apps[self.active](scope, receive, send)
+
+
+@pytest.fixture()
+def two_models(onnx_model: Path, tmp_path: Path) -> Iterator[tuple[LiveServer, ModelSwitch, Path, Path]]:
+    from service.app import create_app
+    from service.settings import Settings
+
+    other = export_tiny_model(tmp_path, seed=1)
+    apps = [
+        create_app(Settings(model_path=m, threads=1, max_items=8, max_wait_ms=1)) for m in (onnx_model, other)
+    ]
+    switch = ModelSwitch(*apps)
+    live = LiveServer(switch).start()
+    yield live, switch, onnx_model, other
+    live.stop()
+
+
+def test_model_change_mid_pass_stops_and_never_mixes(
+    two_models: tuple[LiveServer, ModelSwitch, Path, Path], tmp_path: Path
+) -> None:
+    live, switch, first_model, second_model = two_models
+    first, second = LocalLSP(first_model), LocalLSP(second_model)
+    assert first.model_version != second.model_version
+    items = crops(8, seed=11)
+    keys = [crop_key(c) for c in items]
+    client = LSPClient(live.url, batch_size=2, max_concurrency=1, cache_dir=tmp_path / "cache")
+    assert client.model_version == first.model_version
+    switch.switch_after = 2  # requests 1-2 answered by the first model, then the "restart"
+    with pytest.raises(LSPModelChangedError) as info:
+        client.predict(items)
+    assert (info.value.expected, info.value.got) == (first.model_version, second.model_version)
+    assert first.model_version in str(info.value) and second.model_version in str(info.value)
+    assert switch.predict_posts == 3  # the fourth batch is never sent
+    # Each answer is cached under the version that produced it, and only there.
+    cache = PredictionCache(tmp_path / "cache")
+    under_first = cache.get_many(first.model_version, keys)
+    under_second = cache.get_many(second.model_version, keys)
+    assert set(under_first) == set(keys[:4]) and set(under_second) == set(keys[4:6])
+    want_first, want_second = first.predict(items), second.predict(items)
+    for i, key in enumerate(keys[:4]):
+        np.testing.assert_allclose(under_first[key], want_first[i], rtol=1e-4, atol=1e-4)
+    for i, key in enumerate(keys[4:6], start=4):
+        np.testing.assert_allclose(under_second[key], want_second[i], rtol=1e-4, atol=1e-4)
+    # The same client stays on its version: asking again still refuses to mix.
+    with pytest.raises(LSPModelChangedError):
+        client.predict(items)
+    # A new run reads the new version and gets the second model's answers throughout.
+    rerun = LSPClient(live.url, batch_size=2, cache_dir=tmp_path / "cache")
+    assert rerun.model_version == second.model_version
+    np.testing.assert_allclose(rerun.predict(items), want_second, rtol=1e-4, atol=1e-4)
+    assert rerun.stats.cache_hits == 2 and rerun.stats.cache_misses == 6
+
+
+def test_uncached_pass_checks_the_version_too(two_models: tuple[LiveServer, ModelSwitch, Path, Path]) -> None:
+    live, switch, _, _ = two_models
+    client = LSPClient(live.url, batch_size=2, max_concurrency=1)
+    _ = client.model_version
+    switch.switch_after = 0
+    with pytest.raises(LSPModelChangedError):
+        asyncio.run(client.apredict_uncached(crops(2, seed=12)))
+
+
+# --- a failed pass keeps what it got ------------------------------------------------------------
+
+
+@pytest.mark.parametrize("fault", ["422", "503-exhausted"])
+def test_failed_pass_keeps_answers_and_retry_resumes(
+    service: tuple[LiveServer, FaultInjector], onnx_model: Path, tmp_path: Path, fault: str
+) -> None:
+    live, app = service
+    items = crops(8, seed=21)
+    client = LSPClient(
+        live.url, batch_size=2, max_concurrency=1, retries=2, backoff_s=0.01, cache_dir=tmp_path
+    )
+    _ = client.model_version
+    app.fail_next = [None, None, *([422] if fault == "422" else [503] * 3)]
+    before = app.predict_posts
+    with pytest.raises(LSPRequestError if fault == "422" else LSPUnavailableError):
+        client.predict(items)
+    assert app.predict_posts - before == (3 if fault == "422" else 5)  # batch 4 is never sent
+    assert not app.fail_next
+    # The retry (a new run on the same cache) asks only for the two batches that had no answer.
+    retry = LSPClient(live.url, batch_size=2, max_concurrency=1, cache_dir=tmp_path)
+    before = app.predict_posts
+    dims = retry.predict(items)
+    assert app.predict_posts - before == 2
+    assert retry.stats.cache_hits == 4 and retry.stats.cache_misses == 4
+    np.testing.assert_allclose(dims, LocalLSP(onnx_model).predict(items), rtol=1e-4, atol=1e-4)
+
+
+# --- a running event loop (a notebook) ----------------------------------------------------------
+
+
+def test_predict_inside_a_running_event_loop_uses_the_cache(
+    service: tuple[LiveServer, FaultInjector], tmp_path: Path
+) -> None:
+    live, app = service
+    items = crops(5, seed=31)
+    client = LSPClient(live.url, batch_size=4, cache_dir=tmp_path)
+
+    async def notebook_cell() -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+        first = client.predict(items)  # the synchronous call, inside a running loop
+        posts = app.predict_posts
+        again = client.predict(items)
+        awaited = await client.apredict(items)
+        return first, again, awaited, app.predict_posts - posts
+
+    before = app.predict_posts
+    first, again, awaited, later_posts = asyncio.run(notebook_cell())
+    assert app.predict_posts - before == 2 and later_posts == 0
+    np.testing.assert_array_equal(again, first)
+    np.testing.assert_array_equal(awaited, first)
+    assert client.stats.cache_misses == 5 and client.stats.cache_hits == 10
+
+
+# --- the cache never lies -----------------------------------------------------------------------
+
+
+def filled_cache(live: LiveServer, cache_dir: Path, n: int = 6) -> tuple[list, np.ndarray, Path]:
+    """n crops asked once through a client on ``cache_dir``; returns (crops, dims, the sqlite file)."""
+    items = crops(n, seed=41)
+    client = LSPClient(live.url, batch_size=8, cache_dir=cache_dir)
+    dims = client.predict(items)
+    client.cache.close()
+    return items, dims, cache_dir / CACHE_FILE
+
+
+def damage_row(path: Path, version: str, key: str, value: float, how: str) -> None:
+    """Damage the cache row of ``key`` in place: a bit of its height, its checksum, or NULLed values."""
+    if how == "null":
+        with contextlib.closing(sqlite3.connect(path)) as conn:
+            conn.execute("UPDATE dims SET height_m = NULL, width_m = NULL WHERE key = ?", (key,))
+            conn.commit()
+        return
+    raw = bytearray(path.read_bytes())
+    if how == "value-bit":
+        needle = struct.pack(">d", value)  # sqlite keeps a REAL as a big-endian IEEE double
+        pos = raw.find(needle)
+        assert pos >= 0 and raw.count(needle) == 1
+        raw[pos + 1] ^= 0x04  # an exponent-adjacent mantissa bit: the height changes by ~6 %
+    else:
+        with contextlib.closing(sqlite3.connect(path)) as conn:
+            (checksum,) = conn.execute("SELECT checksum FROM dims WHERE key = ?", (key,)).fetchone()
+        pos = raw.find(checksum.encode())
+        assert pos >= 0
+        raw[pos + 5] ^= 0x01
+    path.write_bytes(bytes(raw))
+
+
+@pytest.mark.parametrize("how", ["value-bit", "checksum-bit", "null"])
+def test_damaged_row_is_detected_logged_and_recomputed(
+    service: tuple[LiveServer, FaultInjector], tmp_path: Path, caplog: pytest.LogCaptureFixture, how: str
+) -> None:
+    live, app = service
+    items, dims, path = filled_cache(live, tmp_path)
+    version = LSPClient(live.url).model_version
+    damage_row(path, version, crop_key(items[2]), float(dims[2, 0]), how)
+    if how == "value-bit":  # the damage is real: the raw row now holds a wrong height
+        with contextlib.closing(sqlite3.connect(path)) as conn:
+            (height,) = conn.execute(
+                "SELECT height_m FROM dims WHERE key = ?", (crop_key(items[2]),)
+            ).fetchone()
+        assert height != dims[2, 0] and math.isfinite(height)
+    client = LSPClient(live.url, batch_size=8, cache_dir=tmp_path)
+    before = app.predict_posts
+    with caplog.at_level(logging.WARNING, logger="fumet.lsp_client"):
+        again = client.predict(items)
+    np.testing.assert_array_equal(again, dims)  # the service's answer, not the damaged row
+    assert app.predict_posts - before == 1 and client.stats.cache_misses == 1
+    assert client.stats.cache_damaged == 1 and client.stats.cache_rebuilds == 0
+    assert any(str(path) in r.getMessage() and "damaged" in r.getMessage() for r in caplog.records)
+    # The row was rewritten: a third run asks nothing.
+    third = LSPClient(live.url, cache_dir=tmp_path)
+    before = app.predict_posts
+    np.testing.assert_array_equal(third.predict(items), dims)
+    assert app.predict_posts == before and third.stats.cache_damaged == 0
+
+
+@pytest.mark.parametrize("how", ["truncated", "garbage", "garbage-page"])
+def test_damaged_file_is_moved_aside_and_rebuilt(
+    service: tuple[LiveServer, FaultInjector], tmp_path: Path, caplog: pytest.LogCaptureFixture, how: str
+) -> None:
+    live, app = service
+    items, dims, path = filled_cache(live, tmp_path, n=40)  # several pages
+    raw = path.read_bytes()
+    assert len(raw) >= 3 * 4096
+    rng = np.random.default_rng(5)
+    if how == "truncated":
+        damaged = raw[: len(raw) // 2 + 123]
+    elif how == "garbage":
+        damaged = rng.integers(0, 256, len(raw), dtype=np.uint8).tobytes()
+    else:
+        damaged = raw[:4096] + rng.integers(0, 256, 4096, dtype=np.uint8).tobytes() + raw[8192:]
+    path.write_bytes(damaged)
+    with caplog.at_level(logging.WARNING, logger="fumet.lsp_client"):
+        client = LSPClient(live.url, batch_size=8, cache_dir=tmp_path)
+    assert client.stats.cache_rebuilds == 1
+    aside = sorted(tmp_path.glob(f"{CACHE_FILE}.corrupt-*"))
+    assert len(aside) == 1 and aside[0].read_bytes() == damaged  # kept for a post-mortem
+    assert any(str(path) in r.getMessage() and aside[0].name in r.getMessage() for r in caplog.records)
+    before = app.predict_posts
+    np.testing.assert_array_equal(client.predict(items), dims)
+    assert app.predict_posts - before == math.ceil(40 / 8)
+
+
+def test_file_damaged_during_a_run_is_rebuilt(
+    service: tuple[LiveServer, FaultInjector], tmp_path: Path
+) -> None:
+    live, app = service
+    items, dims, path = filled_cache(live, tmp_path, n=40)
+    client = LSPClient(live.url, batch_size=8, cache_dir=tmp_path)  # opened while the file was sound
+    raw = bytearray(path.read_bytes())
+    raw[24:28] = (int.from_bytes(raw[24:28], "big") + 1).to_bytes(4, "big")  # file change counter
+    raw[4096:] = bytes(len(raw) - 4096)  # every page after the first zeroed
+    path.write_bytes(bytes(raw))
+    before = app.predict_posts
+    np.testing.assert_array_equal(client.predict(items), dims)
+    assert app.predict_posts - before == math.ceil(40 / 8) and client.stats.cache_rebuilds == 1
+    assert len(list(tmp_path.glob(f"{CACHE_FILE}.corrupt-*"))) == 1
+
+
+def test_unrecoverable_cache_is_one_clear_error(tmp_path: Path) -> None:
+    (tmp_path / CACHE_FILE).mkdir()  # a folder where the file should be: nothing to move aside safely
+    with pytest.raises(LSPCacheError) as info:
+        LSPClient("http://127.0.0.1:9", cache_dir=tmp_path)
+    message = str(info.value)
+    assert str(tmp_path / CACHE_FILE) in message and "\n" not in message
+    (tmp_path / "a-file").write_text("not a folder")
+    with pytest.raises(LSPCacheError, match=f"a-file/deeper/{CACHE_FILE}"):
+        PredictionCache(tmp_path / "a-file" / "deeper")  # its folder cannot be made
+
+
+def test_old_cache_layout_is_emptied_once(service: tuple[LiveServer, FaultInjector], tmp_path: Path) -> None:
+    live, app = service
+    items = crops(3, seed=51)
+    version = LSPClient(live.url).model_version
+    with contextlib.closing(sqlite3.connect(tmp_path / CACHE_FILE)) as conn:  # the layout before checksums
+        conn.execute("CREATE TABLE dims (version TEXT NOT NULL, key TEXT NOT NULL, height_m REAL, "
+                     "width_m REAL, length_m REAL, PRIMARY KEY (version, key))")  # fmt: skip
+        conn.executemany(
+            "INSERT INTO dims VALUES (?, ?, 9.0, 9.0, 9.0)", [(version, crop_key(c)) for c in items]
+        )
+        conn.commit()
+    client = LSPClient(live.url, cache_dir=tmp_path)
+    before = app.predict_posts
+    dims = client.predict(items)
+    assert app.predict_posts - before == 1 and not (dims == 9.0).any()
+
+
+def test_checksum_round_trips_nan_and_floats(tmp_path: Path) -> None:
+    cache = PredictionCache(tmp_path)
+    values = {"a": np.array([1.6180339887498949, np.nan, 1e-300]), "b": np.array([np.inf, -0.0, 4.0])}
+    cache.put_many("v", values)
+    cache.close()
+    got = PredictionCache(tmp_path).get_many("v", ["a", "b", "c"])
+    assert set(got) == {"a", "b"}
+    np.testing.assert_array_equal(got["a"], values["a"])
+    np.testing.assert_array_equal(got["b"], [np.nan, -0.0, 4.0])  # non-finite is stored as NULL
