@@ -64,7 +64,15 @@ from fumet.losses import (
     min_reprojection_loss,
     smoothness_weight,
 )
-from fumet.lsp_client import collect_car_heights, make_predictor, official_car_heights
+from fumet.lsp_client import (
+    LSPCacheError,
+    LSPModelChangedError,
+    LSPRequestError,
+    LSPUnavailableError,
+    collect_car_heights,
+    make_predictor,
+    official_car_heights,
+)
 from fumet.networks import DepthNet, PoseNet, create_depth_net, create_pose_net, disp_to_depth
 from fumet.scale import CameraHeightBank, FrameSamples, all_gather_samples, compute_frame_samples
 from lsp.utils.distributed import DistInfo, barrier, init_distributed, shutdown
@@ -142,13 +150,16 @@ def load_car_heights(cfg: TrainConfig, dataset: TrainData, info: DistInfo) -> di
         ),
     )
     assert predictor is not None
+    # Every rank reads the version now, before anyone asks: each answer is then checked against it,
+    # so a service that changes model during the pass stops the run rather than mixing two models.
+    version = predictor.model_version
     table: dict[str, Any] = {}
     for turn in range(2 if info.world_size > 1 else 1):
         if (turn == 0) == info.is_main:
             table = collect_car_heights(dataset, predictor, show_progress=info.is_main)
         barrier(info)
     dataset.set_car_heights(table)
-    return {"source": cfg.lsp, "model_version": predictor.model_version, **predictor.stats.as_dict()}
+    return {"source": cfg.lsp, "model_version": version, **predictor.stats.as_dict()}
 
 
 def build_data(cfg: TrainConfig, info: DistInfo) -> tuple[TrainData, DataLoader, DistributedSampler]:
@@ -974,7 +985,10 @@ def main(argv: list[str] | None = None) -> None:
         cfg.validate()
     except ValueError as exc:
         raise SystemExit(f"fumet-train: {exc}") from exc
-    result = train(cfg, resume=resume)
+    try:
+        result = train(cfg, resume=resume)
+    except (LSPCacheError, LSPModelChangedError, LSPRequestError, LSPUnavailableError) as exc:
+        raise SystemExit(f"fumet-train: {exc}") from exc
     if int(os.environ.get("RANK", "0")) == 0:
         print(json.dumps({"camera_height_m": result["camera_height_m"], "checkpoint": result["checkpoint"]}))
 

@@ -521,3 +521,22 @@ def test_checksum_round_trips_nan_and_floats(tmp_path: Path) -> None:
     assert set(got) == {"a", "b"}
     np.testing.assert_array_equal(got["a"], values["a"])
     np.testing.assert_array_equal(got["b"], [np.nan, -0.0, 4.0])  # non-finite is stored as NULL
+
+
+def test_trainer_reports_an_unusable_cache_in_one_line(
+    service: tuple[LiveServer, FaultInjector], tmp_path: Path
+) -> None:
+    from fumet.train import main
+
+    live, _ = service
+    root = write_world(tmp_path / "world", sequences=1, frames=4, size=(160, 64))
+    cache = tmp_path / "cache"
+    (cache / CACHE_FILE).mkdir(parents=True)
+    argv = ["--data-path", str(root), "--split", "synth", "--out", str(tmp_path / "run"), "--width", "160",
+            "--height", "64", "--batch-size", "1", "--lsp", live.url, "--lsp-cache", str(cache),
+            "--device", "cpu", "--num-workers", "0"]  # fmt: skip
+    with pytest.raises(SystemExit) as info:
+        main(argv)
+    message = str(info.value.code)
+    assert message.startswith("fumet-train: LSP cache ") and str(cache / CACHE_FILE) in message
+    assert "\n" not in message
