@@ -540,3 +540,15 @@ def test_trainer_reports_an_unusable_cache_in_one_line(
     message = str(info.value.code)
     assert message.startswith("fumet-train: LSP cache ") and str(cache / CACHE_FILE) in message
     assert "\n" not in message
+
+
+def test_retry_after_forms() -> None:
+    import email.utils
+    import time
+
+    from fumet.lsp_client import _retry_after_s
+
+    assert _retry_after_s("7") == 7.0 and _retry_after_s(None) is None and _retry_after_s("soon") is None
+    in_ten = _retry_after_s(email.utils.formatdate(time.time() + 10, usegmt=True))
+    assert in_ten is not None and 8.0 <= in_ten <= 10.0
+    assert _retry_after_s(email.utils.formatdate(time.time() - 60, usegmt=True)) == 0.0
