@@ -278,7 +278,7 @@ class PredictionCache:
                 ok = (
                     row_version == version
                     and key in wanted
-                    and all(d is None or isinstance(d, float) for d in dims)
+                    and all(d is None or (isinstance(d, float) and math.isfinite(d)) for d in dims)
                     and checksum == _checksum(row_version, key, dims)
                 )
                 if ok:

@@ -398,11 +398,14 @@ def damage_row(path: Path, version: str, key: str, value: float, how: str) -> No
             conn.commit()
         return
     raw = bytearray(path.read_bytes())
-    if how == "value-bit":
+    if how.startswith("value"):
         needle = struct.pack(">d", value)  # sqlite keeps a REAL as a big-endian IEEE double
         pos = raw.find(needle)
         assert pos >= 0 and raw.count(needle) == 1
-        raw[pos + 1] ^= 0x04  # an exponent-adjacent mantissa bit: the height changes by ~6 %
+        if how == "value-bit":
+            raw[pos + 1] ^= 0x04  # an exponent-adjacent mantissa bit: the height changes by ~6 %
+        else:
+            raw[pos : pos + 8] = struct.pack(">d", math.inf)  # a double sqlite would never be given
     else:
         with contextlib.closing(sqlite3.connect(path)) as conn:
             (checksum,) = conn.execute("SELECT checksum FROM dims WHERE key = ?", (key,)).fetchone()
@@ -412,7 +415,7 @@ def damage_row(path: Path, version: str, key: str, value: float, how: str) -> No
     path.write_bytes(bytes(raw))
 
 
-@pytest.mark.parametrize("how", ["value-bit", "checksum-bit", "null"])
+@pytest.mark.parametrize("how", ["value-bit", "value-inf", "checksum-bit", "null"])
 def test_damaged_row_is_detected_logged_and_recomputed(
     service: tuple[LiveServer, FaultInjector], tmp_path: Path, caplog: pytest.LogCaptureFixture, how: str
 ) -> None:
