@@ -25,6 +25,8 @@ from typing import Any
 
 import httpx
 
+from lsp.entry import COMMANDS
+
 log = logging.getLogger("benchmarks")
 
 
@@ -42,19 +44,6 @@ def machine_description() -> str:
     return ", ".join(parts)
 
 
-#: The project's console scripts (pyproject ``[project.scripts]``) and their entry points.
-ENTRY_POINTS: dict[str, str] = {
-    "lsp-train": "lsp.train:main",
-    "lsp-export": "lsp.export:main",
-    "lsp-bench": "lsp.bench:main",
-    "lsp-serve": "service.main:main",
-    "lsp-synth": "synth.lsp_synth:main",
-    "fumet-synth": "synth.fumet_synth:main",
-    "fumet-train": "fumet.train:main",
-    "fumet-eval": "fumet.evaluate:main",
-}
-
-
 def cli(name: str) -> list[str]:
     """Command prefix of one of the project's console scripts.
 
@@ -67,10 +56,9 @@ def cli(name: str) -> list[str]:
     found = shutil.which(name)
     if found is not None:
         return [found]
-    if name not in ENTRY_POINTS:
+    if name not in COMMANDS:
         raise FileNotFoundError(f"console script {name!r} not found and not a known entry point")
-    module, func = ENTRY_POINTS[name].split(":")
-    code = f"import sys; from {module} import {func}; sys.argv[0] = {name!r}; sys.exit({func}())"
+    code = f"import sys; from lsp.entry import run; sys.argv[0] = {name!r}; sys.exit(run({name!r}))"
     return [sys.executable, "-c", code]
 
 

@@ -75,6 +75,7 @@ from fumet.lsp_client import (
 )
 from fumet.networks import DepthNet, PoseNet, create_depth_net, create_pose_net, disp_to_depth
 from fumet.scale import CameraHeightBank, FrameSamples, all_gather_samples, compute_frame_samples
+from lsp.cli import HelpFormatter
 from lsp.utils.distributed import DistInfo, barrier, init_distributed, shutdown
 from lsp.utils.state import (
     atomic_save,
@@ -949,7 +950,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="fumet-train",
         description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     defaults = TrainConfig()
     for f in fields(TrainConfig):

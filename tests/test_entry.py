@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.metadata
+import re
 from pathlib import Path
 
 import pytest
@@ -70,4 +71,9 @@ def test_help(prog: str, capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit) as exc:
         entry.run(prog, ["--help"])
     assert exc.value.code == 0
-    assert "usage:" in capsys.readouterr().out
+    text = " ".join(capsys.readouterr().out.split())
+    assert text.startswith("usage:")
+    assert not re.search(r"\(default: [^)]*\) \(default:", text), "a default stated twice"
+    # A lone --no-X switch "(default: True)" reads backwards; --X/--no-X pairs state X's default.
+    for before, name in re.findall(r"(\S+) --no-([a-z-]+) [^-]*\(default: True\)", text):
+        assert before == f"--{name},", f"--no-{name}: a switch with a backwards default"
