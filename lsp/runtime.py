@@ -41,6 +41,40 @@ def spec_from_metadata(metadata: Mapping[str, str]) -> CropSpec:
     )
 
 
+def _static(dim: object) -> int | None:
+    return dim if isinstance(dim, int) and dim > 0 else None
+
+
+def check_graph(session: ort.InferenceSession, spec: CropSpec, dims: tuple[str, ...], path: Path) -> None:
+    """Refuse a model whose metadata disagrees with its graph, before it answers anything.
+
+    ``dims`` must be a non-empty sub-sequence of (height, width, length) in that order (a reordered or
+    unknown name would put a number under the wrong label), the graph must have one input
+    (N, 3, S, S) with S = ``spec.input_size`` and one output whose last axis holds ``len(dims)`` values.
+    Symbolic axes are not checked. Raises ``ValueError`` naming the model and what disagrees.
+    """
+    names = list(dims)
+    if not names or any(d not in ALL_DIMS for d in names) or names != [d for d in ALL_DIMS if d in names]:
+        raise ValueError(
+            f"{path}: metadata dims {names} are not a non-empty sub-sequence of {list(ALL_DIMS)} in order"
+        )
+    inputs, outputs = session.get_inputs(), session.get_outputs()
+    if len(inputs) != 1 or len(outputs) != 1:
+        raise ValueError(f"{path}: expected one input and one output, got {len(inputs)} and {len(outputs)}")
+    shape = list(inputs[0].shape)
+    side = spec.input_size
+    expected = (3, side, side)
+    if len(shape) != 4 or any(
+        _static(d) not in (None, want) for d, want in zip(shape[1:], expected, strict=True)
+    ):
+        raise ValueError(f"{path}: graph input shape {shape} does not match metadata input_size {side}")
+    out_shape = list(outputs[0].shape)
+    if len(out_shape) != 2 or _static(out_shape[1]) not in (None, len(names)):
+        raise ValueError(
+            f"{path}: graph output shape {out_shape} does not match {len(names)} metadata dims {names}"
+        )
+
+
 class SizePrior:
     """ONNX Runtime LSP: masked car crops in, car dimensions in metres out.
 
@@ -88,6 +122,7 @@ class SizePrior:
         self._metadata = meta
         self._spec = spec_from_metadata(meta)
         self._dims = tuple(json.loads(meta["dims"]))
+        check_graph(self._session, self._spec, self._dims, path)
         inputs = self._session.get_inputs()
         self._input_name = inputs[0].name
 
