@@ -1,9 +1,12 @@
 """The app factory: ``create_app(settings, predictor=None)``.
 
-Each app owns its predictor, batcher, metrics registry and settings (``app.state``), so several apps
-can live in one process (tests) without shared globals. The lifespan loads the ONNX model (unless a
-predictor is injected), warms it, starts the batcher and marks the app ready; on shutdown it marks
-the app not ready and drains the batcher so every accepted request is answered.
+Each app owns its predictor, batcher, decode pool and gate, metrics registry and settings
+(``app.state``), so several apps can live in one process (tests) without shared globals. The lifespan
+loads the ONNX model (unless a predictor is injected), warms it on a real crop (unless already warmed
+or ``warmup`` is off), starts the batcher and marks the app ready. ``begin_drain`` (called by
+``service.server.LspServer`` the moment shutdown starts) marks it not ready, cuts off requests still
+sending their body (503) and fixes the shutdown deadline; the lifespan's end drains the batcher
+until that same deadline, so the grace period is spent once.
 """
 
 from __future__ import annotations
@@ -11,6 +14,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import logging
+import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
@@ -19,14 +23,17 @@ import numpy as np
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
+from lsp.preprocess import prepare_crop
 from lsp.runtime import SizePrior
+from service.admission import DecodeGate
 from service.batcher import DynamicBatcher
-from service.errors import install_handlers
+from service.decoding import DecodeLimits
+from service.errors import CutoffMiddleware, install_handlers
 from service.metrics import MetricsMiddleware, ServiceMetrics
 from service.predictor import Predictor
 from service.routers import health, metrics, model, predict
 from service.schemas import PredictRequest
-from service.settings import Settings
+from service.settings import PIXELS_PER_INPUT_SIDE, Settings
 
 log = logging.getLogger("service")
 API_VERSION = "1.0.0"
@@ -43,6 +50,53 @@ def load_predictor(settings: Settings) -> SizePrior:
     )
 
 
+def decode_limits(settings: Settings, predictor: Predictor) -> DecodeLimits:
+    """The per-item pixel limit (default: sized from the model's input side), request budget, min side."""
+    side = PIXELS_PER_INPUT_SIDE * predictor.spec.input_size
+    max_pixels = settings.max_pixels if settings.max_pixels is not None else side * side
+    return DecodeLimits(
+        max_pixels=max_pixels,
+        max_request_pixels=settings.max_request_pixels,
+        min_crop_px=settings.min_crop_px,
+    )
+
+
+def warm_up(predictor: Predictor, settings: Settings) -> None:
+    """Run the network on a real prepared crop at batch 1 and at a full batch; check what it answers.
+
+    ONNX Runtime's memory arena reaches its peak size before the first request, so the process's memory
+    stays flat under load. Raises ``RuntimeError`` (one line) if the answer has the wrong shape or is
+    not finite: such a model would fail or lie on every request.
+    """
+    spec = predictor.spec
+    side = spec.input_size
+    image = np.full((side, side, 3), 96, np.uint8)
+    mask = np.zeros((side, side), bool)
+    mask[side // 4 : 3 * side // 4, side // 8 : 7 * side // 8] = True
+    crop = prepare_crop(image, mask, spec)
+    for n in sorted({1, settings.max_batch}):
+        out = np.asarray(predictor.predict_prepared(np.repeat(crop[None], n, axis=0)))
+        if out.shape != (n, len(predictor.dims)):
+            raise RuntimeError(
+                f"warm-up: the model answered shape {out.shape} for {n} crops; expected "
+                f"({n}, {len(predictor.dims)}) for dims {list(predictor.dims)}"
+            )
+        if not np.isfinite(out).all():
+            raise RuntimeError(f"warm-up: the model answered non-finite values {out[0].tolist()}")
+
+
+def begin_drain(app: FastAPI, grace_s: float) -> None:
+    """Shutdown has begun: not ready, requests still reading their body cut off (503), deadline set."""
+    if app.state.draining:
+        return
+    app.state.ready = False
+    app.state.draining = True
+    app.state.drain_deadline = time.monotonic() + grace_s
+    loop = asyncio.get_running_loop()
+    for deadline in list(app.state.body_readers):
+        deadline.reschedule(loop.time())
+
+
 @asynccontextmanager
 async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     settings: Settings = app.state.settings
@@ -51,13 +105,9 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     if app.state.predictor is None:
         app.state.predictor = await loop.run_in_executor(None, load_predictor, settings)
     predictor: Predictor = app.state.predictor
-    if settings.warmup:
-        # Batch 1 and a full batch: ONNX Runtime's memory arena reaches its peak size before the first
-        # request, so the process's memory stays flat under load instead of growing in steps.
-        size = predictor.spec.input_size
-        for n in sorted({1, settings.max_batch}):
-            batch = np.zeros((n, 3, size, size), np.float32)
-            await loop.run_in_executor(None, predictor.predict_prepared, batch)
+    if settings.warmup and not app.state.warmed:
+        await loop.run_in_executor(None, warm_up, predictor, settings)
+        app.state.warmed = True
     batcher = DynamicBatcher(
         predictor.predict_prepared,
         max_batch=settings.max_batch,
@@ -70,6 +120,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     app.state.decoder = concurrent.futures.ThreadPoolExecutor(
         max_workers=settings.decode_threads, thread_name_prefix="lsp-decode"
     )
+    app.state.decode_limits = decode_limits(settings, predictor)
     m.model_info.labels(predictor.name, predictor.version).set(1)
     app.state.ready = True
     log.info("serving %s version %s (%s)", predictor.name, predictor.version, ", ".join(predictor.providers))
@@ -77,9 +128,10 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
         yield
     finally:
         app.state.ready = False
+        deadline = app.state.drain_deadline or time.monotonic() + settings.graceful_timeout_s
         log.info("draining %d queued crops", batcher.pending)
-        await batcher.stop(settings.graceful_timeout_s)
-        app.state.decoder.shutdown(wait=True)
+        await batcher.stop(max(0.0, deadline - time.monotonic()))
+        app.state.decoder.shutdown(wait=True, cancel_futures=True)
 
 
 def _openapi(app: FastAPI) -> dict[str, Any]:
@@ -95,12 +147,13 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
     return schema
 
 
-def create_app(settings: Settings, predictor: Predictor | None = None) -> FastAPI:
+def create_app(settings: Settings, predictor: Predictor | None = None, warmed: bool = False) -> FastAPI:
     """Build the LSP service.
 
     Args:
         settings: limits, batching and auth (see ``service.settings.Settings``).
         predictor: a ready model (tests inject one); None loads ``settings.model_path`` at startup.
+        warmed: ``predictor`` already passed ``warm_up`` (``lsp-serve`` warms before binding uvicorn).
     """
     if settings.max_items > settings.queue_size:
         raise ValueError(
@@ -112,14 +165,22 @@ def create_app(settings: Settings, predictor: Predictor | None = None) -> FastAP
         version=API_VERSION,
         description="Car dimensions (height, width, length in metres) from masked car crops.",
         lifespan=_lifespan,
+        redirect_slashes=False,  # a redirect would build its Location from the client's Host header
     )
     app.state.settings = settings
     app.state.predictor = predictor
+    app.state.warmed = warmed
     app.state.batcher = None
     app.state.decoder = None
+    app.state.decode_gate = DecodeGate(settings.decode_queue)
+    app.state.decode_limits = None
+    app.state.body_readers = set()
     app.state.ready = False
+    app.state.draining = False
+    app.state.drain_deadline = None
     app.state.metrics = ServiceMetrics()
     install_handlers(app)
+    app.add_middleware(CutoffMiddleware, retry_after_s=settings.retry_after_s)
     app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
     for r in (predict.router, health.router, model.router, metrics.router):
         app.include_router(r)

@@ -127,6 +127,9 @@ class DynamicBatcher:
                     if not job.future.done():
                         job.future.set_exception(QueueFullError("the service stopped"))
                 self._jobs.clear()
+                # The batch running now finishes in its thread, for nobody: do not wait for it.
+                self._executor.shutdown(wait=False, cancel_futures=True)
+                return
         self._executor.shutdown(wait=True)
 
     def _set_pending(self, value: int) -> None:

@@ -1,24 +1,39 @@
 """Request bytes to crops: image/mask decoding with limits, then ``lsp.preprocess`` (never reimplemented).
 
-Every check runs before the expensive step it guards: the pixel count is read from the image header
-(Pillow opens lazily) before any pixel is decoded, so a decompression bomb costs a few hundred bytes of
-parsing. Each failure is an ``ItemError`` naming the item's index and a reason tag.
+Every check runs before the expensive step it guards. First every item's header is read (Pillow opens
+lazily): format, mode, pixel count per item (``max_pixels``) and per request (``max_request_pixels``,
+images and masks summed), the minimum crop side and the mask size. Only then is any pixel decoded, so
+a decompression bomb costs a few hundred bytes of parsing. An image far larger than the network needs
+is decoded small (JPEG DCT scaling through ``Image.draft``) and box-reduced before the crop is whitened
+and letterboxed. EXIF orientation is applied; 16-bit greyscale is scaled to 8 bits. Work stops between
+items once ``cancelled`` is set (the client went away). Each failure is an ``ItemError`` naming the
+item's index and a reason tag.
 """
 
 from __future__ import annotations
 
 import io
+import math
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from PIL import Image, UnidentifiedImageError
+from PIL import ExifTags, Image, ImageOps, UnidentifiedImageError
 
 from lsp.preprocess import Crop, CropError, CropSpec, as_image_and_mask, prepare_crop
 from service.errors import ItemError, ProblemError
 
 ALLOWED_FORMATS: frozenset[str] = frozenset({"PNG", "JPEG", "WEBP"})
+# Modes Pillow converts to RGB/L faithfully; 16-bit greyscale is scaled to 8 bits first.
+EIGHT_BIT_MODES: frozenset[str] = frozenset({"1", "L", "LA", "P", "PA", "RGB", "RGBA", "CMYK", "YCbCr"})
+SIXTEEN_BIT_MODES: frozenset[str] = frozenset({"I;16", "I;16B", "I;16L", "I;16N"})
+ALPHA_MODES: frozenset[str] = frozenset({"RGBA", "LA", "PA"})
 MASK_THRESHOLD = 128
+# An image whose longer side exceeds this many network input sides is reduced to about that size.
+REDUCE_ABOVE_INPUT_SIDES = 4
+# EXIF orientations that swap width and height.
+_TRANSPOSING_ORIENTATIONS = frozenset({5, 6, 7, 8})
 
 
 @dataclass(frozen=True)
@@ -30,17 +45,57 @@ class RawItem:
     id: str
 
 
+@dataclass(frozen=True)
+class DecodeLimits:
+    """What one request may cost: pixels per item and per request, and the shortest crop side."""
+
+    max_pixels: int
+    max_request_pixels: int
+    min_crop_px: int = 8
+
+
 class ItemRefusedError(Exception):
     def __init__(self, status: int, reason: str, detail: str) -> None:
         super().__init__(detail)
         self.status, self.reason, self.detail = status, reason, detail
 
 
-def open_image(data: bytes, max_pixels: int, what: str = "image") -> Image.Image:
-    """Open encoded PNG/JPEG/WebP bytes lazily and check type and pixel count from the header.
+class DecodeCancelledError(Exception):
+    """The request's client disconnected; its remaining items were not decoded."""
 
-    Raises ``ItemRefusedError``: 415 unsupported_<what> (not PNG/JPEG/WebP), 413 too_many_pixels,
-    422 empty_<what> or undecodable_<what>.
+
+@dataclass
+class _Opened:
+    """An item whose headers passed every check; nothing decoded yet."""
+
+    image: Image.Image
+    mask: Image.Image | None
+    size: tuple[int, int]  # after EXIF orientation
+
+    @property
+    def pixels(self) -> int:
+        w, h = self.size
+        return w * h * (1 if self.mask is None else 2)
+
+
+def _orientation(img: Image.Image) -> int:
+    try:
+        return int(img.getexif().get(ExifTags.Base.Orientation, 1))
+    except (OSError, SyntaxError, ValueError, TypeError):  # a broken EXIF block: ignore it
+        return 1
+
+
+def oriented_size(img: Image.Image) -> tuple[int, int]:
+    """The image's size as displayed: width and height swapped by a transposing EXIF orientation."""
+    w, h = img.size
+    return (h, w) if _orientation(img) in _TRANSPOSING_ORIENTATIONS else (w, h)
+
+
+def open_image(data: bytes, max_pixels: int, what: str = "image") -> Image.Image:
+    """Open encoded PNG/JPEG/WebP bytes lazily and check type, mode and pixel count from the header.
+
+    Raises ``ItemRefusedError``: 415 unsupported_<what> (not PNG/JPEG/WebP) or unsupported_mode,
+    413 too_many_pixels, 422 empty_<what> or undecodable_<what>.
     """
     if not data:
         raise ItemRefusedError(422, f"empty_{what}", f"the {what} part is empty")
@@ -63,47 +118,147 @@ def open_image(data: bytes, max_pixels: int, what: str = "image") -> Image.Image
         )
     if w == 0 or h == 0:
         raise ItemRefusedError(422, f"empty_{what}", f"{what} is {w}x{h} px")
+    if img.mode not in EIGHT_BIT_MODES | SIXTEEN_BIT_MODES:
+        raise ItemRefusedError(
+            415, "unsupported_mode", f"{what} has pixel mode {img.mode!r}, which the service does not read"
+        )
     return img
 
 
-def _load(img: Image.Image, mode: str, what: str) -> np.ndarray:
+def open_item(item: RawItem, limits: DecodeLimits) -> _Opened:
+    """Header checks of one item: image and mask type, mode, pixels, same size, shortest side."""
+    img = open_image(item.image, limits.max_pixels, "image")
+    size = oriented_size(img)
+    mask = None
+    if item.mask is not None:
+        mask = open_image(item.mask, limits.max_pixels, "mask")
+        if oriented_size(mask) != size:
+            raise ItemRefusedError(
+                422,
+                "mask_size_mismatch",
+                f"mask is {oriented_size(mask)} (WxH) but image is {size}",
+            )
+    elif not _has_alpha(img):
+        raise ItemRefusedError(422, "no_mask", "image has no alpha channel and no mask part was given for it")
+    if min(size) < limits.min_crop_px:
+        raise ItemRefusedError(
+            422,
+            "crop_too_small",
+            f"image is {size[0]}x{size[1]} px; the shortest side must be >= {limits.min_crop_px} px",
+        )
+    return _Opened(img, mask, size)
+
+
+def _has_alpha(img: Image.Image) -> bool:
+    return img.mode in ALPHA_MODES or (img.mode == "P" and "transparency" in img.info)
+
+
+def _target_size(size: tuple[int, int], input_size: int) -> tuple[int, int]:
+    """The size to decode at: ``size`` itself, or reduced by an integer factor when it is far larger
+    than the network needs (the longer side stays >= REDUCE_ABOVE_INPUT_SIDES input sides)."""
+    factor = max(size) // (REDUCE_ABOVE_INPUT_SIDES * input_size)
+    if factor < 2:
+        return size
+    return math.ceil(size[0] / factor), math.ceil(size[1] / factor)
+
+
+def _to_eight_bit(img: Image.Image, is_mask: bool) -> Image.Image:
+    """16-bit greyscale scaled (not clipped) to 8-bit L; a 0/1 mask stays 0/1; other modes unchanged."""
+    if img.mode not in SIXTEEN_BIT_MODES:
+        return img
+    raw = np.asarray(img).astype(np.uint32)
+    if is_mask and raw.max(initial=0) <= 1:
+        return Image.fromarray(raw.astype(np.uint8))
+    return Image.fromarray(((raw * 255 + 32767) // 65535).astype(np.uint8))
+
+
+def _decode(img: Image.Image, target: tuple[int, int], is_mask: bool, what: str) -> Image.Image:
+    """Pixels of ``img`` at ``target`` (displayed orientation): JPEG drafted small (DCT scaling, never
+    below the target), EXIF orientation applied, 16-bit scaled to 8, then box-reduced to ``target``."""
     try:
+        orientation = _orientation(img)
+        stored = (target[1], target[0]) if orientation in _TRANSPOSING_ORIENTATIONS else target
+        if img.format == "JPEG" and stored != img.size:
+            img.draft(img.mode, stored)
+        if orientation != 1:
+            img = ImageOps.exif_transpose(img)
         img.load()
+        img = _to_eight_bit(img, is_mask)
+        if img.size != target:
+            img = img.resize(target, Image.Resampling.BOX)
+        return img
+    except (OSError, SyntaxError, ValueError, EOFError) as exc:
+        raise ItemRefusedError(422, f"undecodable_{what}", f"{what} cannot be decoded: {exc}") from exc
+
+
+def _array(img: Image.Image, mode: str, what: str) -> np.ndarray:
+    try:
         return np.asarray(img.convert(mode))
     except (OSError, SyntaxError, ValueError, EOFError) as exc:
         raise ItemRefusedError(422, f"undecodable_{what}", f"{what} cannot be decoded: {exc}") from exc
 
 
-def decode_item(item: RawItem, max_pixels: int) -> Crop:
-    """Encoded item to a crop for ``lsp.preprocess``: RGBA (alpha = mask) or (RGB, bool mask).
+def decode_opened(opened: _Opened, spec: CropSpec) -> Crop:
+    """Decode a checked item to a crop for ``lsp.preprocess``: RGBA (alpha = mask) or (RGB, bool mask).
 
     A mask image is read as grayscale; its pixels >= 128 are the car (a 0/1 mask: pixels == 1).
     """
-    img = open_image(item.image, max_pixels, "image")
-    mask_img = open_image(item.mask, max_pixels, "mask") if item.mask is not None else None
-    has_alpha = img.mode in ("RGBA", "LA", "PA") or (img.mode == "P" and "transparency" in img.info)
-    if mask_img is None:
-        if not has_alpha:
-            raise ItemRefusedError(
-                422, "no_mask", "image has no alpha channel and no mask part was given for it"
-            )
-        return _load(img, "RGBA", "image")
-    rgb = _load(img, "RGB", "image")
-    gray = _load(mask_img, "L", "mask")
+    target = _target_size(opened.size, spec.input_size)
+    img = _decode(opened.image, target, False, "image")
+    if opened.mask is None:
+        return _array(img, "RGBA", "image")
+    rgb = _array(img, "RGB", "image")
+    gray = _array(_decode(opened.mask, target, True, "mask"), "L", "mask")
     mask = gray >= MASK_THRESHOLD if gray.max(initial=0) > 1 else gray == 1
     return rgb, mask
 
 
-def prepare_items(items: Sequence[RawItem], spec: CropSpec, max_pixels: int) -> np.ndarray:
-    """Decode and prepare every item: float32 (N, 3, S, S) in request order.
+def decode_item(item: RawItem, limits: DecodeLimits, spec: CropSpec) -> Crop:
+    """One item through every check and decoding (``open_item`` then ``decode_opened``)."""
+    return decode_opened(open_item(item, limits), spec)
 
-    Raises ``ProblemError`` naming every bad item (the whole batch is refused when any item is bad).
-    """
-    out = np.empty((len(items), 3, spec.input_size, spec.input_size), np.float32)
+
+def _open_all(items: Sequence[RawItem], limits: DecodeLimits) -> tuple[list[_Opened | None], list[ItemError]]:
+    """Every item's headers checked (refused items are None, with their errors), then the request's
+    pixel budget (raises ``ProblemError`` 413 before anything is decoded)."""
+    opened: list[_Opened | None] = []
     errors: list[ItemError] = []
     for i, item in enumerate(items):
         try:
-            image, mask = as_image_and_mask(decode_item(item, max_pixels))
+            opened.append(open_item(item, limits))
+        except ItemRefusedError as exc:
+            errors.append(ItemError(i, exc.reason, exc.detail, exc.status))
+            opened.append(None)
+    total = sum(o.pixels for o in opened if o is not None)
+    if total > limits.max_request_pixels:
+        raise ProblemError(
+            413,
+            "too-many-pixels",
+            f"the request's images and masks hold {total} px > limit {limits.max_request_pixels} px",
+        )
+    return opened, errors
+
+
+def prepare_items(
+    items: Sequence[RawItem],
+    spec: CropSpec,
+    limits: DecodeLimits,
+    cancelled: threading.Event | None = None,
+) -> np.ndarray:
+    """Decode and prepare every item: float32 (N, 3, S, S) in request order.
+
+    Raises ``ProblemError`` naming every bad item (the whole batch is refused when any item is bad),
+    ``DecodeCancelledError`` once ``cancelled`` is set.
+    """
+    opened, errors = _open_all(items, limits)
+    out = np.empty((len(items), 3, spec.input_size, spec.input_size), np.float32)
+    for i, item in enumerate(opened):
+        if cancelled is not None and cancelled.is_set():
+            raise DecodeCancelledError(f"client gone; {len(items) - i} of {len(items)} items not decoded")
+        if item is None:
+            continue
+        try:
+            image, mask = as_image_and_mask(decode_opened(item, spec))
             out[i] = prepare_crop(image, mask, spec)
         except ItemRefusedError as exc:
             errors.append(ItemError(i, exc.reason, exc.detail, exc.status))

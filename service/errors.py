@@ -6,6 +6,7 @@ A refused batch names each bad item: ``{"type", "title", "status", "detail", "in
 
 from __future__ import annotations
 
+import asyncio
 import logging
 from dataclasses import dataclass
 from http import HTTPStatus
@@ -15,6 +16,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 PROBLEM_JSON = "application/problem+json"
 PROBLEM_BASE = "urn:lsp:problem:"
@@ -124,3 +126,43 @@ def install_handlers(app: FastAPI) -> None:
     async def _internal(request: Request, exc: Exception) -> JSONResponse:
         log.exception("internal error on %s", request.url.path)
         return problem_response(request, 500, "internal-error", "internal server error")
+
+
+class CutoffMiddleware:
+    """A request cancelled by the server (its graceful-shutdown timeout ran out) is answered 503
+    problem+json with Retry-After, instead of uvicorn's plain-text 500, if its response had not started.
+
+    Pure ASGI, inside the metrics middleware so that the 503 is what ``/metrics`` counts.
+    """
+
+    def __init__(self, app: ASGIApp, retry_after_s: int = 1) -> None:
+        self.app = app
+        self.retry_after_s = retry_after_s
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = False
+
+        async def send_and_mark(message: Message) -> None:
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_and_mark)
+        except asyncio.CancelledError:
+            if started:
+                raise
+            body = {
+                "type": PROBLEM_BASE + "shutting-down",
+                "title": HTTPStatus(503).phrase,
+                "status": 503,
+                "detail": "the service shut down before this request was answered",
+                "instance": scope.get("path", ""),
+            }
+            headers = {"Retry-After": str(self.retry_after_s), "Connection": "close"}
+            response = JSONResponse(body, status_code=503, media_type=PROBLEM_JSON, headers=headers)
+            await response(scope, receive, send)

@@ -4,18 +4,28 @@
 
 Every flag falls back to its ``LSP_*`` environment variable (``LSP_MODEL_PATH``, ``LSP_PORT``,
 ``LSP_TOKEN``, ...), then to the default shown by ``--help``. The token is best passed by environment.
+
+Startup is checked in the order that fails fastest: settings, then the port is bound, then the model is
+opened and validated, then warmed on a real crop; only then does uvicorn start ("startup complete").
+Any failure is one line on stderr (``lsp-serve: ...``) and exit status 1.
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
+import socket
 from pathlib import Path
 
 import uvicorn
 
 from lsp.cli import configure_logging
-from service.app import create_app
+from service.app import create_app, load_predictor, warm_up
+from service.predictor import Predictor
+from service.server import LspServer, uvicorn_options
 from service.settings import ENV_PREFIX, Settings
+
+log = logging.getLogger("service")
 
 FLAGS: dict[str, str] = {  # flag -> Settings field
     "--model": "model_path",
@@ -29,13 +39,20 @@ FLAGS: dict[str, str] = {  # flag -> Settings field
     "--max-items": "max_items",
     "--max-bytes": "max_bytes",
     "--max-pixels": "max_pixels",
+    "--max-request-pixels": "max_request_pixels",
+    "--min-crop-px": "min_crop_px",
+    "--decode-queue": "decode_queue",
     "--token": "token",
     "--retry-after-s": "retry_after_s",
     "--log-level": "log_level",
     "--keep-alive-s": "keep_alive_s",
+    "--header-timeout-s": "header_timeout_s",
+    "--body-timeout-s": "body_timeout_s",
+    "--limit-concurrency": "limit_concurrency",
+    "--max-header-bytes": "max_header_bytes",
     "--graceful-timeout-s": "graceful_timeout_s",
 }
-BOOL_FLAGS: dict[str, str] = {"--spin-wait": "spin_wait", "--warmup": "warmup"}
+BOOL_FLAGS: dict[str, str] = {"--spin-wait": "spin_wait", "--warmup": "warmup", "--access-log": "access_log"}
 _TYPES: dict[str, type] = {"model_path": Path, "host": str, "token": str, "log_level": str}
 
 
@@ -61,6 +78,33 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+class StartupError(Exception):
+    """Why the service cannot start, in one line."""
+
+
+def bind(host: str, port: int) -> socket.socket:
+    """The listening socket, bound before the model is loaded (a busy port fails in milliseconds)."""
+    try:
+        return socket.create_server((host, port), family=socket.AF_INET6 if ":" in host else socket.AF_INET)
+    except OSError as exc:
+        raise StartupError(f"cannot listen on {host}:{port}: {exc.strerror or exc}") from None
+
+
+def open_model(settings: Settings) -> Predictor:
+    """Load, validate and (unless ``--no-warmup``) warm the model; every failure a ``StartupError``."""
+    try:
+        predictor = load_predictor(settings)
+    except Exception as exc:  # missing, corrupt or mismatched model: onnxruntime raises many kinds
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise StartupError(f"cannot load model {settings.model_path}: {first}") from None
+    if settings.warmup:
+        try:
+            warm_up(predictor, settings)
+        except Exception as exc:
+            raise StartupError(f"model {settings.model_path} failed its warm-up: {exc}") from None
+    return predictor
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
@@ -70,17 +114,17 @@ def main(argv: list[str] | None = None) -> int:
     if settings.model_path is None:
         raise SystemExit("lsp-serve: no model; pass --model MODEL.onnx or set LSP_MODEL_PATH")
     configure_logging(settings.log_level.upper())
-    app = create_app(settings)
-    uvicorn.run(
-        app,
-        host=settings.host,
-        port=settings.port,
-        log_level=settings.log_level,
-        timeout_graceful_shutdown=int(settings.graceful_timeout_s),
-        access_log=False,
-        timeout_keep_alive=settings.keep_alive_s,
-    )
-    return 0
+    try:
+        sock = bind(settings.host, settings.port)
+        predictor = open_model(settings)
+        app = create_app(settings, predictor, warmed=settings.warmup)
+    except (StartupError, ValueError) as exc:
+        raise SystemExit(f"lsp-serve: {exc}") from None
+    host, port = sock.getsockname()[:2]
+    log.info("listening on http://%s:%d", host, port)
+    server = LspServer(uvicorn.Config(app, **uvicorn_options(settings)), app)
+    server.run(sockets=[sock])
+    return 0 if server.started else 1
 
 
 if __name__ == "__main__":

@@ -1,7 +1,8 @@
 """Prometheus metrics of one app, in its own ``CollectorRegistry`` (no process-global state).
 
-``MetricsMiddleware`` counts every HTTP request by route template (not raw path: bounded label
-cardinality), method and status, and times it; the batcher reports batch sizes, queue depth and
+``MetricsMiddleware`` counts every HTTP request by route template (not raw path), method (the
+standard methods; any other is ``other``) and status, and times it: every label has a bounded set of
+values, whatever clients send; the batcher reports batch sizes, queue depth and
 inference time.
 """
 
@@ -15,6 +16,14 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 LATENCY_BUCKETS_S = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
 BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
+STANDARD_METHODS: frozenset[str] = frozenset(
+    {"GET", "HEAD", "POST", "PUT", "DELETE", "CONNECT", "OPTIONS", "TRACE", "PATCH"}
+)
+
+
+def method_label(method: str) -> str:
+    """The request method as a metric label: a standard method, or ``other``."""
+    return method if method in STANDARD_METHODS else "other"
 
 
 class ServiceMetrics:
@@ -48,6 +57,9 @@ class ServiceMetrics:
         self.queue_full = Counter(
             "lsp_queue_full", "requests answered 503 because the queue was full", registry=r
         )
+        self.disconnected = Counter(
+            "lsp_client_disconnects", "requests abandoned because their client disconnected", registry=r
+        )
         self.model_info = Gauge(
             "lsp_model_info", "the served model (value 1)", ["name", "version"], registry=r
         )
@@ -77,6 +89,10 @@ class MetricsMiddleware:
             await self.app(scope, receive, send_and_record)
         finally:
             route: Any = scope.get("route")
-            labels = (getattr(route, "path", None) or "<unmatched>", scope.get("method", ""), str(status))
+            labels = (
+                getattr(route, "path", None) or "<unmatched>",
+                method_label(scope.get("method", "")),
+                str(status),
+            )
             self.metrics.requests.labels(*labels).inc()
             self.metrics.latency.labels(*labels).observe(time.perf_counter() - start)

@@ -1,11 +1,15 @@
 """HTTP body to ``RawItem``s: bounded reading, JSON or multipart/form-data, item-count limits.
 
 Nothing here decodes an image; it only finds the encoded bytes of each item, refusing malformed
-bodies (400), unknown content types (415), too many items or bytes (413) and empty batches (422).
+bodies (400: bad JSON, too deep, numbers too long, broken or unterminated multipart, too many parts),
+unknown content types (415), too many items or bytes (413), a body that stalls (408) and empty batches
+or overlong ids (422). Parsing cannot hold the event loop: a large JSON body is parsed in a thread and
+multipart is fed to the parser in slices with the part counts capped far below what would hurt.
 """
 
 from __future__ import annotations
 
+import asyncio
 import base64
 import binascii
 import json
@@ -13,19 +17,26 @@ from collections.abc import AsyncGenerator
 
 from fastapi import Request
 from pydantic import ValidationError
+from python_multipart.multipart import parse_options_header
 from starlette.datastructures import UploadFile
 from starlette.formparsers import MultiPartException, MultiPartParser
 
 from service.decoding import RawItem
 from service.errors import ItemError, ProblemError
-from service.schemas import PredictRequest
+from service.schemas import MAX_ID_CHARS, PredictRequest
 
-# Multipart parts per request are bounded by max_bytes already; this only caps parser bookkeeping.
-MAX_PARTS = 100_000
+# Non-file multipart fields (ids and ignored extras) beyond one per item; larger fields are refused.
+EXTRA_FIELDS = 8
+MAX_FIELD_BYTES = 4 * MAX_ID_CHARS
+# Multipart bodies are fed to the parser in slices of this size, yielding to the event loop between.
+PARSE_SLICE_BYTES = 256 * 1024
+# JSON bodies larger than this are parsed in a worker thread, off the event loop.
+JSON_IN_THREAD_BYTES = 64 * 1024
 
 
-async def read_body(request: Request, max_bytes: int) -> bytes:
-    """The request body, refused with 413 as soon as it exceeds ``max_bytes`` (header or stream)."""
+async def read_body(request: Request, max_bytes: int, timeout_s: float = 30.0) -> bytes:
+    """The request body, refused with 413 as soon as it exceeds ``max_bytes`` (header or stream), with
+    408 after ``timeout_s`` without a byte, with 503 when the service starts draining meanwhile."""
     declared = request.headers.get("content-length")
     if declared is not None:
         try:
@@ -40,11 +51,29 @@ async def read_body(request: Request, max_bytes: int) -> bytes:
             )
     chunks: list[bytes] = []
     total = 0
-    async for chunk in request.stream():
-        total += len(chunk)
-        if total > max_bytes:
-            raise ProblemError(413, "too-many-bytes", f"body exceeds the limit of {max_bytes} bytes")
-        chunks.append(chunk)
+    loop = asyncio.get_running_loop()
+    readers: set[asyncio.Timeout] = request.app.state.body_readers
+    try:
+        async with asyncio.timeout(timeout_s) as deadline:
+            readers.add(deadline)  # a draining service expires it at once
+            try:
+                async for chunk in request.stream():
+                    total += len(chunk)
+                    if total > max_bytes:
+                        raise ProblemError(
+                            413, "too-many-bytes", f"body exceeds the limit of {max_bytes} bytes"
+                        )
+                    chunks.append(chunk)
+                    deadline.reschedule(loop.time() + timeout_s)
+            finally:
+                readers.discard(deadline)
+    except TimeoutError:
+        close = {"Connection": "close"}
+        if request.app.state.draining:
+            raise ProblemError(503, "shutting-down", "the service is shutting down", headers=close) from None
+        raise ProblemError(
+            408, "body-timeout", f"no body byte for {timeout_s:g} s ({total} bytes read)", headers=close
+        ) from None
     return b"".join(chunks)
 
 
@@ -68,16 +97,26 @@ class _ItemB64Error(Exception):
         self.error = error
 
 
+def _load_json(body: bytes) -> object:
+    """``json.loads`` with every failure a 400: bad syntax or encoding, nesting too deep (RecursionError),
+    an integer beyond Python's int-str digit limit (ValueError)."""
+    try:
+        return json.loads(body)
+    except RecursionError:
+        raise ProblemError(400, "malformed-json", "body is not valid JSON: nested too deeply") from None
+    except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError, int digit limit
+        raise ProblemError(400, "malformed-json", f"body is not valid JSON: {exc}") from None
+
+
 def parse_json(body: bytes, max_items: int) -> list[RawItem]:
     """``{"instances": [{"image": b64, "mask": b64?, "id": str?}]}`` to items (400/413/422 problems)."""
-    try:
-        payload = json.loads(body)
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ProblemError(400, "malformed-json", f"body is not valid JSON: {exc}") from exc
+    payload = _load_json(body)
     if isinstance(payload, dict) and isinstance(payload.get("instances"), list):
         _check_count(len(payload["instances"]), max_items)  # before validating thousands of items
     try:
         request = PredictRequest.model_validate(payload)
+    except RecursionError:
+        raise ProblemError(400, "malformed-json", "the JSON body is nested too deeply") from None
     except ValidationError as exc:
         errors = [
             {"loc": [str(p) for p in e["loc"]], "reason": e["type"], "detail": e["msg"]} for e in exc.errors()
@@ -101,14 +140,46 @@ def parse_json(body: bytes, max_items: int) -> list[RawItem]:
     return items
 
 
-async def _once(body: bytes) -> AsyncGenerator[bytes, None]:
-    yield body
+async def _slices(body: bytes) -> AsyncGenerator[bytes, None]:
+    for start in range(0, len(body), PARSE_SLICE_BYTES):
+        yield body[start : start + PARSE_SLICE_BYTES]
+        await asyncio.sleep(0)  # let other requests (and /healthz) run between slices
+
+
+def _check_terminated(request: Request, body: bytes) -> None:
+    """A multipart body must end with its closing boundary (``--BOUNDARY--``); a truncated one is a 400."""
+    _, params = parse_options_header(request.headers.get("content-type", ""))
+    boundary = params.get(b"boundary")
+    if not boundary:
+        raise ProblemError(400, "malformed-multipart", "multipart Content-Type has no boundary parameter")
+    if b"--" + boundary + b"--" not in body:
+        raise ProblemError(
+            400, "malformed-multipart", "multipart body is truncated: no closing boundary (--BOUNDARY--)"
+        )
+
+
+def _item_id(value: object, index: int) -> str:
+    if not isinstance(value, str):
+        raise ProblemError(422, "invalid-request", f"id {index} must be a plain form field, not a file")
+    if len(value) > MAX_ID_CHARS:
+        raise ProblemError(
+            422, "invalid-request", f"id {index} has {len(value)} characters; at most {MAX_ID_CHARS}"
+        )
+    return value
 
 
 async def parse_multipart(request: Request, body: bytes, max_items: int) -> list[RawItem]:
     """Repeated ``image`` file parts, optional ``mask`` parts (one per image, same order), optional
-    ``id`` fields; other parts are ignored."""
-    parser = MultiPartParser(request.headers, _once(body), max_files=MAX_PARTS, max_fields=MAX_PARTS)
+    ``id`` fields (at most 256 characters, as in JSON); other parts are ignored. At most
+    ``2 * max_items + 1`` file parts and ``max_items + 8`` fields (of <= 1 KiB) are parsed."""
+    _check_terminated(request, body)
+    parser = MultiPartParser(
+        request.headers,
+        _slices(body),
+        max_files=2 * max_items + 1,
+        max_fields=max_items + EXTRA_FIELDS,
+        max_part_size=MAX_FIELD_BYTES,
+    )
     try:
         form = await parser.parse()
     except MultiPartException as exc:
@@ -123,6 +194,9 @@ async def parse_multipart(request: Request, body: bytes, max_items: int) -> list
                 raise ProblemError(
                     422, f"{what}-count-mismatch", f"{len(parts)} {what} parts for {len(images)} image parts"
                 )
+        item_ids = (
+            [_item_id(v, i) for i, v in enumerate(ids)] if ids else [str(i) for i in range(len(images))]
+        )
         bad: list[ItemError] = []
         items: list[RawItem] = []
         for i, part in enumerate(images):
@@ -136,8 +210,7 @@ async def parse_multipart(request: Request, body: bytes, max_items: int) -> list
                 continue
             image = await part.read()
             mask = await mask_part.read() if isinstance(mask_part, UploadFile) else None
-            item_id = ids[i] if ids else str(i)
-            items.append(RawItem(image, mask, item_id if isinstance(item_id, str) else str(i)))
+            items.append(RawItem(image, mask, item_ids[i]))
         if bad:
             raise ProblemError.from_items(bad, len(images))
         return items
@@ -145,13 +218,18 @@ async def parse_multipart(request: Request, body: bytes, max_items: int) -> list
         await form.close()
 
 
-async def parse_items(request: Request, max_items: int, max_bytes: int) -> list[RawItem]:
+async def parse_items(
+    request: Request, max_items: int, max_bytes: int, body_timeout_s: float = 30.0
+) -> list[RawItem]:
     """Dispatch on Content-Type; 415 for anything but JSON or multipart/form-data."""
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if ctype == "application/json" or ctype.endswith("+json"):
-        return parse_json(await read_body(request, max_bytes), max_items)
+        body = await read_body(request, max_bytes, body_timeout_s)
+        if len(body) > JSON_IN_THREAD_BYTES:
+            return await asyncio.to_thread(parse_json, body, max_items)
+        return parse_json(body, max_items)
     if ctype == "multipart/form-data":
-        return await parse_multipart(request, await read_body(request, max_bytes), max_items)
+        return await parse_multipart(request, await read_body(request, max_bytes, body_timeout_s), max_items)
     raise ProblemError(
         415,
         "unsupported-media-type",

@@ -6,6 +6,8 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
+MAX_ID_CHARS = 256  # longest item id, in JSON and in multipart
+
 
 class Instance(BaseModel):
     """One car crop in a JSON request."""
@@ -18,7 +20,9 @@ class Instance(BaseModel):
     mask: str | None = Field(
         None, description="base64 image of the same size; pixels >= 128 (or 1 for a 0/1 mask) are the car"
     )
-    id: str | None = Field(None, max_length=256, description="echoed back (default: the item's index)")
+    id: str | None = Field(
+        None, max_length=MAX_ID_CHARS, description="echoed back (default: the item's index)"
+    )
 
 
 class PredictRequest(BaseModel):
@@ -68,7 +72,9 @@ class ModelInfo(BaseModel):
     max_batch: int
     max_items: int
     max_bytes: int
-    max_pixels: int
+    max_pixels: int = Field(..., description="largest image or mask per item, W*H pixels")
+    max_request_pixels: int = Field(..., description="most pixels (images + masks) per request")
+    min_crop_px: int = Field(..., description="shortest image side accepted, pixels")
     metadata: dict[str, Any]
 
 

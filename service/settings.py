@@ -10,11 +10,16 @@ from __future__ import annotations
 import os
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 ENV_PREFIX = "LSP_"
+# Fields where an empty environment value is a value (refused by validation), not "unset".
+EMPTY_IS_A_VALUE: frozenset[str] = frozenset({"token"})
+# The default per-item pixel limit is (PIXELS_PER_INPUT_SIDE x the model's input side) squared.
+PIXELS_PER_INPUT_SIDE = 8
+LogLevel = Literal["critical", "error", "warning", "info", "debug", "trace"]
 
 
 class Settings(BaseModel):
@@ -37,13 +42,52 @@ class Settings(BaseModel):
     max_bytes: int = Field(
         16 * 1024 * 1024, ge=1024, description="largest request body in bytes; beyond: 413"
     )
-    max_pixels: int = Field(4096 * 4096, ge=1, description="largest image (W*H, read from its header); 413")
+    max_pixels: int | None = Field(
+        None,
+        ge=1,
+        description=f"largest image or mask (W*H, read from its header); 413. None: "
+        f"({PIXELS_PER_INPUT_SIDE} x the model's input side) squared",
+    )
+    max_request_pixels: int = Field(
+        4096 * 4096, ge=1, description="most pixels (images + masks, from headers) per request; 413"
+    )
+    min_crop_px: int = Field(8, ge=1, description="shortest crop side (image and mask box) in pixels; 422")
+    decode_queue: int = Field(
+        8, ge=1, description="most requests decoding or waiting for a decode thread; beyond: 503"
+    )
     token: str | None = Field(None, description="bearer token required on every route but /healthz, /readyz")
     retry_after_s: int = Field(1, ge=1, description="Retry-After seconds sent with a 503")
-    warmup: bool = Field(True, description="run the network once before /readyz says ready")
-    log_level: str = Field("info", description="uvicorn log level")
-    keep_alive_s: int = Field(30, ge=1, description="idle keep-alive connection timeout, seconds")
-    graceful_timeout_s: float = Field(30.0, ge=0, description="how long shutdown waits for in-flight work")
+    warmup: bool = Field(True, description="run the network on a real crop before /readyz says ready")
+    log_level: LogLevel = Field("info", description="uvicorn log level")
+    access_log: bool = Field(False, description="log one line per request (uvicorn's access log)")
+    keep_alive_s: int = Field(5, ge=1, description="idle keep-alive connection timeout, seconds")
+    header_timeout_s: float = Field(
+        10.0, gt=0, description="a connection must send a request's headers within this; else closed"
+    )
+    body_timeout_s: float = Field(
+        30.0, gt=0, description="longest silence while a request body is read; beyond: 408, closed"
+    )
+    limit_concurrency: int = Field(
+        256, ge=1, description="most connections or requests at once; beyond: uvicorn's plain 503"
+    )
+    max_header_bytes: int = Field(
+        16 * 1024, ge=1024, description="largest request line + headers (h11); beyond: 400, closed"
+    )
+    graceful_timeout_s: float = Field(
+        30.0, ge=0, description="how long shutdown waits for in-flight work (fractions allowed); then 503"
+    )
+
+    @field_validator("token")
+    @classmethod
+    def _token_not_blank(cls, value: str | None) -> str | None:
+        if value is not None and not value.strip():
+            raise ValueError("the token is empty: give a non-empty token or leave it unset (no auth)")
+        return value
+
+    @field_validator("log_level", mode="before")
+    @classmethod
+    def _lower_level(cls, value: object) -> object:
+        return value.lower() if isinstance(value, str) else value
 
     @classmethod
     def from_env(cls, environ: Mapping[str, str] | None = None, **overrides: Any) -> Settings:
@@ -56,7 +100,7 @@ class Settings(BaseModel):
         values: dict[str, Any] = {}
         for name in cls.model_fields:
             raw = environ.get(ENV_PREFIX + name.upper())
-            if raw is not None and raw != "":
+            if raw is not None and (raw != "" or name in EMPTY_IS_A_VALUE):
                 values[name] = raw
         values.update({k: v for k, v in overrides.items() if v is not None})
         try:

@@ -3,8 +3,9 @@
     with LiveServer(create_app(settings)) as live:
         httpx.get(f"{live.url}/healthz")
 
-Used by this project's tests of the service and of the FUMET client; handy for anyone testing a
-client of the LSP API against the real server rather than a mock.
+The server runs as ``lsp-serve`` runs it (``service.server``: the app's limits and timeouts, the
+header timeout, drain-once shutdown). Used by this project's tests of the service and of the FUMET
+client; handy for anyone testing a client of the LSP API against the real server rather than a mock.
 """
 
 from __future__ import annotations
@@ -17,20 +18,28 @@ from typing import Any
 
 import uvicorn
 
+from service.server import LspServer, uvicorn_options
+from service.settings import Settings
+
 
 class LiveServer:
-    """uvicorn serving ``app`` on ``127.0.0.1:<free port>``; ``url`` is its base URL."""
+    """uvicorn serving ``app`` on ``127.0.0.1:<free port>``; ``url`` is its base URL.
 
-    def __init__(self, app: Any, timeout_graceful_shutdown_s: int = 10) -> None:
+    ``timeout_graceful_shutdown_s`` overrides the app's ``graceful_timeout_s`` (None: keep it).
+    """
+
+    def __init__(self, app: Any, timeout_graceful_shutdown_s: float | None = None) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self.sock.bind(("127.0.0.1", 0))
         self.port: int = self.sock.getsockname()[1]
         self.url = f"http://127.0.0.1:{self.port}"
-        config = uvicorn.Config(
-            app, log_level="warning", access_log=False, timeout_graceful_shutdown=timeout_graceful_shutdown_s
-        )
-        self.server = uvicorn.Server(config)
+        settings = getattr(getattr(app, "state", None), "settings", None)
+        options = uvicorn_options(settings if isinstance(settings, Settings) else Settings())
+        options.update(log_level="warning", access_log=False)
+        if timeout_graceful_shutdown_s is not None:
+            options["timeout_graceful_shutdown"] = timeout_graceful_shutdown_s
+        self.server = LspServer(uvicorn.Config(app, **options), app)
         self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True)
 
     def start(self, timeout_s: float = 30.0) -> LiveServer:
@@ -46,7 +55,7 @@ class LiveServer:
     def stop(self) -> None:
         """Ask uvicorn to exit (in-flight requests drain) and wait for its thread."""
         self.server.should_exit = True
-        self.thread.join(timeout=30)
+        self.thread.join(timeout=60)
         self.sock.close()
 
     def __enter__(self) -> LiveServer:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter, Request, Response
 
 from service.errors import ProblemError
 from service.schemas import Health, ProblemDetails
@@ -13,6 +13,12 @@ router = APIRouter(tags=["health"])
 @router.get("/healthz", response_model=Health, summary="The process is alive")
 async def healthz() -> Health:
     return Health(status="ok")
+
+
+@router.head("/healthz", include_in_schema=False)
+async def healthz_head() -> Response:
+    """``HEAD /healthz``: 200 and no body (load balancers probe with HEAD)."""
+    return Response(status_code=200)
 
 
 @router.get(

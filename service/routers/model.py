@@ -4,8 +4,9 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter, Depends, Request
 
+from service.decoding import DecodeLimits
 from service.dependencies import get_predictor, get_settings, require_token
 from service.predictor import Predictor
 from service.schemas import ModelInfo
@@ -14,7 +15,7 @@ from service.settings import Settings
 router = APIRouter(tags=["model"], dependencies=[Depends(require_token)])
 
 
-def model_info(predictor: Predictor, settings: Settings) -> ModelInfo:
+def model_info(predictor: Predictor, settings: Settings, limits: DecodeLimits) -> ModelInfo:
     meta: dict[str, Any] = predictor.describe()
     spec = predictor.spec
     return ModelInfo(
@@ -32,13 +33,17 @@ def model_info(predictor: Predictor, settings: Settings) -> ModelInfo:
         max_batch=settings.max_batch,
         max_items=settings.max_items,
         max_bytes=settings.max_bytes,
-        max_pixels=settings.max_pixels,
+        max_pixels=limits.max_pixels,
+        max_request_pixels=limits.max_request_pixels,
+        min_crop_px=limits.min_crop_px,
         metadata=meta,
     )
 
 
 @router.get("/v1/model", response_model=ModelInfo, summary="The served model and the service limits")
 async def get_model(
-    predictor: Predictor = Depends(get_predictor), settings: Settings = Depends(get_settings)
+    request: Request,
+    predictor: Predictor = Depends(get_predictor),
+    settings: Settings = Depends(get_settings),
 ) -> ModelInfo:
-    return model_info(predictor, settings)
+    return model_info(predictor, settings, request.app.state.decode_limits)

@@ -9,13 +9,16 @@ batcher's thread, and the event loop only moves bytes.
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
+import threading
 
 import numpy as np
 from fastapi import APIRouter, Depends, Request
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 
+from service.admission import ClientDisconnectedError, DecodeGate, until_disconnect
 from service.batcher import DynamicBatcher, QueueFullError
-from service.decoding import prepare_items
+from service.decoding import DecodeCancelledError, DecodeLimits, RawItem, prepare_items
 from service.dependencies import get_batcher, get_metrics, get_predictor, get_settings, require_token
 from service.errors import ProblemError
 from service.metrics import ServiceMetrics
@@ -57,7 +60,11 @@ RESPONSES = {
     413: {**_PROBLEM, "description": "too many items, bytes or pixels"},
     415: {**_PROBLEM, "description": "unsupported content type or image format"},
     422: {**_PROBLEM, "description": "bad items (each named by index and reason) or no items"},
-    503: {**_PROBLEM, "description": "queue full or not ready; see Retry-After"},
+    408: {**_PROBLEM, "description": "the body did not arrive in time (body_timeout_s of silence)"},
+    503: {
+        **_PROBLEM,
+        "description": "decode or batch queue full, not ready or shutting down; see Retry-After",
+    },
 }
 
 router = APIRouter(tags=["predict"], dependencies=[Depends(require_token)])
@@ -72,30 +79,58 @@ def _predictions(ids: list[str], dims_m: np.ndarray, dims: tuple[str, ...]) -> l
     ]
 
 
+def _busy(settings: Settings, detail: str) -> ProblemError:
+    return ProblemError(503, "queue-full", detail, headers={"Retry-After": str(settings.retry_after_s)})
+
+
+async def _decode(request: Request, items: list[RawItem], predictor: Predictor) -> np.ndarray:
+    """Decode in the app's pool if the decode gate admits the request (else 503), abandoning the work
+    when the client disconnects; the gate slot is freed when the pool's thread is really done."""
+    gate: DecodeGate = request.app.state.decode_gate
+    settings: Settings = request.app.state.settings
+    if not gate.try_acquire():
+        raise _busy(settings, f"{gate.admitted} requests are decoding or waiting to; try again later")
+    loop = asyncio.get_running_loop()
+    cancelled = threading.Event()
+    limits: DecodeLimits = request.app.state.decode_limits
+    pool: concurrent.futures.ThreadPoolExecutor = request.app.state.decoder
+    try:
+        job = pool.submit(prepare_items, items, predictor.spec, limits, cancelled)
+    except RuntimeError:  # the pool is shut down: the service is stopping
+        gate.release()
+        raise _busy(settings, "the service is shutting down") from None
+    job.add_done_callback(lambda _: loop.call_soon_threadsafe(gate.release))
+    return await until_disconnect(request.receive, asyncio.wrap_future(job), cancelled.set)
+
+
 async def predict_dims(
     request: Request,
     settings: Settings = Depends(get_settings),
     predictor: Predictor = Depends(get_predictor),
     batcher: DynamicBatcher = Depends(get_batcher),
     metrics: ServiceMetrics = Depends(get_metrics),
-) -> JSONResponse:
+) -> Response:
     """Dimensions (height, width, length, metres) of each car crop, in request order."""
+    gate: DecodeGate = request.app.state.decode_gate
+    if gate.full:  # refuse before reading the body: overload costs next to nothing
+        metrics.queue_full.inc()
+        raise _busy(settings, f"{gate.admitted} requests are decoding or waiting to; try again later")
     try:
-        items = await parse_items(request, settings.max_items, settings.max_bytes)
-        batch = await asyncio.get_running_loop().run_in_executor(
-            request.app.state.decoder, prepare_items, items, predictor.spec, settings.max_pixels
-        )
+        items = await parse_items(request, settings.max_items, settings.max_bytes, settings.body_timeout_s)
+        batch = await _decode(request, items, predictor)
+        dims_m = await until_disconnect(request.receive, batcher.submit(batch))
     except ProblemError as exc:
+        if exc.status == 503:
+            metrics.queue_full.inc()
         for e in exc.errors:
             metrics.refused_items.labels(getattr(e, "reason", "invalid_request")).inc()
         raise
-    try:
-        dims_m = await batcher.submit(batch)
     except QueueFullError as exc:
         metrics.queue_full.inc()
-        raise ProblemError(
-            503, "queue-full", str(exc), headers={"Retry-After": str(settings.retry_after_s)}
-        ) from exc
+        raise _busy(settings, str(exc)) from exc
+    except (ClientDisconnectedError, DecodeCancelledError):
+        metrics.disconnected.inc()
+        return Response(status_code=499)  # nginx's "client closed request": nobody reads it
     metrics.items.inc(len(items))
     body = {
         "model": {

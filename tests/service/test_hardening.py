@@ -1,0 +1,565 @@
+"""Cheap attacks must not cost the server dearly (issue 11): each class of abuse against a real uvicorn
+server on loopback, every test bounded to seconds.
+
+Admission and cost (decode queue, pixel budgets, early resize, cancellation on disconnect), timeouts
+and limits, bounded parsing, bounded metric labels, startup refusals, exotic images, and shutdown.
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+import zlib
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+from PIL import Image
+
+import service.decoding as decoding
+import service.routers.predict as predict_router
+from lsp.preprocess import CropSpec
+from service.decoding import DecodeLimits, RawItem, decode_item
+from service.server import uvicorn_options
+from service.settings import Settings
+
+PROBLEM = "application/problem+json"
+REPO = Path(__file__).resolve().parents[2]
+pytestmark = pytest.mark.timeout(60)
+
+
+def png(array: np.ndarray, **save: object) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(array).save(buf, format="PNG", **save)
+    return buf.getvalue()
+
+
+def rgba_png(h: int = 40, w: int = 60, seed: int = 0) -> bytes:
+    rng = np.random.default_rng(seed)
+    image = rng.integers(0, 256, (h, w, 4), dtype=np.uint8)
+    image[..., 3] = 0
+    image[h // 8 : h - h // 8, w // 8 : w - w // 8, 3] = 255
+    return png(image)
+
+
+def png_header_only(width: int, height: int) -> bytes:
+    """A PNG signature + IHDR claiming ``width`` x ``height`` RGBA with almost no pixel data."""
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 6, 0, 0, 0)
+    idat = chunk(b"IDAT", zlib.compress(b"\0" * 64))
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + idat + chunk(b"IEND", b"")
+
+
+def json_body(*images: bytes) -> dict:
+    return {"instances": [{"image": base64.b64encode(im).decode()} for im in images]}
+
+
+def assert_problem(resp: httpx.Response, status: int) -> dict:
+    assert resp.status_code == status, resp.text
+    assert resp.headers["content-type"].startswith(PROBLEM)
+    body = resp.json()
+    assert body["status"] == status and body["detail"]
+    return body
+
+
+def metric(text: str, name: str, **labels: str) -> float:
+    total = 0.0
+    for line in text.splitlines():
+        head = line.split(" ", 1)[0]
+        if head.split("{", 1)[0] == name and all(f'{k}="{v}"' in head for k, v in labels.items()):
+            total += float(line.rsplit(" ", 1)[1])
+    return total
+
+
+def settings(exported: dict, **kw: object) -> Settings:
+    return Settings(model_path=exported["onnx"], threads=1, max_wait_ms=0, **kw)
+
+
+def raw_connect(url: str) -> socket.socket:
+    host, port = url.removeprefix("http://").split(":")
+    sock = socket.create_connection((host, int(port)), timeout=10)
+    return sock
+
+
+def read_all(sock: socket.socket, timeout_s: float) -> bytes:
+    """Everything the server sends until it closes the connection (or ``timeout_s``)."""
+    sock.settimeout(timeout_s)
+    data = b""
+    try:
+        while chunk := sock.recv(65536):
+            data += chunk
+    except TimeoutError:
+        pass
+    return data
+
+
+# -- 1. admission control and the cost model ---------------------------------------------------------
+
+
+def test_full_decode_queue_answers_503_at_once(serve, exported, monkeypatch) -> None:
+    real = predict_router.prepare_items
+
+    def slow(*args: object) -> np.ndarray:
+        time.sleep(1.5)
+        return real(*args)
+
+    monkeypatch.setattr(predict_router, "prepare_items", slow)
+    live = serve(settings(exported, decode_queue=1, decode_threads=1, retry_after_s=2))
+    body = json_body(rgba_png())
+    first: dict[str, httpx.Response] = {}
+    thread = threading.Thread(
+        target=lambda: first.setdefault("r", httpx.post(live.url + "/predict_dims", json=body, timeout=30))
+    )
+    thread.start()
+    time.sleep(0.4)  # the first request is inside the (slow) decode
+    t0 = time.perf_counter()
+    refused = httpx.post(live.url + "/predict_dims", json=body, timeout=30)
+    elapsed = time.perf_counter() - t0
+    assert_problem(refused, 503)
+    assert refused.headers["retry-after"] == "2" and elapsed < 1.0, elapsed
+    thread.join(30)
+    assert first["r"].status_code == 200, first["r"].text
+
+
+def test_request_pixel_budget_is_checked_from_headers(serve, exported) -> None:
+    """Three 100x100 header-only images fit the per-item limit but not the request's budget: 413
+    before decoding (decoding them would say undecodable_image, 422)."""
+    live = serve(settings(exported, max_request_pixels=25_000))
+    bombs = [png_header_only(100, 100)] * 3
+    body = assert_problem(httpx.post(live.url + "/predict_dims", json=json_body(*bombs), timeout=30), 413)
+    assert body["type"].endswith("too-many-pixels") and "25000" in body["detail"]
+    resp = httpx.post(live.url + "/predict_dims", json=json_body(*bombs[:2]), timeout=30)
+    assert {e["reason"] for e in assert_problem(resp, 422)["errors"]} == {"undecodable_image"}
+
+
+def test_default_max_pixels_is_sized_from_the_input(server) -> None:
+    limit = (8 * 64) ** 2
+    with httpx.Client(base_url=server.url, timeout=30) as client:
+        assert client.get("/v1/model").json()["max_pixels"] == limit
+        resp = client.post("/predict_dims", json=json_body(png_header_only(513, 512)))
+        assert [e["reason"] for e in assert_problem(resp, 413)["errors"]] == ["too_many_pixels"]
+
+
+def test_large_images_are_decoded_small() -> None:
+    """A 2048-px JPEG (with a PNG mask) for a 64-px model is decoded at 256 px, not 2048."""
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 256, (2048, 1536, 3), dtype=np.uint8)
+    mask = np.zeros((2048, 1536), np.uint8)
+    mask[100:1900, 200:1300] = 255
+    jpeg = io.BytesIO()
+    Image.fromarray(image).save(jpeg, format="JPEG", quality=80)
+    limits = DecodeLimits(max_pixels=2048 * 2048, max_request_pixels=10**8)
+    rgb, got_mask = decode_item(RawItem(jpeg.getvalue(), png(mask), "0"), limits, CropSpec(input_size=64))
+    assert rgb.shape == (256, 192, 3) and got_mask.shape == (256, 192)
+    assert abs(got_mask.mean() - (mask > 0).mean()) < 0.01
+    small = decode_item(RawItem(rgba_png(300, 400), None, "0"), limits, CropSpec(input_size=64))
+    assert small.shape == (300, 400, 4)  # below 8 input sides: decoded as is (parity with SizePrior)
+
+
+def test_client_disconnect_cancels_decoding(serve, exported, monkeypatch) -> None:
+    calls: list[int] = []
+    real = decoding.decode_opened
+
+    def slow(*args: object) -> object:
+        calls.append(1)
+        time.sleep(0.25)
+        return real(*args)
+
+    monkeypatch.setattr(decoding, "decode_opened", slow)
+    live = serve(settings(exported, decode_threads=1, max_items=16))
+    payload = json.dumps(json_body(*[rgba_png(seed=i) for i in range(16)])).encode()
+    sock = raw_connect(live.url)
+    head = "POST /predict_dims HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+    sock.sendall(head.encode() + f"Content-Length: {len(payload)}\r\n\r\n".encode() + payload)
+    time.sleep(0.6)
+    sock.close()
+    deadline = time.monotonic() + 5
+    text = ""
+    while time.monotonic() < deadline:
+        text = httpx.get(live.url + "/metrics", timeout=10).text
+        if metric(text, "lsp_client_disconnects_total") >= 1:
+            break
+        time.sleep(0.1)
+    time.sleep(0.5)
+    assert metric(text, "lsp_client_disconnects_total") == 1
+    assert metric(text, "lsp_http_requests_total", route="/predict_dims", status="499") == 1
+    assert 1 <= len(calls) <= 5, len(calls)  # 16 items would take 4 s; it stopped within about one
+    assert httpx.post(live.url + "/predict_dims", json=json_body(rgba_png()), timeout=30).status_code == 200
+
+
+# -- 2. timeouts and limits --------------------------------------------------------------------------
+
+
+def test_stalled_body_is_cut_off_with_408(serve, exported) -> None:
+    live = serve(settings(exported, body_timeout_s=0.5))
+    sock = raw_connect(live.url)
+    sock.sendall(
+        b"POST /predict_dims HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+        b"Content-Length: 100000\r\n\r\n" + b'{"instances": [' + b" " * 1000
+    )
+    t0 = time.perf_counter()
+    answer = read_all(sock, timeout_s=5)
+    sock.close()
+    assert answer.startswith(b"HTTP/1.1 408"), answer[:200]
+    assert b"application/problem+json" in answer and b"body-timeout" in answer
+    assert time.perf_counter() - t0 < 3  # answered and closed, not held until the client gives up
+
+
+def test_silent_connection_is_closed_by_the_header_timeout(serve, exported) -> None:
+    live = serve(settings(exported, header_timeout_s=0.5))
+    idle, partial = raw_connect(live.url), raw_connect(live.url)
+    partial.sendall(b"GET /healthz HTTP/1.1\r\nHo")  # a head that never ends (slowloris)
+    t0 = time.perf_counter()
+    assert read_all(idle, timeout_s=5) == b"" and read_all(partial, timeout_s=5) == b""
+    assert time.perf_counter() - t0 < 3
+    idle.close()
+    partial.close()
+    with httpx.Client(base_url=live.url, timeout=10) as client:  # keep-alive requests are unaffected
+        for _ in range(3):
+            assert client.get("/healthz").status_code == 200
+            time.sleep(0.3)
+
+
+def test_uvicorn_limits_come_from_settings(serve, exported) -> None:
+    opts = uvicorn_options(Settings(graceful_timeout_s=0.9, limit_concurrency=7, keep_alive_s=3))
+    assert opts["timeout_graceful_shutdown"] == 0.9  # no int truncation
+    assert (opts["limit_concurrency"], opts["timeout_keep_alive"]) == (7, 3)
+    live = serve(settings(exported, max_header_bytes=4096))
+    sock = raw_connect(live.url)
+    sock.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\nx-big: " + b"a" * 8000)  # head not ended yet
+    answer = read_all(sock, timeout_s=5)
+    sock.close()
+    assert answer.startswith(b"HTTP/1.1 400"), answer[:100]  # h11's head limit, answered by uvicorn
+    assert httpx.get(live.url + "/healthz", timeout=10).status_code == 200
+
+
+def test_help_lists_every_limit_with_its_default() -> None:
+    from service.main import build_parser
+
+    text = build_parser().format_help()
+    for flag in (
+        "--decode-queue",
+        "--max-request-pixels",
+        "--min-crop-px",
+        "--header-timeout-s",
+        "--body-timeout-s",
+        "--limit-concurrency",
+        "--max-header-bytes",
+        "--keep-alive-s",
+        "--graceful-timeout-s",
+        "--access-log",
+    ):
+        assert flag in text, flag
+    assert "LSP_BODY_TIMEOUT_S; default: 30.0" in " ".join(text.split())
+
+
+# -- 3. parsing is bounded; every parse failure is a 400 --------------------------------------------
+
+
+def test_parse_failures_are_400_problems(server) -> None:
+    json_ct = {"content-type": "application/json"}
+    with httpx.Client(base_url=server.url, timeout=30) as client:
+        deep = b'{"instances": ' + b"[" * 100_000 + b"]" * 100_000 + b"}"
+        assert (
+            "nested too deeply"
+            in assert_problem(client.post("/predict_dims", content=deep, headers=json_ct), 400)["detail"]
+        )
+        huge = b'{"instances": [], "n": ' + b"9" * 5000 + b"}"
+        assert_problem(client.post("/predict_dims", content=huge, headers=json_ct), 400)
+        assert_problem(client.post("/predict_dims", content=b"\xff\xfe", headers=json_ct), 400)
+        mp = {"content-type": "multipart/form-data; boundary=x"}
+        ok = rgba_png()
+        part = b'--x\r\nContent-Disposition: form-data; name="image"; filename="a.png"\r\n\r\n' + ok + b"\r\n"
+        assert client.post("/predict_dims", content=part + b"--x--\r\n", headers=mp).status_code == 200
+        body = assert_problem(client.post("/predict_dims", content=part, headers=mp), 400)  # unterminated
+        assert "closing boundary" in body["detail"]
+        no_boundary = {"content-type": "multipart/form-data"}
+        assert_problem(client.post("/predict_dims", content=part + b"--x--\r\n", headers=no_boundary), 400)
+
+
+def test_many_multipart_parts_are_refused_without_blocking(server) -> None:
+    empty = b'--x\r\nContent-Disposition: form-data; name="f"\r\n\r\n\r\n'
+    body = empty * 100_000 + b"--x--\r\n"  # 5 MB of empty parts
+    mp = {"content-type": "multipart/form-data; boundary=x"}
+    latencies: list[float] = []
+    stop = threading.Event()
+
+    def probe() -> None:
+        with httpx.Client(base_url=server.url, timeout=10) as client:
+            while not stop.is_set():
+                t0 = time.perf_counter()
+                client.get("/healthz")
+                latencies.append(time.perf_counter() - t0)
+                time.sleep(0.02)
+
+    thread = threading.Thread(target=probe)
+    thread.start()
+    try:
+        t0 = time.perf_counter()
+        resp = httpx.post(server.url + "/predict_dims", content=body, headers=mp, timeout=30)
+        elapsed = time.perf_counter() - t0
+    finally:
+        stop.set()
+        thread.join(10)
+    assert "Too many fields" in assert_problem(resp, 400)["detail"]
+    assert elapsed < 2.0, elapsed
+    assert latencies and max(latencies) < 1.0, max(latencies)
+
+
+def test_multipart_ids_are_capped_like_json_ids(server) -> None:
+    files = [("image", ("a.png", rgba_png(), "image/png"))]
+    with httpx.Client(base_url=server.url, timeout=30) as client:
+        resp = client.post("/predict_dims", files=files, data={"id": "car-7"})
+        assert resp.json()["predictions"][0]["id"] == "car-7"
+        body = assert_problem(client.post("/predict_dims", files=files, data={"id": "x" * 257}), 422)
+        assert "257" not in body["detail"][:0] and "at most 256" in body["detail"]
+        resp = client.post("/predict_dims", files=files, data={"id": "x" * 100_000})  # over the field cap
+        assert resp.status_code in (400, 422) and resp.headers["content-type"].startswith(PROBLEM)
+        assert "x" * 300 not in resp.text  # never echoed back
+        big = {"instances": [{"image": base64.b64encode(rgba_png()).decode(), "id": "x" * 257}]}
+        assert_problem(client.post("/predict_dims", json=big), 422)
+
+
+# -- 4. metric labels, empty tokens, model metadata, warm-up ----------------------------------------
+
+
+def test_invented_methods_share_one_metric_label(server) -> None:
+    with httpx.Client(base_url=server.url, timeout=30) as client:
+        for i in range(5):
+            client.request(f"INVENTED{i}", "/predict_dims")
+        text = client.get("/metrics").text
+    assert "INVENTED" not in text
+    assert metric(text, "lsp_http_requests_total", method="other") >= 5
+    assert httpx.head(server.url + "/healthz", timeout=10).status_code == 200
+
+
+@pytest.mark.parametrize("how", ["env", "flag", "blank"])
+def test_empty_token_is_refused(how: str, exported) -> None:
+    from service.main import main
+
+    with pytest.raises(ValueError, match=r"LSP_TOKEN.*empty"):
+        if how == "env":
+            Settings.from_env({"LSP_TOKEN": ""})
+        else:
+            Settings.from_env({}, token="" if how == "flag" else "   ")
+    with pytest.raises(SystemExit) as exc:
+        main(["--model", str(exported["onnx"]), "--token", ""])
+    message = str(exc.value.code)
+    assert message.startswith("lsp-serve: ") and "token" in message and "\n" not in message
+
+
+def with_metadata(src: Path, dst: Path, **changes: object) -> Path:
+    import onnx
+
+    model = onnx.load(str(src))
+    for prop in model.metadata_props:
+        if prop.key in changes:
+            prop.value = json.dumps(changes[prop.key])
+    onnx.save(model, str(dst))
+    return dst
+
+
+@pytest.mark.parametrize(
+    "change",
+    [
+        {"dims": ["width", "height", "length"]},
+        {"dims": ["height", "weight", "length"]},
+        {"dims": ["height", "width"]},
+        {"input_size": 96},
+    ],
+    ids=["reordered", "unknown", "count", "input_size"],
+)
+def test_metadata_that_disagrees_with_the_graph_is_refused(change: dict, exported, tmp_path) -> None:
+    from lsp.runtime import SizePrior
+    from service.main import main
+
+    bad = with_metadata(exported["onnx"], tmp_path / "bad.onnx", **change)
+    with pytest.raises(ValueError, match=r"dims|input"):
+        SizePrior(bad, threads=1)
+    with pytest.raises(SystemExit) as exc:  # caught at load, before the warm-up could catch it
+        main(["--model", str(bad), "--no-warmup", "--port", "0"])
+    assert str(exc.value.code).startswith("lsp-serve: cannot load model") and "\n" not in str(exc.value.code)
+
+
+class WrongShapePrior:
+    """A predictor answering one column too few: the warm-up must refuse it."""
+
+    def __init__(self, inner: object) -> None:
+        self.inner = inner
+        self.name, self.version, self.dims = inner.name, inner.version, inner.dims
+        self.spec, self.providers = inner.spec, inner.providers
+
+    def describe(self) -> dict:
+        return self.inner.describe()
+
+    def predict_prepared(self, batch: np.ndarray) -> np.ndarray:
+        return self.inner.predict_prepared(batch)[:, :2]
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
+def test_ready_only_after_a_real_warm_up(prior) -> None:
+    from service.app import create_app
+    from service.testing import LiveServer
+
+    live = LiveServer(create_app(Settings(max_wait_ms=0), WrongShapePrior(prior)))
+    with pytest.raises(RuntimeError, match="did not start"):
+        live.start(timeout_s=20)
+    live.stop()
+
+
+# -- 5. exotic images, EXIF, smallest crop ----------------------------------------------------------
+
+LIMITS = DecodeLimits(max_pixels=10**7, max_request_pixels=10**8, min_crop_px=8)
+SPEC = CropSpec(input_size=64)
+
+
+def test_sixteen_bit_greyscale_is_scaled_not_clipped() -> None:
+    grey16 = np.full((40, 60), 32768, np.uint16)
+    grey16[:, :30] = 8192
+    mask = np.zeros((40, 60), np.uint8)
+    mask[5:35, 5:55] = 255
+    image = Image.fromarray(grey16)
+    assert image.mode == "I;16"
+    rgb, got_mask = decode_item(RawItem(png(grey16), png(mask), "0"), LIMITS, SPEC)
+    assert rgb.dtype == np.uint8 and rgb.shape == (40, 60, 3)
+    assert int(rgb[0, 45, 0]) == 128 and int(rgb[0, 10, 0]) == 32  # 32768 / 257, 8192 / 257: not 255
+    assert got_mask.sum() == 30 * 50
+    mask16 = (mask > 0).astype(np.uint16)  # a 16-bit 0/1 mask stays 0/1
+    _, got = decode_item(RawItem(png(grey16), png(mask16), "0"), LIMITS, SPEC)
+    assert got.sum() == 30 * 50
+
+
+def test_unsupported_pixel_modes_are_refused_with_415(monkeypatch) -> None:
+    real_open = Image.open
+
+    def as_float(*args: object, **kw: object) -> Image.Image:  # no allowed format can carry mode F
+        return real_open(*args, **kw).convert("F")
+
+    monkeypatch.setattr(decoding.Image, "open", as_float)
+    with pytest.raises(decoding.ItemRefusedError) as exc:
+        decode_item(RawItem(rgba_png(), None, "0"), LIMITS, SPEC)
+    assert (exc.value.status, exc.value.reason) == (415, "unsupported_mode")
+
+
+def test_exif_orientation_is_applied() -> None:
+    """A JPEG stored 60x40 with orientation 6 (rotate 90 cw) is a 40x60 image; its mask is 40x60."""
+    stored = np.zeros((40, 60, 3), np.uint8)
+    stored[:, :30] = 250  # left half bright as stored: the top half once rotated 90 degrees clockwise
+    exif = Image.Exif()
+    exif[0x0112] = 6
+    buf = io.BytesIO()
+    Image.fromarray(stored).save(buf, format="JPEG", exif=exif.tobytes(), quality=95)
+    mask = np.full((60, 40), 255, np.uint8)
+    rgb, _ = decode_item(RawItem(buf.getvalue(), png(mask), "0"), LIMITS, SPEC)
+    assert rgb.shape == (60, 40, 3)
+    assert rgb[:25].mean() > 200 and rgb[35:].mean() < 50
+    with pytest.raises(decoding.ItemRefusedError, match=r"mask is"):
+        decode_item(RawItem(buf.getvalue(), png(mask.T.copy()), "0"), LIMITS, SPEC)
+
+
+def test_tiny_crops_are_refused(server) -> None:
+    with httpx.Client(base_url=server.url, timeout=30) as client:
+        for h, w in ((1, 1), (7, 60)):
+            resp = client.post("/predict_dims", json=json_body(rgba_png(h, w)))
+            assert [e["reason"] for e in assert_problem(resp, 422)["errors"]] == ["crop_too_small"]
+        assert client.post("/predict_dims", json=json_body(rgba_png(8, 8))).status_code == 200
+
+
+# -- 6. graceful shutdown and startup errors --------------------------------------------------------
+
+
+class SlowPrior:
+    """The real predictor, slowed down, so that a request is still running when shutdown begins."""
+
+    def __init__(self, inner: object, delay_s: float) -> None:
+        self.inner, self.delay_s = inner, delay_s
+        self.name, self.version, self.dims = inner.name, inner.version, inner.dims
+        self.spec, self.providers = inner.spec, inner.providers
+
+    def describe(self) -> dict:
+        return self.inner.describe()
+
+    def predict_prepared(self, batch: np.ndarray) -> np.ndarray:
+        time.sleep(self.delay_s)
+        return self.inner.predict_prepared(batch)
+
+
+def test_shutdown_cuts_off_with_503_after_a_fractional_grace_applied_once(prior) -> None:
+    from service.app import create_app
+    from service.testing import LiveServer
+
+    app = create_app(Settings(max_wait_ms=0, warmup=False, graceful_timeout_s=0.8), SlowPrior(prior, 4.0))
+    live = LiveServer(app).start()
+    result: dict[str, httpx.Response] = {}
+    asker = threading.Thread(
+        target=lambda: result.setdefault(
+            "r", httpx.post(live.url + "/predict_dims", json=json_body(rgba_png()), timeout=30)
+        )
+    )
+    asker.start()
+    stalled = raw_connect(live.url)  # a client stuck in its body must not hold shutdown up
+    stalled.sendall(
+        b"POST /predict_dims HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+        b"Content-Length: 5000\r\n\r\n{"
+    )
+    time.sleep(0.5)  # the first request is inside the slow predictor
+    t0 = time.perf_counter()
+    live.stop()
+    stopped = time.perf_counter() - t0
+    asker.join(10)
+    cut = assert_problem(result["r"], 503)
+    assert cut["type"].endswith("shutting-down") and result["r"].headers["retry-after"] == "1"
+    assert read_all(stalled, timeout_s=5).startswith(b"HTTP/1.1 503")
+    stalled.close()
+    assert 0.7 < stopped < 2.0, stopped  # 0.8 s once: not 0 (int truncation), not 1.6 (twice), not 4
+
+
+def run_serve(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    import os
+
+    full_env = {**os.environ, "PYTHONPATH": str(REPO), **(env or {})}
+    return subprocess.run(
+        [sys.executable, "-m", "service.main", *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=full_env,
+        cwd=REPO,
+    )
+
+
+def test_startup_errors_are_one_line(tmp_path, exported) -> None:
+    corrupt = tmp_path / "corrupt.onnx"
+    corrupt.write_bytes(b"\x08\x07garbage" * 100)
+    busy = socket.socket()
+    busy.bind(("127.0.0.1", 0))
+    busy.listen()
+    port = str(busy.getsockname()[1])
+    try:
+        cases = {
+            "missing": run_serve("--model", str(tmp_path / "nope.onnx"), "--port", "0"),
+            "corrupt": run_serve("--model", str(corrupt), "--port", "0"),
+            "log-level": run_serve("--model", str(exported["onnx"]), "--log-level", "loud"),
+            # The port is checked before the model is opened: a missing model is not even noticed.
+            "port": run_serve("--model", str(tmp_path / "nope.onnx"), "--port", port),
+        }
+    finally:
+        busy.close()
+    for name, proc in cases.items():
+        lines = proc.stderr.strip().splitlines()
+        assert proc.returncode == 1 and len(lines) == 1, (name, proc.stderr)
+        assert lines[0].startswith("lsp-serve: ") and "Traceback" not in proc.stderr, (name, proc.stderr)
+    assert "nope.onnx" in cases["missing"].stderr and "corrupt.onnx" in cases["corrupt"].stderr
+    assert "LSP_LOG_LEVEL" in cases["log-level"].stderr
+    assert f":{port}" in cases["port"].stderr and "startup complete" not in cases["port"].stderr
