@@ -15,7 +15,8 @@ services:
       LSP_THREADS: "${LSP_THREADS:-2}"
       LSP_MAX_BATCH: "${LSP_MAX_BATCH:-32}"
       LSP_MAX_WAIT_MS: "${LSP_MAX_WAIT_MS:-5}"
-      LSP_TOKEN: "${LSP_TOKEN:-}"
+      # Passed through only when set in the shell: an empty LSP_TOKEN is refused at startup.
+      LSP_TOKEN:
     read_only: true
     tmpfs:
       - /tmp

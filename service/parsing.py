@@ -20,7 +20,9 @@ from pydantic import ValidationError
 from python_multipart.multipart import parse_options_header
 from starlette.datastructures import UploadFile
 from starlette.formparsers import MultiPartException, MultiPartParser
+from starlette.requests import ClientDisconnect
 
+from service.admission import ClientDisconnectedError
 from service.decoding import RawItem
 from service.errors import ItemError, ProblemError
 from service.schemas import MAX_ID_CHARS, PredictRequest
@@ -67,6 +69,8 @@ async def read_body(request: Request, max_bytes: int, timeout_s: float = 30.0) -
                     deadline.reschedule(loop.time() + timeout_s)
             finally:
                 readers.discard(deadline)
+    except ClientDisconnect:
+        raise ClientDisconnectedError(f"the client disconnected after {total} body bytes") from None
     except TimeoutError:
         close = {"Connection": "close"}
         if request.app.state.draining:

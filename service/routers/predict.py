@@ -120,7 +120,7 @@ async def predict_dims(
         batch = await _decode(request, items, predictor)
         dims_m = await until_disconnect(request.receive, batcher.submit(batch))
     except ProblemError as exc:
-        if exc.status == 503:
+        if exc.kind == "queue-full":
             metrics.queue_full.inc()
         for e in exc.errors:
             metrics.refused_items.labels(getattr(e, "reason", "invalid_request")).inc()

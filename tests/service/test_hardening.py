@@ -198,6 +198,25 @@ def test_client_disconnect_cancels_decoding(serve, exported, monkeypatch) -> Non
     assert httpx.post(live.url + "/predict_dims", json=json_body(rgba_png()), timeout=30).status_code == 200
 
 
+def test_client_gone_mid_body_is_not_a_server_error(serve, exported) -> None:
+    live = serve(settings(exported))
+    sock = raw_connect(live.url)
+    sock.sendall(
+        b"POST /predict_dims HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+        b"Content-Length: 10000\r\n\r\n" + b'{"instances": ['
+    )
+    time.sleep(0.3)
+    sock.close()
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline:
+        text = httpx.get(live.url + "/metrics", timeout=10).text
+        if metric(text, "lsp_http_requests_total", route="/predict_dims"):
+            break
+        time.sleep(0.1)
+    assert metric(text, "lsp_http_requests_total", route="/predict_dims", status="499") == 1
+    assert metric(text, "lsp_http_requests_total", status="500") == 0
+
+
 # -- 2. timeouts and limits --------------------------------------------------------------------------
 
 

@@ -187,7 +187,7 @@ def test_request_level_refusals(server) -> None:
             content=b"--x\r\nbroken",
             headers={"content-type": "multipart/form-data; boundary=x"},
         )
-        assert resp.status_code in (400, 422), resp.text
+        assert_problem(resp, 400)  # no closing boundary
         assert_problem(client.get("/nowhere"), 404)
         assert_problem(client.get("/predict_dims"), 405)
 
