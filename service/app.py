@@ -92,9 +92,8 @@ def begin_drain(app: FastAPI, grace_s: float) -> None:
     app.state.ready = False
     app.state.draining = True
     app.state.drain_deadline = time.monotonic() + grace_s
-    loop = asyncio.get_running_loop()
-    for deadline in list(app.state.body_readers):
-        deadline.reschedule(loop.time())
+    for task in list(app.state.body_readers):
+        task.cancel("the service is shutting down")
 
 
 @asynccontextmanager

@@ -38,7 +38,7 @@ JSON_IN_THREAD_BYTES = 64 * 1024
 
 async def read_body(request: Request, max_bytes: int, timeout_s: float = 30.0) -> bytes:
     """The request body, refused with 413 as soon as it exceeds ``max_bytes`` (header or stream), with
-    408 after ``timeout_s`` without a byte, with 503 when the service starts draining meanwhile."""
+    408 after ``timeout_s`` without a byte; cancelled (503) when the service starts draining meanwhile."""
     declared = request.headers.get("content-length")
     if declared is not None:
         try:
@@ -53,31 +53,32 @@ async def read_body(request: Request, max_bytes: int, timeout_s: float = 30.0) -
             )
     chunks: list[bytes] = []
     total = 0
-    loop = asyncio.get_running_loop()
-    readers: set[asyncio.Timeout] = request.app.state.body_readers
+    stream = request.stream().__aiter__()
+    readers: set[asyncio.Task[object]] = request.app.state.body_readers
+    task = asyncio.current_task()
+    if task is not None:
+        readers.add(task)  # a draining service cancels it: answered 503 by CutoffMiddleware
     try:
-        async with asyncio.timeout(timeout_s) as deadline:
-            readers.add(deadline)  # a draining service expires it at once
+        while True:
             try:
-                async for chunk in request.stream():
-                    total += len(chunk)
-                    if total > max_bytes:
-                        raise ProblemError(
-                            413, "too-many-bytes", f"body exceeds the limit of {max_bytes} bytes"
-                        )
-                    chunks.append(chunk)
-                    deadline.reschedule(loop.time() + timeout_s)
-            finally:
-                readers.discard(deadline)
+                chunk = await asyncio.wait_for(stream.__anext__(), timeout_s)
+            except StopAsyncIteration:
+                break
+            total += len(chunk)
+            if total > max_bytes:
+                raise ProblemError(413, "too-many-bytes", f"body exceeds the limit of {max_bytes} bytes")
+            chunks.append(chunk)
     except ClientDisconnect:
         raise ClientDisconnectedError(f"the client disconnected after {total} body bytes") from None
-    except TimeoutError:
-        close = {"Connection": "close"}
-        if request.app.state.draining:
-            raise ProblemError(503, "shutting-down", "the service is shutting down", headers=close) from None
+    except asyncio.TimeoutError:
         raise ProblemError(
-            408, "body-timeout", f"no body byte for {timeout_s:g} s ({total} bytes read)", headers=close
+            408,
+            "body-timeout",
+            f"no body byte for {timeout_s:g} s ({total} bytes read)",
+            headers={"Connection": "close"},
         ) from None
+    finally:
+        readers.discard(task)  # type: ignore[arg-type]
     return b"".join(chunks)
 
 

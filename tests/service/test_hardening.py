@@ -544,6 +544,25 @@ def test_shutdown_cuts_off_with_503_after_a_fractional_grace_applied_once(prior)
     assert 0.7 < stopped < 2.0, stopped  # 0.8 s once: not 0 (int truncation), not 1.6 (twice), not 4
 
 
+def test_a_stalled_upload_does_not_hold_shutdown(exported) -> None:
+    from service.app import create_app
+    from service.testing import LiveServer
+
+    live = LiveServer(create_app(settings(exported, graceful_timeout_s=10))).start()
+    stalled = raw_connect(live.url)
+    stalled.sendall(
+        b"POST /predict_dims HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+        b"Content-Length: 5000\r\n\r\n{"
+    )
+    time.sleep(0.3)
+    t0 = time.perf_counter()
+    live.stop()
+    assert time.perf_counter() - t0 < 2.0  # not the 10 s grace, not the 30 s body timeout
+    answer = read_all(stalled, timeout_s=5)
+    stalled.close()
+    assert answer.startswith(b"HTTP/1.1 503") and b"shutting-down" in answer, answer[:300]
+
+
 def run_serve(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
     import os
 
