@@ -1,25 +1,45 @@
-"""Admission control before the expensive steps: a bounded decode queue and client-disconnect watching.
+"""Admission control and scheduling before the expensive steps.
 
 ``DecodeGate`` counts the requests inside the decode pool (running or waiting for a thread). A request
 that finds it full is answered 503 at once, before its images are decoded, so overload costs the
-server a parse of the body, not a decode. ``until_disconnect`` runs a step of a request while watching
-its connection: when the client goes away the step is abandoned (a decode stops between items, a
-queued batch is dropped) instead of being finished for nobody.
+server a parse of the body, not a decode.
+
+``PriorityPool`` runs decode work cheapest request first: every item of a request is one job whose
+priority is the request's pixel count (from its headers), so a client sending one small crop is not
+queued behind an attacker's requests of the largest images the limits allow; equal costs run in
+arrival order. ``decode_request`` puts a request's items into the pool and gathers them.
+
+``until_disconnect`` runs a step of a request while watching its connection: when the client goes
+away the step is abandoned (its queued decode jobs are cancelled, its queued batch dropped) instead
+of being finished for nobody.
 """
 
 from __future__ import annotations
 
 import asyncio
-from collections.abc import Awaitable, Callable
-from typing import TypeVar
+import concurrent.futures
+import heapq
+import itertools
+import threading
+from collections.abc import Awaitable, Callable, Sequence
+from typing import Any, TypeVar
 
+import numpy as np
 from starlette.types import Receive
+
+from lsp.preprocess import CropError, CropSpec
+from service.decoding import ItemRefusedError, Opened, item_error, prepare_opened
+from service.errors import ItemError, ProblemError
 
 T = TypeVar("T")
 
 
 class ClientDisconnectedError(Exception):
     """The client closed its connection before its answer was ready."""
+
+
+class PoolClosedError(RuntimeError):
+    """The decode pool is shut down (the service is stopping)."""
 
 
 class DecodeGate:
@@ -45,6 +65,117 @@ class DecodeGate:
         self.admitted = max(0, self.admitted - 1)
 
 
+class PriorityPool:
+    """``workers`` threads running submitted jobs lowest ``priority`` first (ties: arrival order).
+
+    ``submit`` returns a ``concurrent.futures.Future``; cancelling it before it runs skips the job.
+    """
+
+    def __init__(self, workers: int, name: str = "lsp-decode") -> None:
+        if workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+        self._heap: list[tuple[float, int, concurrent.futures.Future[Any], Callable[[], Any]]] = []
+        self._order = itertools.count()
+        self._cv = threading.Condition()
+        self._closed = False
+        self._threads = [
+            threading.Thread(target=self._work, name=f"{name}-{i}", daemon=True) for i in range(workers)
+        ]
+        for t in self._threads:
+            t.start()
+
+    def submit(self, priority: float, fn: Callable[..., T], *args: Any) -> concurrent.futures.Future[T]:
+        future: concurrent.futures.Future[T] = concurrent.futures.Future()
+        with self._cv:
+            if self._closed:
+                raise PoolClosedError("the decode pool is shut down")
+            heapq.heappush(self._heap, (priority, next(self._order), future, lambda: fn(*args)))
+            self._cv.notify()
+        return future
+
+    def _work(self) -> None:
+        while True:
+            with self._cv:
+                while not self._heap and not self._closed:
+                    self._cv.wait()
+                if not self._heap:
+                    return
+                _, _, future, job = heapq.heappop(self._heap)
+            if not future.set_running_or_notify_cancel():
+                continue
+            try:
+                future.set_result(job())
+            except BaseException as exc:  # handed to whoever awaits the future
+                future.set_exception(exc)
+
+    def shutdown(self, wait: bool = True) -> None:
+        """Cancel every job not yet running, then stop the threads (after their current job)."""
+        with self._cv:
+            self._closed = True
+            for _, _, future, _ in self._heap:
+                future.cancel()
+            self._heap.clear()
+            self._cv.notify_all()
+        if wait:
+            for t in self._threads:
+                t.join()
+
+
+async def decode_request(
+    opened: Sequence[Opened | None],
+    errors: list[ItemError],
+    spec: CropSpec,
+    pool: PriorityPool,
+    receive: Receive,
+    on_done: Callable[[], None],
+) -> np.ndarray:
+    """Decode and prepare a request's checked items in ``pool`` (priority: the request's pixels):
+    float32 (N, 3, S, S) in request order. ``on_done`` runs on the event loop once no job of this
+    request is queued or running any more (however it ended).
+
+    Raises ``ProblemError`` naming every bad item, ``ClientDisconnectedError`` if the client leaves
+    first (the request's queued jobs are cancelled).
+    """
+    loop = asyncio.get_running_loop()
+    cost = float(sum(o.pixels for o in opened if o is not None))
+    try:
+        jobs = {i: pool.submit(cost, prepare_opened, o, spec) for i, o in enumerate(opened) if o is not None}
+    except PoolClosedError:
+        on_done()
+        raise
+    remaining = len(jobs)
+
+    def one_done(_: object) -> None:
+        nonlocal remaining
+        remaining -= 1
+        if remaining == 0:
+            loop.call_soon_threadsafe(on_done)
+
+    if not jobs:
+        on_done()
+    for job in jobs.values():
+        job.add_done_callback(one_done)
+
+    def cancel_all() -> None:
+        for job in jobs.values():
+            job.cancel()
+
+    gathered = asyncio.gather(*(asyncio.wrap_future(j) for j in jobs.values()), return_exceptions=True)
+    results = await until_disconnect(receive, gathered, cancel_all)
+    out = np.empty((len(opened), 3, spec.input_size, spec.input_size), np.float32)
+    bad = list(errors)
+    for i, result in zip(jobs, results, strict=True):
+        if isinstance(result, (ItemRefusedError, CropError)):
+            bad.append(item_error(i, result))
+        elif isinstance(result, BaseException):
+            raise result
+        else:
+            out[i] = result
+    if bad:
+        raise ProblemError.from_items(bad, len(opened))
+    return out
+
+
 async def _wait_for_disconnect(receive: Receive) -> None:
     """Return once the ASGI server reports the client gone (call only after the body was read)."""
     while True:
@@ -63,6 +194,8 @@ async def until_disconnect(
     try:
         await asyncio.wait({task, watcher}, return_when=asyncio.FIRST_COMPLETED)
     except asyncio.CancelledError:
+        if on_disconnect is not None:
+            on_disconnect()
         task.cancel()
         raise
     finally:

@@ -12,7 +12,6 @@ until that same deadline, so the grace period is spent once.
 from __future__ import annotations
 
 import asyncio
-import concurrent.futures
 import logging
 import time
 from collections.abc import AsyncIterator
@@ -25,7 +24,7 @@ from fastapi.openapi.utils import get_openapi
 
 from lsp.preprocess import prepare_crop
 from lsp.runtime import SizePrior
-from service.admission import DecodeGate
+from service.admission import DecodeGate, PriorityPool
 from service.batcher import DynamicBatcher
 from service.decoding import DecodeLimits
 from service.errors import CutoffMiddleware, install_handlers
@@ -116,9 +115,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     )
     batcher.start()
     app.state.batcher = batcher
-    app.state.decoder = concurrent.futures.ThreadPoolExecutor(
-        max_workers=settings.decode_threads, thread_name_prefix="lsp-decode"
-    )
+    app.state.decoder = PriorityPool(settings.decode_threads, name="lsp-decode")
     app.state.decode_limits = decode_limits(settings, predictor)
     m.model_info.labels(predictor.name, predictor.version).set(1)
     app.state.ready = True
@@ -130,7 +127,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
         deadline = app.state.drain_deadline or time.monotonic() + settings.graceful_timeout_s
         log.info("draining %d queued crops", batcher.pending)
         await batcher.stop(max(0.0, deadline - time.monotonic()))
-        app.state.decoder.shutdown(wait=True, cancel_futures=True)
+        app.state.decoder.shutdown(wait=True)
 
 
 def _openapi(app: FastAPI) -> dict[str, Any]:

@@ -5,16 +5,14 @@ lazily): format, mode, pixel count per item (``max_pixels``) and per request (``
 images and masks summed), the minimum crop side and the mask size. Only then is any pixel decoded, so
 a decompression bomb costs a few hundred bytes of parsing. An image far larger than the network needs
 is decoded small (JPEG DCT scaling through ``Image.draft``) and box-reduced before the crop is whitened
-and letterboxed. EXIF orientation is applied; 16-bit greyscale is scaled to 8 bits. Work stops between
-items once ``cancelled`` is set (the client went away). Each failure is an ``ItemError`` naming the
-item's index and a reason tag.
+and letterboxed. EXIF orientation is applied; 16-bit greyscale is scaled to 8 bits. Each failure is an
+``ItemError`` naming the item's index and a reason tag.
 """
 
 from __future__ import annotations
 
 import io
 import math
-import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -60,13 +58,9 @@ class ItemRefusedError(Exception):
         self.status, self.reason, self.detail = status, reason, detail
 
 
-class DecodeCancelledError(Exception):
-    """The request's client disconnected; its remaining items were not decoded."""
-
-
 @dataclass
-class _Opened:
-    """An item whose headers passed every check; nothing decoded yet."""
+class Opened:
+    """An item whose headers passed every check; nothing decoded yet. ``pixels``: image + mask."""
 
     image: Image.Image
     mask: Image.Image | None
@@ -79,8 +73,21 @@ class _Opened:
 
 
 def _orientation(img: Image.Image) -> int:
+    """The EXIF orientation (1 when absent), read without decoding a pixel.
+
+    Pillow's ``PngImageFile.getexif`` decodes the whole image to look for an eXIf chunk after the
+    pixels; only the chunk before them (``info["exif"]``, where writers put it) is read here.
+    """
     try:
-        return int(img.getexif().get(ExifTags.Base.Orientation, 1))
+        if img.format == "PNG":
+            raw = img.info.get("exif")
+            if not raw:
+                return 1
+            exif = Image.Exif()
+            exif.load(raw)
+        else:
+            exif = img.getexif()
+        return int(exif.get(ExifTags.Base.Orientation, 1))
     except (OSError, SyntaxError, ValueError, TypeError):  # a broken EXIF block: ignore it
         return 1
 
@@ -125,7 +132,7 @@ def open_image(data: bytes, max_pixels: int, what: str = "image") -> Image.Image
     return img
 
 
-def open_item(item: RawItem, limits: DecodeLimits) -> _Opened:
+def open_item(item: RawItem, limits: DecodeLimits) -> Opened:
     """Header checks of one item: image and mask type, mode, pixels, same size, shortest side."""
     img = open_image(item.image, limits.max_pixels, "image")
     size = oriented_size(img)
@@ -146,7 +153,7 @@ def open_item(item: RawItem, limits: DecodeLimits) -> _Opened:
             "crop_too_small",
             f"image is {size[0]}x{size[1]} px; the shortest side must be >= {limits.min_crop_px} px",
         )
-    return _Opened(img, mask, size)
+    return Opened(img, mask, size)
 
 
 def _has_alpha(img: Image.Image) -> bool:
@@ -198,7 +205,7 @@ def _array(img: Image.Image, mode: str, what: str) -> np.ndarray:
         raise ItemRefusedError(422, f"undecodable_{what}", f"{what} cannot be decoded: {exc}") from exc
 
 
-def decode_opened(opened: _Opened, spec: CropSpec) -> Crop:
+def decode_opened(opened: Opened, spec: CropSpec) -> Crop:
     """Decode a checked item to a crop for ``lsp.preprocess``: RGBA (alpha = mask) or (RGB, bool mask).
 
     A mask image is read as grayscale; its pixels >= 128 are the car (a 0/1 mask: pixels == 1).
@@ -218,10 +225,10 @@ def decode_item(item: RawItem, limits: DecodeLimits, spec: CropSpec) -> Crop:
     return decode_opened(open_item(item, limits), spec)
 
 
-def _open_all(items: Sequence[RawItem], limits: DecodeLimits) -> tuple[list[_Opened | None], list[ItemError]]:
+def open_all(items: Sequence[RawItem], limits: DecodeLimits) -> tuple[list[Opened | None], list[ItemError]]:
     """Every item's headers checked (refused items are None, with their errors), then the request's
-    pixel budget (raises ``ProblemError`` 413 before anything is decoded)."""
-    opened: list[_Opened | None] = []
+    pixel budget (raises ``ProblemError`` 413). Reads a few hundred bytes per item: no pixel decoded."""
+    opened: list[Opened | None] = []
     errors: list[ItemError] = []
     for i, item in enumerate(items):
         try:
@@ -239,31 +246,37 @@ def _open_all(items: Sequence[RawItem], limits: DecodeLimits) -> tuple[list[_Ope
     return opened, errors
 
 
-def prepare_items(
-    items: Sequence[RawItem],
-    spec: CropSpec,
-    limits: DecodeLimits,
-    cancelled: threading.Event | None = None,
-) -> np.ndarray:
-    """Decode and prepare every item: float32 (N, 3, S, S) in request order.
+def prepare_opened(opened: Opened, spec: CropSpec) -> np.ndarray:
+    """One checked item decoded and prepared: float32 (3, S, S). Raises ``ItemRefusedError`` or
+    ``lsp.preprocess.CropError``."""
+    image, mask = as_image_and_mask(decode_opened(opened, spec))
+    return prepare_crop(image, mask, spec)
 
-    Raises ``ProblemError`` naming every bad item (the whole batch is refused when any item is bad),
-    ``DecodeCancelledError`` once ``cancelled`` is set.
+
+def item_error(index: int, exc: Exception) -> ItemError:
+    """The ``ItemError`` of item ``index`` for an exception of ``prepare_opened``."""
+    if isinstance(exc, ItemRefusedError):
+        return ItemError(index, exc.reason, exc.detail, exc.status)
+    if isinstance(exc, CropError):
+        return ItemError(index, exc.reason, str(exc), 422)
+    raise exc
+
+
+def prepare_items(items: Sequence[RawItem], spec: CropSpec, limits: DecodeLimits) -> np.ndarray:
+    """Decode and prepare every item in this thread: float32 (N, 3, S, S) in request order.
+
+    Raises ``ProblemError`` naming every bad item (the whole batch is refused when any item is bad).
+    The service does the same work item by item in its decode pool (``service.admission``).
     """
-    opened, errors = _open_all(items, limits)
+    opened, errors = open_all(items, limits)
     out = np.empty((len(items), 3, spec.input_size, spec.input_size), np.float32)
     for i, item in enumerate(opened):
-        if cancelled is not None and cancelled.is_set():
-            raise DecodeCancelledError(f"client gone; {len(items) - i} of {len(items)} items not decoded")
         if item is None:
             continue
         try:
-            image, mask = as_image_and_mask(decode_opened(item, spec))
-            out[i] = prepare_crop(image, mask, spec)
-        except ItemRefusedError as exc:
-            errors.append(ItemError(i, exc.reason, exc.detail, exc.status))
-        except CropError as exc:
-            errors.append(ItemError(i, exc.reason, str(exc), 422))
+            out[i] = prepare_opened(item, spec)
+        except (ItemRefusedError, CropError) as exc:
+            errors.append(item_error(i, exc))
     if errors:
         raise ProblemError.from_items(errors, len(items))
     return out

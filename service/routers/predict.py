@@ -8,17 +8,19 @@ batcher's thread, and the event loop only moves bytes.
 
 from __future__ import annotations
 
-import asyncio
-import concurrent.futures
-import threading
-
 import numpy as np
 from fastapi import APIRouter, Depends, Request
 from fastapi.responses import JSONResponse, Response
 
-from service.admission import ClientDisconnectedError, DecodeGate, until_disconnect
+from service.admission import (
+    ClientDisconnectedError,
+    DecodeGate,
+    PoolClosedError,
+    decode_request,
+    until_disconnect,
+)
 from service.batcher import DynamicBatcher, QueueFullError
-from service.decoding import DecodeCancelledError, DecodeLimits, RawItem, prepare_items
+from service.decoding import DecodeLimits, RawItem, open_all
 from service.dependencies import get_batcher, get_metrics, get_predictor, get_settings, require_token
 from service.errors import ProblemError
 from service.metrics import ServiceMetrics
@@ -84,23 +86,21 @@ def _busy(settings: Settings, detail: str) -> ProblemError:
 
 
 async def _decode(request: Request, items: list[RawItem], predictor: Predictor) -> np.ndarray:
-    """Decode in the app's pool if the decode gate admits the request (else 503), abandoning the work
-    when the client disconnects; the gate slot is freed when the pool's thread is really done."""
-    gate: DecodeGate = request.app.state.decode_gate
+    """Headers checked here (a few hundred bytes per item; 413/415/422 without decoding), then the
+    pixels decoded in the app's pool if the decode gate admits the request (else 503); the gate slot
+    is freed once the pool holds no job of this request any more."""
     settings: Settings = request.app.state.settings
+    limits: DecodeLimits = request.app.state.decode_limits
+    opened, errors = open_all(items, limits)
+    gate: DecodeGate = request.app.state.decode_gate
     if not gate.try_acquire():
         raise _busy(settings, f"{gate.admitted} requests are decoding or waiting to; try again later")
-    loop = asyncio.get_running_loop()
-    cancelled = threading.Event()
-    limits: DecodeLimits = request.app.state.decode_limits
-    pool: concurrent.futures.ThreadPoolExecutor = request.app.state.decoder
     try:
-        job = pool.submit(prepare_items, items, predictor.spec, limits, cancelled)
-    except RuntimeError:  # the pool is shut down: the service is stopping
-        gate.release()
+        return await decode_request(
+            opened, errors, predictor.spec, request.app.state.decoder, request.receive, gate.release
+        )
+    except PoolClosedError:
         raise _busy(settings, "the service is shutting down") from None
-    job.add_done_callback(lambda _: loop.call_soon_threadsafe(gate.release))
-    return await until_disconnect(request.receive, asyncio.wrap_future(job), cancelled.set)
 
 
 async def predict_dims(
@@ -128,7 +128,7 @@ async def predict_dims(
     except QueueFullError as exc:
         metrics.queue_full.inc()
         raise _busy(settings, str(exc)) from exc
-    except (ClientDisconnectedError, DecodeCancelledError):
+    except ClientDisconnectedError:
         metrics.disconnected.inc()
         return Response(status_code=499)  # nginx's "client closed request": nobody reads it
     metrics.items.inc(len(items))

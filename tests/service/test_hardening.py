@@ -25,7 +25,6 @@ import pytest
 from PIL import Image
 
 import service.decoding as decoding
-import service.routers.predict as predict_router
 from lsp.preprocess import CropSpec
 from service.decoding import DecodeLimits, RawItem, decode_item
 from service.server import uvicorn_options
@@ -108,13 +107,13 @@ def read_all(sock: socket.socket, timeout_s: float) -> bytes:
 
 
 def test_full_decode_queue_answers_503_at_once(serve, exported, monkeypatch) -> None:
-    real = predict_router.prepare_items
+    real = decoding.decode_opened
 
-    def slow(*args: object) -> np.ndarray:
+    def slow(*args: object) -> object:
         time.sleep(1.5)
         return real(*args)
 
-    monkeypatch.setattr(predict_router, "prepare_items", slow)
+    monkeypatch.setattr(decoding, "decode_opened", slow)
     live = serve(settings(exported, decode_queue=1, decode_threads=1, retry_after_s=2))
     body = json_body(rgba_png())
     first: dict[str, httpx.Response] = {}
@@ -165,6 +164,71 @@ def test_large_images_are_decoded_small() -> None:
     assert abs(got_mask.mean() - (mask > 0).mean()) < 0.01
     small = decode_item(RawItem(rgba_png(300, 400), None, "0"), limits, CropSpec(input_size=64))
     assert small.shape == (300, 400, 4)  # below 8 input sides: decoded as is (parity with SizePrior)
+
+
+def test_headers_are_checked_without_decoding_a_pixel(monkeypatch) -> None:
+    from PIL import ImageFile
+
+    from service.decoding import open_all
+
+    exif = Image.Exif()
+    exif[0x0112] = 6
+    rotated_png = io.BytesIO()
+    Image.new("RGBA", (60, 40)).save(rotated_png, format="PNG", exif=exif.tobytes())
+    jpeg = io.BytesIO()
+    Image.new("RGB", (60, 40)).save(jpeg, format="JPEG", exif=exif.tobytes())
+    items = [RawItem(rgba_png(), None, "a"), RawItem(rotated_png.getvalue(), None, "b")]
+    items.append(RawItem(jpeg.getvalue(), png(np.full((60, 40), 255, np.uint8)), "c"))
+
+    def no_decoding(self: object) -> None:
+        raise AssertionError("a pixel was decoded while checking headers")
+
+    monkeypatch.setattr(ImageFile.ImageFile, "load", no_decoding)
+    opened, errors = open_all(items, DecodeLimits(max_pixels=10**6, max_request_pixels=10**7))
+    assert errors == [] and [o.size for o in opened] == [(60, 40), (40, 60), (40, 60)]
+
+
+def test_priority_pool_runs_the_cheapest_first() -> None:
+    from service.admission import PriorityPool
+
+    pool = PriorityPool(1)
+    gate, order = threading.Event(), []
+    blocker = pool.submit(0, gate.wait, 10)
+    jobs = [pool.submit(cost, order.append, cost) for cost in (5, 1, 3, 1)]
+    skipped = pool.submit(2, order.append, "cancelled")
+    assert skipped.cancel()
+    gate.set()
+    for job in [blocker, *jobs]:
+        job.result(timeout=10)
+    pool.shutdown()
+    assert order == [1, 1, 3, 5]
+
+
+def test_a_small_request_is_not_queued_behind_large_ones(serve, exported, monkeypatch) -> None:
+    real = decoding.decode_opened
+
+    def slow(*args: object) -> object:
+        time.sleep(0.15)
+        return real(*args)
+
+    monkeypatch.setattr(decoding, "decode_opened", slow)
+    live = serve(settings(exported, decode_threads=1, max_items=16))
+    big = json_body(*[rgba_png(200, 200, seed=i) for i in range(12)])  # 12 x 0.15 s of decoding
+    times: dict[str, float] = {}
+
+    def ask(name: str, body: dict) -> None:
+        t0 = time.perf_counter()
+        assert httpx.post(live.url + "/predict_dims", json=body, timeout=30).status_code == 200
+        times[name] = time.perf_counter() - t0
+
+    threads = [threading.Thread(target=ask, args=(f"big{i}", big)) for i in range(2)]
+    for t in threads:
+        t.start()
+    time.sleep(0.4)  # both large requests are queued or decoding
+    ask("small", json_body(rgba_png()))
+    for t in threads:
+        t.join(30)
+    assert times["small"] < 1.0 < min(times["big0"], times["big1"]), times
 
 
 def test_client_disconnect_cancels_decoding(serve, exported, monkeypatch) -> None:
