@@ -2,11 +2,16 @@
 
     python -m benchmarks.load_test                        # 2,000 requests, 32 clients, atto at 300 px
     python -m benchmarks.load_test --model models/lsp.onnx --requests 5000
+    python -m benchmarks.load_test --abuse                # the abuse section (benchmarks/abuse.py)
 
 The server's resident memory is sampled after a warm-up run (allocators and ONNX Runtime arenas reach
 their working size there), every half second during the measured run, and at its end. Memory is
 "flat" when the end is within ``--rss-tolerance-mb`` of the warm value. Writes reports/load_test.md
 and .json and prints them; exits 1 when a request failed or memory grew.
+
+``--abuse`` runs the abuse section instead: a normal client's p50/p99 alone and beside each attack
+(decode amplification, slow clients, overload), the overload's 503 latency and the server's RSS
+against its idle RSS; writes reports/load_test_abuse.md and .json; exits 1 when a target is missed.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
+from benchmarks.abuse import abuse_markdown, run_abuse
 from benchmarks.common import LspService, machine_description, md_table, write_report
 from benchmarks.http_load import rss_mb, run_load
 from benchmarks.lsp_speed import DEFAULT_KITTI, REPO, benchmark_crops, prepare_models
@@ -66,13 +72,40 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-wait-ms", type=float, default=5.0, help="service --max-wait-ms")
     p.add_argument("--rss-tolerance-mb", type=float, default=20.0, help="allowed RSS growth, MiB")
     p.add_argument("--out", type=Path, default=REPO / "reports" / "load_test", help="report path stem")
+    p.add_argument("--abuse", action="store_true", help="run the abuse section instead of the load run")
+    p.add_argument("--abuse-seconds", type=float, default=10.0, help="seconds per abuse phase")
+    p.add_argument("--abuse-concurrency", type=int, default=2, help="the normal client's connections")
+    p.add_argument(
+        "--abuse-out", type=Path, default=REPO / "reports" / "load_test_abuse", help="abuse report path stem"
+    )
     return p
+
+
+def abuse_main(args: argparse.Namespace) -> int:
+    """The abuse section against a fresh ``lsp-serve`` with its default limits."""
+    crops = benchmark_crops(args.kitti, args.crops_per_request)
+    with tempfile.TemporaryDirectory(prefix="lsp-abuse-") as tmp:
+        work = Path(tmp)
+        model = args.model or prepare_models(work, None, args.backbone, args.input_size)[1]
+        with LspService(model, work / "serve.log", extra_args=["--log-level", "warning"]) as svc:
+            pid = svc._proc.pid  # type: ignore[union-attr]  # the lsp-serve process we started
+            data = run_abuse(
+                svc.url, pid, crops, seconds=args.abuse_seconds, concurrency=args.abuse_concurrency
+            )
+    data["machine"] = machine_description()
+    markdown = abuse_markdown(data, data["machine"])
+    md, js = write_report(args.abuse_out, markdown, data)
+    print(markdown)
+    print(f"wrote {md} and {js}")
+    return 0 if all(data["checks"].values()) else 1
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     configure_logging()
     logging.getLogger("httpx").setLevel(logging.WARNING)
+    if args.abuse:
+        return abuse_main(args)
     crops = benchmark_crops(args.kitti, args.crops_per_request)
     extra = [
         "--max-batch",
