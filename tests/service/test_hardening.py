@@ -318,6 +318,8 @@ def test_uvicorn_limits_come_from_settings(serve, exported) -> None:
     opts = uvicorn_options(Settings(graceful_timeout_s=0.9, limit_concurrency=7, keep_alive_s=3))
     assert opts["timeout_graceful_shutdown"] == 0.9  # no int truncation
     assert (opts["limit_concurrency"], opts["timeout_keep_alive"]) == (7, 3)
+    assert uvicorn_options(Settings(access_log=True))["access_log"] is True
+    assert uvicorn_options(Settings())["access_log"] is False
     live = serve(settings(exported, max_header_bytes=4096))
     sock = raw_connect(live.url)
     sock.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\nx-big: " + b"a" * 8000)  # head not ended yet
@@ -423,6 +425,8 @@ def test_invented_methods_share_one_metric_label(server) -> None:
             client.request(f"INVENTED{i}", "/predict_dims")
         text = client.get("/metrics").text
     assert "INVENTED" not in text
+    resp = httpx.get(server.url + "/healthz/", headers={"host": "evil.example"}, timeout=10)
+    assert resp.status_code == 404 and "location" not in resp.headers  # no redirect built from Host
     assert metric(text, "lsp_http_requests_total", method="other") >= 5
     assert httpx.head(server.url + "/healthz", timeout=10).status_code == 200
 
