@@ -26,7 +26,7 @@ from lsp.preprocess import prepare_crop
 from lsp.runtime import SizePrior
 from service.admission import DecodeGate, PriorityPool
 from service.batcher import DynamicBatcher
-from service.decoding import DecodeLimits
+from service.decoding import DecodeLimits, limit_png_text
 from service.errors import CutoffMiddleware, install_handlers
 from service.metrics import MetricsMiddleware, ServiceMetrics
 from service.predictor import Predictor
@@ -156,6 +156,7 @@ def create_app(settings: Settings, predictor: Predictor | None = None, warmed: b
             f"queue_size ({settings.queue_size}) must be >= max_items ({settings.max_items}): "
             "a full-size request could never be queued"
         )
+    limit_png_text()
     app = FastAPI(
         title="LSP vehicle size prior",
         version=API_VERSION,

@@ -17,7 +17,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from PIL import ExifTags, Image, ImageOps, UnidentifiedImageError
+from PIL import ExifTags, Image, ImageOps, PngImagePlugin, UnidentifiedImageError
 
 from lsp.preprocess import Crop, CropError, CropSpec, as_image_and_mask, prepare_crop
 from service.errors import ItemError, ProblemError
@@ -30,8 +30,19 @@ ALPHA_MODES: frozenset[str] = frozenset({"RGBA", "LA", "PA"})
 MASK_THRESHOLD = 128
 # An image whose longer side exceeds this many network input sides is reduced to about that size.
 REDUCE_ABOVE_INPUT_SIDES = 4
+# Pillow inflates a PNG's text and ICC chunks as it opens the file (a 1 kB zTXt chunk can hold 1 MB, 64
+# of them per image by default): these caps keep a header check cheap. Beyond them: 422.
+PNG_TEXT_CHUNK_BYTES = 64 * 1024
+PNG_TEXT_MEMORY_BYTES = 256 * 1024
 # EXIF orientations that swap width and height.
 _TRANSPOSING_ORIENTATIONS = frozenset({5, 6, 7, 8})
+
+
+def limit_png_text() -> None:
+    """Lower Pillow's PNG text limits (process-wide module settings) to ``PNG_TEXT_*_BYTES``; never
+    raises them. Called by ``service.app.create_app``."""
+    PngImagePlugin.MAX_TEXT_CHUNK = min(PngImagePlugin.MAX_TEXT_CHUNK, PNG_TEXT_CHUNK_BYTES)
+    PngImagePlugin.MAX_TEXT_MEMORY = min(PngImagePlugin.MAX_TEXT_MEMORY, PNG_TEXT_MEMORY_BYTES)
 
 
 @dataclass(frozen=True)

@@ -8,6 +8,8 @@ batcher's thread, and the event loop only moves bytes.
 
 from __future__ import annotations
 
+import asyncio
+
 import numpy as np
 from fastapi import APIRouter, Depends, Request
 from fastapi.responses import JSONResponse, Response
@@ -86,12 +88,12 @@ def _busy(settings: Settings, detail: str) -> ProblemError:
 
 
 async def _decode(request: Request, items: list[RawItem], predictor: Predictor) -> np.ndarray:
-    """Headers checked here (a few hundred bytes per item; 413/415/422 without decoding), then the
-    pixels decoded in the app's pool if the decode gate admits the request (else 503); the gate slot
-    is freed once the pool holds no job of this request any more."""
+    """Headers checked in a worker thread (413/415/422 without decoding a pixel), then the pixels
+    decoded in the app's pool if the decode gate admits the request (else 503); the gate slot is
+    freed once the pool holds no job of this request any more."""
     settings: Settings = request.app.state.settings
     limits: DecodeLimits = request.app.state.decode_limits
-    opened, errors = open_all(items, limits)
+    opened, errors = await asyncio.to_thread(open_all, items, limits)
     gate: DecodeGate = request.app.state.decode_gate
     if not gate.try_acquire():
         raise _busy(settings, f"{gate.admitted} requests are decoding or waiting to; try again later")

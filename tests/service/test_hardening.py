@@ -188,6 +188,25 @@ def test_headers_are_checked_without_decoding_a_pixel(monkeypatch) -> None:
     assert errors == [] and [o.size for o in opened] == [(60, 40), (40, 60), (40, 60)]
 
 
+def test_png_text_bombs_are_refused_cheaply(serve, exported) -> None:
+    """PNGs whose zTXt chunks inflate to 63 MB each (Pillow's default cap is 64 MB per image)."""
+    base = rgba_png()
+    text = b"k\0\0" + zlib.compress(b"a" * (1024 * 1024 - 1), 9)
+    ztxt = struct.pack(">I", len(text)) + b"zTXt" + text + struct.pack(">I", zlib.crc32(b"zTXt" + text))
+    bomb = base[:33] + ztxt * 63 + base[33:]  # after the IHDR chunk, before the pixels
+    live = serve(settings(exported))
+    body = json.dumps(json_body(*[bomb] * 64)).encode()
+    t0 = time.perf_counter()
+    resp = httpx.post(
+        live.url + "/predict_dims", content=body, headers={"content-type": "application/json"}, timeout=30
+    )
+    elapsed = time.perf_counter() - t0
+    errors = assert_problem(resp, 422)["errors"]
+    assert len(errors) == 64 and {e["reason"] for e in errors} == {"undecodable_image"}
+    assert "MAX_TEXT" in errors[0]["detail"]
+    assert elapsed < 1.5, elapsed  # 64 x 63 MB inflated takes seconds
+
+
 def test_priority_pool_runs_the_cheapest_first() -> None:
     from service.admission import PriorityPool
 
