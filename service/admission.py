@@ -145,16 +145,16 @@ async def decode_request(
         raise
     remaining = len(jobs)
 
-    def one_done(_: object) -> None:
+    def one_done() -> None:  # on the event loop: no lock needed
         nonlocal remaining
         remaining -= 1
         if remaining == 0:
-            loop.call_soon_threadsafe(on_done)
+            on_done()
 
     if not jobs:
         on_done()
-    for job in jobs.values():
-        job.add_done_callback(one_done)
+    for job in jobs.values():  # done callbacks run in the pool's threads: hand over to the loop
+        job.add_done_callback(lambda _: loop.call_soon_threadsafe(one_done))
 
     def cancel_all() -> None:
         for job in jobs.values():

@@ -129,6 +129,8 @@ def test_full_decode_queue_answers_503_at_once(serve, exported, monkeypatch) -> 
     assert refused.headers["retry-after"] == "2" and elapsed < 1.0, elapsed
     thread.join(30)
     assert first["r"].status_code == 200, first["r"].text
+    assert live.server.lsp_app.state.decode_gate.admitted == 0
+    assert httpx.post(live.url + "/predict_dims", json=body, timeout=30).status_code == 200
 
 
 def test_request_pixel_budget_is_checked_from_headers(serve, exported) -> None:
@@ -278,6 +280,7 @@ def test_client_disconnect_cancels_decoding(serve, exported, monkeypatch) -> Non
     assert metric(text, "lsp_client_disconnects_total") == 1
     assert metric(text, "lsp_http_requests_total", route="/predict_dims", status="499") == 1
     assert 1 <= len(calls) <= 5, len(calls)  # 16 items would take 4 s; it stopped within about one
+    assert live.server.lsp_app.state.decode_gate.admitted == 0  # its slot was given back
     assert httpx.post(live.url + "/predict_dims", json=json_body(rgba_png()), timeout=30).status_code == 200
 
 
