@@ -1,5 +1,8 @@
 """Admission control and scheduling before the expensive steps.
 
+``ByteBudget`` bounds the request bodies held in memory at once (slow uploads included): beyond it a
+request is answered 503 and its connection closed.
+
 ``DecodeGate`` counts the requests inside the decode pool (running or waiting for a thread). A request
 that finds it full is answered 503 at once, before its images are decoded, so overload costs the
 server a parse of the body, not a decode.
@@ -63,6 +66,23 @@ class DecodeGate:
 
     def release(self) -> None:
         self.admitted = max(0, self.admitted - 1)
+
+
+class ByteBudget:
+    """Bytes of request bodies held in memory at once, over all requests (event-loop thread only)."""
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = capacity
+        self.held = 0
+
+    def take(self, n: int) -> bool:
+        if self.held + n > self.capacity:
+            return False
+        self.held += n
+        return True
+
+    def give(self, n: int) -> None:
+        self.held = max(0, self.held - n)
 
 
 class PriorityPool:

@@ -24,7 +24,7 @@ from fastapi.openapi.utils import get_openapi
 
 from lsp.preprocess import prepare_crop
 from lsp.runtime import SizePrior
-from service.admission import DecodeGate, PriorityPool
+from service.admission import ByteBudget, DecodeGate, PriorityPool
 from service.batcher import DynamicBatcher
 from service.decoding import DecodeLimits, limit_png_text
 from service.errors import CutoffMiddleware, install_handlers
@@ -151,6 +151,11 @@ def create_app(settings: Settings, predictor: Predictor | None = None, warmed: b
         predictor: a ready model (tests inject one); None loads ``settings.model_path`` at startup.
         warmed: ``predictor`` already passed ``warm_up`` (``lsp-serve`` warms before binding uvicorn).
     """
+    if settings.max_bytes > settings.max_inflight_bytes:
+        raise ValueError(
+            f"max_inflight_bytes ({settings.max_inflight_bytes}) must be >= max_bytes "
+            f"({settings.max_bytes}): a full-size body could never be read"
+        )
     if settings.max_items > settings.queue_size:
         raise ValueError(
             f"queue_size ({settings.queue_size}) must be >= max_items ({settings.max_items}): "
@@ -170,6 +175,7 @@ def create_app(settings: Settings, predictor: Predictor | None = None, warmed: b
     app.state.batcher = None
     app.state.decoder = None
     app.state.decode_gate = DecodeGate(settings.decode_queue)
+    app.state.body_budget = ByteBudget(settings.max_inflight_bytes)
     app.state.decode_limits = None
     app.state.body_readers = set()
     app.state.ready = False

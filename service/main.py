@@ -38,6 +38,7 @@ FLAGS: dict[str, str] = {  # flag -> Settings field
     "--queue-size": "queue_size",
     "--max-items": "max_items",
     "--max-bytes": "max_bytes",
+    "--max-inflight-bytes": "max_inflight_bytes",
     "--max-pixels": "max_pixels",
     "--max-request-pixels": "max_request_pixels",
     "--min-crop-px": "min_crop_px",

@@ -22,7 +22,7 @@ from starlette.datastructures import UploadFile
 from starlette.formparsers import MultiPartException, MultiPartParser
 from starlette.requests import ClientDisconnect
 
-from service.admission import ClientDisconnectedError
+from service.admission import ByteBudget, ClientDisconnectedError
 from service.decoding import RawItem
 from service.errors import ItemError, ProblemError
 from service.schemas import MAX_ID_CHARS, PredictRequest
@@ -36,9 +36,24 @@ PARSE_SLICE_BYTES = 256 * 1024
 JSON_IN_THREAD_BYTES = 64 * 1024
 
 
+def _hold(request: Request, n: int) -> None:
+    """Count ``n`` more body bytes against the app's ``ByteBudget`` (``request.state.body_bytes``
+    records them; the route gives them back when the request ends), or refuse with 503."""
+    budget: ByteBudget = request.app.state.body_budget
+    if not budget.take(n):
+        raise ProblemError(
+            503,
+            "queue-full",
+            f"request bodies in memory would exceed {budget.capacity} bytes; try again later",
+            headers={"Retry-After": str(request.app.state.settings.retry_after_s), "Connection": "close"},
+        )
+    request.state.body_bytes = getattr(request.state, "body_bytes", 0) + n
+
+
 async def read_body(request: Request, max_bytes: int, timeout_s: float = 30.0) -> bytes:
     """The request body, refused with 413 as soon as it exceeds ``max_bytes`` (header or stream), with
-    408 after ``timeout_s`` without a byte; cancelled (503) when the service starts draining meanwhile."""
+    408 after ``timeout_s`` without a byte, with 503 when all bodies held would exceed the app's
+    ``max_inflight_bytes``; cancelled (503) when the service starts draining meanwhile."""
     declared = request.headers.get("content-length")
     if declared is not None:
         try:
@@ -67,6 +82,7 @@ async def read_body(request: Request, max_bytes: int, timeout_s: float = 30.0) -
             total += len(chunk)
             if total > max_bytes:
                 raise ProblemError(413, "too-many-bytes", f"body exceeds the limit of {max_bytes} bytes")
+            _hold(request, len(chunk))
             chunks.append(chunk)
     except ClientDisconnect:
         raise ClientDisconnectedError(f"the client disconnected after {total} body bytes") from None

@@ -42,6 +42,9 @@ class Settings(BaseModel):
     max_bytes: int = Field(
         16 * 1024 * 1024, ge=1024, description="largest request body in bytes; beyond: 413"
     )
+    max_inflight_bytes: int = Field(
+        256 * 1024 * 1024, ge=1024, description="most body bytes held at once, all requests; beyond: 503"
+    )
     max_pixels: int | None = Field(
         None,
         ge=1,

@@ -118,6 +118,19 @@ async def predict_dims(
         metrics.queue_full.inc()
         raise _busy(settings, f"{gate.admitted} requests are decoding or waiting to; try again later")
     try:
+        return await _answer(request, settings, predictor, batcher, metrics)
+    finally:  # the body's bytes leave memory with the request
+        request.app.state.body_budget.give(getattr(request.state, "body_bytes", 0))
+
+
+async def _answer(
+    request: Request,
+    settings: Settings,
+    predictor: Predictor,
+    batcher: DynamicBatcher,
+    metrics: ServiceMetrics,
+) -> Response:
+    try:
         items = await parse_items(request, settings.max_items, settings.max_bytes, settings.body_timeout_s)
         batch = await _decode(request, items, predictor)
         dims_m = await until_disconnect(request.receive, batcher.submit(batch))

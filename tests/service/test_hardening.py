@@ -321,6 +321,25 @@ def test_stalled_body_is_cut_off_with_408(serve, exported) -> None:
     assert time.perf_counter() - t0 < 3  # answered and closed, not held until the client gives up
 
 
+def test_bodies_held_at_once_are_bounded(serve, exported) -> None:
+    live = serve(settings(exported, max_bytes=50_000, max_inflight_bytes=60_000))
+    stalled = raw_connect(live.url)
+    stalled.sendall(
+        b"POST /predict_dims HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+        b"Content-Length: 50000\r\n\r\n" + b" " * 40_000
+    )
+    time.sleep(0.3)
+    body = json_body(rgba_png(80, 80))  # about 34 kB of JSON: 40 + 34 kB > 60 kB
+    t0 = time.perf_counter()
+    resp = httpx.post(live.url + "/predict_dims", json=body, timeout=30)
+    assert "bodies in memory" in assert_problem(resp, 503)["detail"] and resp.headers["retry-after"] == "1"
+    assert time.perf_counter() - t0 < 1.0
+    stalled.close()  # its 40 kB are given back when its request ends
+    time.sleep(0.3)
+    assert httpx.post(live.url + "/predict_dims", json=body, timeout=30).status_code == 200
+    assert live.server.lsp_app.state.body_budget.held == 0
+
+
 def test_silent_connection_is_closed_by_the_header_timeout(serve, exported) -> None:
     live = serve(settings(exported, header_timeout_s=0.5))
     idle, partial = raw_connect(live.url), raw_connect(live.url)
@@ -363,6 +382,7 @@ def test_help_lists_every_limit_with_its_default() -> None:
         "--body-timeout-s",
         "--limit-concurrency",
         "--max-header-bytes",
+        "--max-inflight-bytes",
         "--keep-alive-s",
         "--graceful-timeout-s",
         "--access-log",
