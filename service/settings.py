@@ -54,7 +54,7 @@ class Settings(BaseModel):
     max_request_pixels: int = Field(
         4096 * 4096, ge=1, description="most pixels (images + masks, from headers) per request; 413"
     )
-    min_crop_px: int = Field(8, ge=1, description="shortest image side accepted, pixels; beyond: 422")
+    min_crop_px: int = Field(8, ge=1, description="shortest image side accepted, pixels; below: 422")
     decode_queue: int = Field(
         8, ge=1, description="most requests decoding or waiting for a decode thread; beyond: 503"
     )
