@@ -12,10 +12,17 @@ import asyncio
 
 import numpy as np
 from fastapi import APIRouter, Depends, Request
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 
+from service.admission import (
+    ClientDisconnectedError,
+    DecodeGate,
+    PoolClosedError,
+    decode_request,
+    until_disconnect,
+)
 from service.batcher import DynamicBatcher, QueueFullError
-from service.decoding import prepare_items
+from service.decoding import DecodeLimits, RawItem, open_all
 from service.dependencies import get_batcher, get_metrics, get_predictor, get_settings, require_token
 from service.errors import ProblemError
 from service.metrics import ServiceMetrics
@@ -57,7 +64,11 @@ RESPONSES = {
     413: {**_PROBLEM, "description": "too many items, bytes or pixels"},
     415: {**_PROBLEM, "description": "unsupported content type or image format"},
     422: {**_PROBLEM, "description": "bad items (each named by index and reason) or no items"},
-    503: {**_PROBLEM, "description": "queue full or not ready; see Retry-After"},
+    408: {**_PROBLEM, "description": "the body did not arrive in time (body_timeout_s of silence)"},
+    503: {
+        **_PROBLEM,
+        "description": "decode or batch queue full, not ready or shutting down; see Retry-After",
+    },
 }
 
 router = APIRouter(tags=["predict"], dependencies=[Depends(require_token)])
@@ -72,30 +83,69 @@ def _predictions(ids: list[str], dims_m: np.ndarray, dims: tuple[str, ...]) -> l
     ]
 
 
+def _busy(settings: Settings, detail: str) -> ProblemError:
+    return ProblemError(503, "queue-full", detail, headers={"Retry-After": str(settings.retry_after_s)})
+
+
+async def _decode(request: Request, items: list[RawItem], predictor: Predictor) -> np.ndarray:
+    """Headers checked in a worker thread (413/415/422 without decoding a pixel), then the pixels
+    decoded in the app's pool if the decode gate admits the request (else 503); the gate slot is
+    freed once the pool holds no job of this request any more."""
+    settings: Settings = request.app.state.settings
+    limits: DecodeLimits = request.app.state.decode_limits
+    opened, errors = await asyncio.to_thread(open_all, items, limits)
+    gate: DecodeGate = request.app.state.decode_gate
+    if not gate.try_acquire():
+        raise _busy(settings, f"{gate.admitted} requests are decoding or waiting to; try again later")
+    try:
+        return await decode_request(
+            opened, errors, predictor.spec, request.app.state.decoder, request.receive, gate.release
+        )
+    except PoolClosedError:
+        raise _busy(settings, "the service is shutting down") from None
+
+
 async def predict_dims(
     request: Request,
     settings: Settings = Depends(get_settings),
     predictor: Predictor = Depends(get_predictor),
     batcher: DynamicBatcher = Depends(get_batcher),
     metrics: ServiceMetrics = Depends(get_metrics),
-) -> JSONResponse:
+) -> Response:
     """Dimensions (height, width, length, metres) of each car crop, in request order."""
+    gate: DecodeGate = request.app.state.decode_gate
+    if gate.full:  # refuse before reading the body: overload costs next to nothing
+        metrics.queue_full.inc()
+        raise _busy(settings, f"{gate.admitted} requests are decoding or waiting to; try again later")
     try:
-        items = await parse_items(request, settings.max_items, settings.max_bytes)
-        batch = await asyncio.get_running_loop().run_in_executor(
-            request.app.state.decoder, prepare_items, items, predictor.spec, settings.max_pixels
-        )
+        return await _answer(request, settings, predictor, batcher, metrics)
+    finally:  # the body's bytes leave memory with the request
+        request.app.state.body_budget.give(getattr(request.state, "body_bytes", 0))
+
+
+async def _answer(
+    request: Request,
+    settings: Settings,
+    predictor: Predictor,
+    batcher: DynamicBatcher,
+    metrics: ServiceMetrics,
+) -> Response:
+    try:
+        items = await parse_items(request, settings.max_items, settings.max_bytes, settings.body_timeout_s)
+        batch = await _decode(request, items, predictor)
+        dims_m = await until_disconnect(request.receive, batcher.submit(batch))
     except ProblemError as exc:
+        if exc.kind == "queue-full":
+            metrics.queue_full.inc()
         for e in exc.errors:
             metrics.refused_items.labels(getattr(e, "reason", "invalid_request")).inc()
         raise
-    try:
-        dims_m = await batcher.submit(batch)
     except QueueFullError as exc:
         metrics.queue_full.inc()
-        raise ProblemError(
-            503, "queue-full", str(exc), headers={"Retry-After": str(settings.retry_after_s)}
-        ) from exc
+        raise _busy(settings, str(exc)) from exc
+    except ClientDisconnectedError:
+        metrics.disconnected.inc()
+        return Response(status_code=499)  # nginx's "client closed request": nobody reads it
     metrics.items.inc(len(items))
     body = {
         "model": {
