@@ -47,7 +47,7 @@ import tenacity
 from PIL import Image
 from tqdm.auto import tqdm
 
-from lsp.preprocess import Crop, as_image_and_mask, mask_bbox
+from lsp.preprocess import MIN_CROP_PX, Crop, as_image_and_mask, mask_bbox
 
 try:
     import fcntl
@@ -339,7 +339,8 @@ class PredictionCache:
 class ClientStats:
     """Counters of one predictor: HTTP requests sent (retries included; ``predict_requests`` only
     those to the predict route, the rest fetch ``/v1/model``), retries, cache hits/misses, damaged
-    cache rows dropped (``cache_damaged``) and damaged cache files rebuilt (``cache_rebuilds``)."""
+    cache rows dropped (``cache_damaged``), damaged cache files rebuilt (``cache_rebuilds``) and crops
+    below the model's shortest side, skipped with NaN (``crops_too_small``)."""
 
     requests_sent: int = 0
     predict_requests: int = 0
@@ -349,6 +350,7 @@ class ClientStats:
     crops_predicted: int = 0
     cache_damaged: int = 0
     cache_rebuilds: int = 0
+    crops_too_small: int = 0
     status_counts: dict[int, int] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
@@ -361,6 +363,7 @@ class ClientStats:
             "crops_predicted": self.crops_predicted,
             "cache_damaged": self.cache_damaged,
             "cache_rebuilds": self.cache_rebuilds,
+            "crops_too_small": self.crops_too_small,
             "status_counts": dict(self.status_counts),
         }
 
@@ -378,14 +381,33 @@ class _CachedPredictor:
     def _predict_uncached(self, crops: Sequence[Crop]) -> np.ndarray:
         raise NotImplementedError
 
-    def _lookup(self, version: str, keys: Sequence[str]) -> tuple[np.ndarray, dict[str, list[int]]]:
+    @property
+    def min_crop_px(self) -> int:
+        """Shortest crop side the model answers for; smaller crops get NaN and are never sent."""
+        return MIN_CROP_PX
+
+    def _keys(self, crops: Sequence[Crop], min_px: int) -> list[str | None]:
+        """Cache keys of ``crops``; None for a crop with a side below ``min_px`` (kept NaN, never sent).
+
+        The service refuses such crops (422 ``crop_too_small``, the whole request for one tiny car),
+        and a car a few pixels tall has no readable size: it gets no height, like a car without a crop.
+        """
+        keys: list[str | None] = []
+        for crop in crops:
+            keys.append(crop_key(crop) if min(_crop_side_px(crop)) >= min_px else None)
+        self.stats.crops_too_small += keys.count(None)
+        return keys
+
+    def _lookup(self, version: str, keys: Sequence[str | None]) -> tuple[np.ndarray, dict[str, list[int]]]:
         """(N, 3) filled from the cache (NaN elsewhere), and key -> positions of what is missing."""
-        cached = self.cache.get_many(version, keys)
+        cached = self.cache.get_many(version, [k for k in keys if k is not None])
         self.stats.cache_damaged = self.cache.damaged_rows
         self.stats.cache_rebuilds = self.cache.rebuilds
         out = np.full((len(keys), 3), np.nan, np.float64)
         todo: dict[str, list[int]] = {}
         for i, key in enumerate(keys):
+            if key is None:
+                continue
             if key in cached:
                 out[i] = cached[key]
                 self.stats.cache_hits += 1
@@ -404,8 +426,7 @@ class _CachedPredictor:
         if len(crops) == 0:
             return np.zeros((0, 3), np.float64)
         version = self.model_version
-        keys = [crop_key(c) for c in crops]
-        out, todo = self._lookup(version, keys)
+        out, todo = self._lookup(version, self._keys(crops, self.min_crop_px))
         if todo:
             fresh = self._predict_uncached([crops[pos[0]] for pos in todo.values()])
             new = dict(zip(todo.keys(), fresh, strict=True))
@@ -413,6 +434,12 @@ class _CachedPredictor:
             for key, positions in todo.items():
                 out[positions] = new[key]
         return out
+
+
+def _crop_side_px(crop: Crop) -> tuple[int, int]:
+    """(height, width) in pixels of a crop (an RGBA array or an (RGB, mask) pair)."""
+    image = crop[0] if isinstance(crop, tuple) else crop
+    return int(image.shape[0]), int(image.shape[1])
 
 
 def _dims_from_prediction(pred: Mapping[str, Any]) -> np.ndarray:
@@ -686,7 +713,7 @@ class LSPClient(_CachedPredictor):
         if len(crops) == 0:
             return np.zeros((0, 3), np.float64)
         version = await self.amodel_version()
-        keys = [crop_key(c) for c in crops]
+        keys = self._keys(crops, int((await self.amodel_info()).get("min_crop_px") or 1))
         out, todo = await asyncio.to_thread(self._lookup, version, keys)
         if not todo:
             return out

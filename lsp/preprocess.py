@@ -23,6 +23,9 @@ IMAGENET_MEAN: tuple[float, float, float] = (0.485, 0.456, 0.406)
 IMAGENET_STD: tuple[float, float, float] = (0.229, 0.224, 0.225)
 DEFAULT_INPUT_SIZE = 300
 WHITE = 255
+#: Shortest crop side (pixels) the LSP answers for: below it a car is a few pixels of blur and its
+#: size cannot be read. The service refuses smaller crops (422); clients skip them (NaN heights).
+MIN_CROP_PX = 8
 
 # A crop as callers hand it over: (RGB uint8 (H, W, 3), bool mask (H, W)) or RGBA uint8 (H, W, 4).
 Crop = tuple[np.ndarray, np.ndarray] | np.ndarray

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from PIL import ExifTags, Image, ImageOps, PngImagePlugin, UnidentifiedImageError
 
-from lsp.preprocess import Crop, CropError, CropSpec, as_image_and_mask, prepare_crop
+from lsp.preprocess import MIN_CROP_PX, Crop, CropError, CropSpec, as_image_and_mask, prepare_crop
 from service.errors import ItemError, ProblemError
 
 ALLOWED_FORMATS: frozenset[str] = frozenset({"PNG", "JPEG", "WEBP"})
@@ -60,7 +60,7 @@ class DecodeLimits:
 
     max_pixels: int
     max_request_pixels: int
-    min_crop_px: int = 8
+    min_crop_px: int = MIN_CROP_PX
 
 
 class ItemRefusedError(Exception):

@@ -14,6 +14,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from lsp.preprocess import MIN_CROP_PX
+
 ENV_PREFIX = "LSP_"
 # Fields where an empty environment value is a value (refused by validation), not "unset".
 EMPTY_IS_A_VALUE: frozenset[str] = frozenset({"token"})
@@ -54,7 +56,9 @@ class Settings(BaseModel):
     max_request_pixels: int = Field(
         4096 * 4096, ge=1, description="most pixels (images + masks, from headers) per request; 413"
     )
-    min_crop_px: int = Field(8, ge=1, description="shortest image side accepted, pixels; below: 422")
+    min_crop_px: int = Field(
+        MIN_CROP_PX, ge=1, description="shortest image side accepted, pixels; below: 422"
+    )
     decode_queue: int = Field(
         8, ge=1, description="most requests decoding or waiting for a decode thread; beyond: 503"
     )

@@ -36,7 +36,9 @@ from fumet.lsp_client import (
     PredictionCache,
     collect_car_heights,
     crop_key,
+    frame_car_crops,
 )
+from lsp.preprocess import MIN_CROP_PX
 from service.testing import LiveServer
 
 INPUT_SIZE = 32
@@ -193,11 +195,20 @@ def test_collect_car_heights_second_run_asks_nothing(
     client = LSPClient(live.url, batch_size=8, cache_dir=tmp_path / "cache")
     table = collect_car_heights(ds, client, show_progress=False)
     assert set(table) == {r.key for r in ds.records}
+    sized = tiny = 0
     for record in ds.records:
         segms, _ = ds.load_masks(record)
+        ids, crops = frame_car_crops(np.asarray(ds.load_image(record, 0), np.uint8), segms)
+        for car_id, (image, _) in zip(ids, crops, strict=True):
+            if min(image.shape[:2]) >= MIN_CROP_PX:  # the service answers: a height
+                assert np.isfinite(table[record.key][car_id - 1]), (record.key, car_id)
+                sized += 1
+            else:  # a car a few pixels tall: never sent (the service would refuse it), no height
+                assert np.isnan(table[record.key][car_id - 1]), (record.key, car_id)
+                tiny += 1
         present = np.unique(segms[(segms > 0) & (segms < 100)])
-        assert np.isfinite(table[record.key][present - 1]).all()
         assert np.isnan(np.delete(table[record.key], present - 1)).all()
+    assert sized > 0 and tiny > 0 and client.stats.crops_too_small == tiny
     before = app.predict_posts
     second = collect_car_heights(ds, LSPClient(live.url, cache_dir=tmp_path / "cache"), show_progress=False)
     assert app.predict_posts == before
@@ -223,9 +234,13 @@ def test_trainer_heights_source(
     stats = load_car_heights(cfg, ds, info)
     assert stats["cache_misses"] > 0 and stats["model_version"]
     item = ds[0]
-    present = np.unique(item["segms"].numpy()).astype(np.int64)
-    present = present[(present > 0) & (present < 100)]
-    assert torch.isfinite(item["car_heights_m"][present - 1]).all()
+    segms, _ = ds.load_masks(ds.records[0])
+    ids, crops = frame_car_crops(np.asarray(ds.load_image(ds.records[0], 0), np.uint8), segms)
+    sized = [i for i, (image, _) in zip(ids, crops, strict=True) if min(image.shape[:2]) >= MIN_CROP_PX]
+    assert sized, "frame 0 needs a car large enough to be sized"
+    heights = item["car_heights_m"]
+    assert torch.isfinite(heights[torch.tensor(sized) - 1]).all()
+    assert int(torch.isfinite(heights).sum()) == len(sized)  # tiny cars get no height
     # The second run (same --out, so the same cache) asks nothing.
     before = app.predict_posts
     again = load_car_heights(cfg, make_dataset(cfg, "train", None), info)
