@@ -76,6 +76,9 @@ class Opened:
     image: Image.Image
     mask: Image.Image | None
     size: tuple[int, int]  # after EXIF orientation
+    # Which pixels are the car: a mask part, the image's alpha, or the whole crop ("box": an RGB
+    # crop with no mask, as a 2D detector's box gives; the KITTI table's masks are such boxes).
+    mask_source: str = "mask"
 
     @property
     def pixels(self) -> int:
@@ -156,15 +159,14 @@ def open_item(item: RawItem, limits: DecodeLimits) -> Opened:
                 "mask_size_mismatch",
                 f"mask is {oriented_size(mask)} (WxH) but image is {size}",
             )
-    elif not _has_alpha(img):
-        raise ItemRefusedError(422, "no_mask", "image has no alpha channel and no mask part was given for it")
     if min(size) < limits.min_crop_px:
         raise ItemRefusedError(
             422,
             "crop_too_small",
             f"image is {size[0]}x{size[1]} px; the shortest side must be >= {limits.min_crop_px} px",
         )
-    return Opened(img, mask, size)
+    source = "mask" if mask is not None else "alpha" if _has_alpha(img) else "box"
+    return Opened(img, mask, size, source)
 
 
 def _has_alpha(img: Image.Image) -> bool:
@@ -219,10 +221,14 @@ def _array(img: Image.Image, mode: str, what: str) -> np.ndarray:
 def decode_opened(opened: Opened, spec: CropSpec) -> Crop:
     """Decode a checked item to a crop for ``lsp.preprocess``: RGBA (alpha = mask) or (RGB, bool mask).
 
-    A mask image is read as grayscale; its pixels >= 128 are the car (a 0/1 mask: pixels == 1).
+    A mask image is read as grayscale; its pixels >= 128 are the car (a 0/1 mask: pixels == 1). An
+    image without alpha and without a mask part is a box crop: every pixel is the car.
     """
     target = _target_size(opened.size, spec.input_size)
     img = _decode(opened.image, target, False, "image")
+    if opened.mask_source == "box":
+        rgb = _array(img, "RGB", "image")
+        return rgb, np.ones(rgb.shape[:2], bool)
     if opened.mask is None:
         return _array(img, "RGBA", "image")
     rgb = _array(img, "RGB", "image")

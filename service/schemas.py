@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -46,6 +46,11 @@ class Prediction(BaseModel):
     height_m: float | None
     width_m: float | None
     length_m: float | None
+    mask: Literal["mask", "alpha", "box"] = Field(
+        ...,
+        description="which pixels were the car: the mask part, the image's alpha channel, or the whole "
+        "crop (box: an RGB crop without a mask, as a 2D detector's box)",
+    )
 
 
 class PredictResponse(BaseModel):

@@ -74,12 +74,14 @@ RESPONSES = {
 router = APIRouter(tags=["predict"], dependencies=[Depends(require_token)])
 
 
-def _predictions(ids: list[str], dims_m: np.ndarray, dims: tuple[str, ...]) -> list[dict[str, object]]:
+def _predictions(
+    ids: list[str], dims_m: np.ndarray, dims: tuple[str, ...], mask_sources: list[str]
+) -> list[dict[str, object]]:
     cols = {d: dims.index(d) for d in ALL_DIMS if d in dims}
     rows = dims_m.tolist()
     return [
-        {"id": i, **{f"{d}_m": (row[cols[d]] if d in cols else None) for d in ALL_DIMS}}
-        for i, row in zip(ids, rows, strict=True)
+        {"id": i, **{f"{d}_m": (row[cols[d]] if d in cols else None) for d in ALL_DIMS}, "mask": m}
+        for i, row, m in zip(ids, rows, mask_sources, strict=True)
     ]
 
 
@@ -87,7 +89,9 @@ def _busy(settings: Settings, detail: str) -> ProblemError:
     return ProblemError(503, "queue-full", detail, headers={"Retry-After": str(settings.retry_after_s)})
 
 
-async def _decode(request: Request, items: list[RawItem], predictor: Predictor) -> np.ndarray:
+async def _decode(
+    request: Request, items: list[RawItem], predictor: Predictor
+) -> tuple[np.ndarray, list[str]]:
     """Headers checked in a worker thread (413/415/422 without decoding a pixel), then the pixels
     decoded in the app's pool if the decode gate admits the request (else 503); the gate slot is
     freed once the pool holds no job of this request any more."""
@@ -98,9 +102,10 @@ async def _decode(request: Request, items: list[RawItem], predictor: Predictor) 
     if not gate.try_acquire():
         raise _busy(settings, f"{gate.admitted} requests are decoding or waiting to; try again later")
     try:
-        return await decode_request(
+        batch = await decode_request(
             opened, errors, predictor.spec, request.app.state.decoder, request.receive, gate.release
         )
+        return batch, [o.mask_source for o in opened if o is not None]
     except PoolClosedError:
         raise _busy(settings, "the service is shutting down") from None
 
@@ -132,7 +137,7 @@ async def _answer(
 ) -> Response:
     try:
         items = await parse_items(request, settings.max_items, settings.max_bytes, settings.body_timeout_s)
-        batch = await _decode(request, items, predictor)
+        batch, mask_sources = await _decode(request, items, predictor)
         dims_m = await until_disconnect(request.receive, batcher.submit(batch))
     except ProblemError as exc:
         if exc.kind == "queue-full":
@@ -153,7 +158,7 @@ async def _answer(
             "version": predictor.version,
             "input_size": predictor.spec.input_size,
         },
-        "predictions": _predictions([it.id for it in items], dims_m, predictor.dims),
+        "predictions": _predictions([it.id for it in items], dims_m, predictor.dims, mask_sources),
     }
     return JSONResponse(body)
 

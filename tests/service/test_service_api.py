@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import base64
 import io
+import re
 import struct
 import threading
 import time
@@ -16,6 +17,8 @@ import pytest
 from PIL import Image
 
 from service.settings import Settings
+
+from .conftest import REPO
 
 PROBLEM = "application/problem+json"
 
@@ -153,8 +156,13 @@ def test_bad_items_are_named_by_index(server) -> None:
         )
         assert_problem(resp, 413, {1: "too_many_pixels", 3: "too_many_pixels"})
 
-        resp = client.post("/predict_dims", files=multipart([png(image)]))  # RGB, no alpha, no mask
-        assert_problem(resp, 422, {0: "no_mask"})
+        # An RGB crop without alpha or mask is a box crop: the whole crop is the car.
+        resp = client.post("/predict_dims", files=multipart([png(image), png(rgba(image, mask))]))
+        assert resp.status_code == 200, resp.text
+        box, alpha = resp.json()["predictions"]
+        assert (box["mask"], alpha["mask"]) == ("box", "alpha")
+        full = client.post("/predict_dims", files=multipart([png(rgba(image, np.ones_like(mask)))]))
+        assert full.json()["predictions"][0]["height_m"] == pytest.approx(box["height_m"], abs=1e-6)
 
         resp = client.post(
             "/predict_dims", json={"instances": [{"image": b64(ok)}, {"image": "%%%not base64"}]}
@@ -328,3 +336,17 @@ def test_settings_env_then_flags() -> None:
     env = {"LSP_MAX_BATCH": "16", "LSP_TOKEN": "t", "LSP_PORT": "9000", "LSP_HOST": ""}
     s = Settings.from_env(env, port=9100, max_wait_ms=None)
     assert (s.max_batch, s.token, s.port, s.host, s.max_wait_ms) == (16, "t", 9100, "127.0.0.1", 5.0)
+
+
+def test_the_readme_first_request_works_verbatim(server) -> None:
+    """The README's curl line, as a user copies it: the shipped RGB crop, no mask, answered 200."""
+    line = next(ln for ln in (REPO / "README.md").read_text().splitlines() if ln.startswith("curl "))
+    match = re.search(r"-F image=@(\S+) http://127\.0\.0\.1:8000(/\S+)", line)
+    assert match, line
+    path, route = REPO / match.group(1), match.group(2)
+    assert path.is_file() and (path.parent / "README.md").is_file()  # shipped, with its licence note
+    files = {"image": (path.name, path.read_bytes(), "image/png")}
+    resp = httpx.post(server.url + route, files=files, timeout=30)
+    assert resp.status_code == 200, resp.text
+    (pred,) = resp.json()["predictions"]
+    assert pred["mask"] == "box" and 0.5 < pred["height_m"] < 3.0
