@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
+from fastapi_offline import FastAPIOffline
 
 from lsp.preprocess import prepare_crop
 from lsp.runtime import SizePrior
@@ -162,7 +163,9 @@ def create_app(settings: Settings, predictor: Predictor | None = None, warmed: b
             "a full-size request could never be queued"
         )
     limit_png_text()
-    app = FastAPI(
+    # /docs and /redoc from the assets fastapi-offline bundles: FastAPI's own pages load them from a
+    # CDN, which leaves them blank on an offline host.
+    app = FastAPIOffline(
         title="LSP vehicle size prior",
         version=API_VERSION,
         description="Car dimensions (height, width, length in metres) from masked car crops.",

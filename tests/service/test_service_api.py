@@ -350,3 +350,16 @@ def test_the_readme_first_request_works_verbatim(server) -> None:
     assert resp.status_code == 200, resp.text
     (pred,) = resp.json()["predictions"]
     assert pred["mask"] == "box" and 0.5 < pred["height_m"] < 3.0
+
+
+def test_docs_pages_need_no_cdn(server) -> None:
+    """/docs and /redoc load their scripts from the service itself (an offline host shows them)."""
+    for page in ("/docs", "/redoc"):
+        html = httpx.get(server.url + page, timeout=10)
+        assert html.status_code == 200, page
+        assets = re.findall(r'(?:src|href)="([^"]+\.(?:js|css))"', html.text)
+        assert assets, page
+        for url in assets:
+            assert url.startswith("/"), f"{page} loads {url} from another host"
+            got = httpx.get(server.url + url, timeout=10)
+            assert got.status_code == 200 and len(got.content) > 10_000, url
