@@ -80,6 +80,7 @@ def save_figure(path: Path, image: Image.Image, depth_m: np.ndarray, title: str,
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.colors import LogNorm
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
 
     h, w = depth_m.shape
     lo, hi = float(np.percentile(depth_m, 1)), float(np.percentile(depth_m, 99))
@@ -94,6 +95,10 @@ def save_figure(path: Path, image: Image.Image, depth_m: np.ndarray, title: str,
         ax.set_axis_off()
     bar = fig.colorbar(shown, ax=axes[1], orientation="horizontal", fraction=0.08, pad=0.02)
     bar.set_label("depth (m)")
+    # Plain numbers at 1-2-5 steps (log colour bars default to crowded 10^x labels).
+    bar.ax.xaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
+    bar.ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+    bar.ax.xaxis.set_minor_formatter(NullFormatter())
     fig.savefig(path, dpi=100)
     plt.close(fig)
 

@@ -681,6 +681,27 @@ def log_epoch_scalars(writer: Any, record: dict[str, Any]) -> None:
     writer.flush()
 
 
+@torch.no_grad()
+def log_sample_depth(writer: Any, depth_net: nn.Module, dataset: Any, cfg: TrainConfig, step: int) -> None:
+    """One fixed frame above its colour-mapped depth (near bright), as a TensorBoard image."""
+    from fumet.predict import colour_map
+
+    if len(dataset) == 0:
+        return
+    image = dataset[0]["image"][:1].to(next(depth_net.parameters()).device)  # (1, 3, H, W), [0, 1]
+    was = depth_net.training
+    depth_net.eval()
+    try:
+        disp = depth_net(image)[("disp", 0)].float()
+    finally:
+        depth_net.train(was)
+    depth = disp_to_depth(disp, cfg.min_depth_m, cfg.max_depth_m)[1][0, 0].cpu().numpy()
+    frame = (image[0].permute(1, 2, 0).clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
+    panel = np.concatenate([frame, colour_map(depth)], axis=0)
+    writer.add_image("depth/sample", panel, step, dataformats="HWC")
+    writer.add_scalar("depth/sample_median_m", float(np.median(depth)), step)
+
+
 # --- checkpoints ------------------------------------------------------------------------------
 
 
@@ -863,6 +884,8 @@ def train(cfg: TrainConfig, resume: str | bool | None = None, overwrite: bool = 
                 log.info("epoch %d diagnostics (1.0 is right): %s", state.epoch, diag)
             if writer is not None:
                 log_epoch_scalars(writer, record)
+                log_sample_depth(writer, state.models.depth_module, diag_data or dataset, cfg, state.epoch)
+                writer.flush()
         barrier(info)
     if writer is not None:
         writer.close()

@@ -356,3 +356,16 @@ def test_predict_errors_are_one_line(full_run: dict, tmp_path: Path) -> None:
         with pytest.raises(SystemExit) as e:
             main([*argv, "--out", str(tmp_path / "out")])
         assert message in str(e.value) and "\n" not in str(e.value)
+
+
+def test_tensorboard_has_curves_heights_and_a_depth_picture(full_run: dict) -> None:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(full_run["out"] / "tb"), size_guidance={"images": 0, "scalars": 0})
+    events.Reload()
+    scalars = set(events.Tags()["scalars"])
+    assert {"loss/rec", "loss/cam", "loss/aux", "schedule/lam_cam", "schedule/lr"} <= scalars
+    assert any(t.startswith("camera_height_m/") for t in scalars)
+    assert [e.step for e in events.Scalars("loss/rec")] == [1, 2]
+    (first, second) = events.Images("depth/sample")
+    assert (first.step, second.step) == (1, 2) and first.height == 2 * SIZE[1] and first.width == SIZE[0]
