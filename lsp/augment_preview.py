@@ -49,15 +49,34 @@ def preview_columns(config: AugmentConfig | None = None) -> list[tuple[str, A.Co
     ]
 
 
+#: What each column shows, for the legend under the grid.
+COLUMN_LEGEND = {
+    "original": "the crop as prepared for the network: mask whitened outside, letterboxed",
+    "colour": "brightness, contrast, saturation and hue jitter",
+    "blur": "Gaussian blur",
+    "beam": "bars across the car (poles, trunks) cut its mask into pieces",
+    "instance": "a vehicle- or person-shaped occluder in front; its region leaves the mask",
+    "truncation": "the car shifted so part of it leaves the frame (image edge)",
+    "all": "the training pipeline: every augmentation with its own probability",
+}
+
+
 def render_grid(
     samples: Sequence[tuple[np.ndarray, np.ndarray]],
     columns: Sequence[tuple[str, A.Compose | None]],
     cell_px: int = 160,
     seed: int = 0,
 ) -> np.ndarray:
-    """RGB uint8 grid (header + one row per sample) of the letterboxed, whitened augmented crops."""
-    header_px = 24
-    grid = np.full((header_px + len(samples) * cell_px, len(columns) * cell_px, 3), 255, np.uint8)
+    """RGB uint8 grid of the letterboxed, whitened augmented crops: a header of column titles, one
+    row per sample, and a legend saying what each column does."""
+    header_px, line_px = 24, 18
+    legend = [f"{title}: {COLUMN_LEGEND[title]}" for title, _ in columns if title in COLUMN_LEGEND]
+    legend_px = 8 + line_px * len(legend)
+    height = header_px + len(samples) * cell_px + legend_px
+    grid = np.full((height, len(columns) * cell_px, 3), 255, np.uint8)
+    for k, text in enumerate(legend):
+        y = header_px + len(samples) * cell_px + 4 + line_px * (k + 1) - 5
+        cv2.putText(grid, text, (6, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (60, 60, 60), 1, cv2.LINE_AA)
     for c, (title, _) in enumerate(columns):
         cv2.putText(
             grid, title, (c * cell_px + 6, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA

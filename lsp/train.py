@@ -70,7 +70,7 @@ log = logging.getLogger("lsp.train")
 
 # Fields that do not change what is trained: ignored when comparing a resumed run's config.
 RUN_LOCAL_FIELDS: frozenset[str] = frozenset(
-    {"out", "resume", "overwrite", "workers", "device", "progress", "data_root", "keep_every"}
+    {"out", "resume", "overwrite", "workers", "device", "progress", "data_root", "keep_every", "tensorboard"}
 )
 
 
@@ -103,6 +103,7 @@ class TrainConfig:
     progress: bool = True
     keep_every: int = 0
     validate_at_start: bool = False
+    tensorboard: bool = True
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
     def __post_init__(self) -> None:
@@ -514,6 +515,10 @@ def _train(config: TrainConfig, info: DistInfo) -> TrainResult:
         if info.is_main:
             log.info("before training: val L1 %.4f  AbsRel mean %.4f", va0["val_l1"], va0["val_abs_rel_mean"])
 
+    writer = _tensorboard_writer(out) if info.is_main and config.tensorboard else None
+    if writer is not None and resume_path is None:
+        for row in metrics:  # a fresh run's epoch 0 (a resumed run's rows are in its earlier events)
+            _log_row(writer, row)
     last_path, best_path = out / "last.pt", out / "best.pt"
     for epoch in range(start_epoch, config.epochs + 1):
         sampler.set_epoch(epoch)
@@ -549,6 +554,8 @@ def _train(config: TrainConfig, info: DistInfo) -> TrainResult:
             if config.keep_every > 0 and epoch % config.keep_every == 0:
                 atomic_save(ckpt, out / f"epoch_{epoch:03d}.pt")
             _write_metrics(out / "metrics.jsonl", metrics)
+            if writer is not None:
+                _log_row(writer, row)
             log.info(
                 "epoch %d/%d  train loss %.4f (%.1f img/s)  val L1 %.4f  AbsRel %s%s",
                 epoch,
@@ -560,7 +567,27 @@ def _train(config: TrainConfig, info: DistInfo) -> TrainResult:
                 "  (best)" if improved else "",
             )
         barrier(info)
+    if writer is not None:
+        writer.close()
     return TrainResult(out, last_path, best_path, metrics, best, chash)
+
+
+def _tensorboard_writer(out: Path) -> Any:
+    """A ``SummaryWriter`` on ``<out>/tb``, or None (with a log line) without tensorboard."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        log.info("tensorboard is not installed: no event files (pip install tensorboard)")
+        return None
+    return SummaryWriter(str(out / "tb"))
+
+
+def _log_row(writer: Any, row: dict[str, Any]) -> None:
+    """One metrics row as scalars: ``train/train_loss``, ``val/val_abs_rel_height``, ``lr/lr``, ..."""
+    for key, value in row.items():
+        if key not in ("epoch", "step") and isinstance(value, int | float) and math.isfinite(value):
+            writer.add_scalar(f"{key.split('_')[0]}/{key}", value, int(row["epoch"]))
+    writer.flush()
 
 
 # ---------------------------------------------------------------------------------------------- CLI
@@ -637,6 +664,12 @@ def build_parser(defaults: TrainConfig | None = None) -> argparse.ArgumentParser
     p.add_argument(
         "--no-progress", dest="progress", action="store_false", default=d.progress, help="no tqdm bars"
     )
+    p.add_argument(
+        "--tensorboard",
+        action=argparse.BooleanOptionalAction,
+        default=d.tensorboard,
+        help="write TensorBoard events to <out>/tb (losses, val AbsRel per dim, learning rate)",
+    )
     for name in _AUG_SWITCHES:
         p.add_argument(
             f"--no-{name}",
@@ -688,6 +721,7 @@ def parse_config(argv: list[str] | None = None) -> TrainConfig:
         progress=args.progress,
         keep_every=args.keep_every,
         validate_at_start=args.validate_at_start,
+        tensorboard=args.tensorboard,
         augment=aug,
     )
 

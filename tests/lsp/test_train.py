@@ -137,3 +137,15 @@ def test_torchrun_two_processes_gloo(train_dvm, tmp_path) -> None:
     ckpt = torch.load(out / "last.pt", weights_only=False)
     assert len(ckpt["rng"]) == 2 and ckpt["epoch"] == 1
     assert row["val_images"] > 0 and proc.stderr.count("epoch 1/1") == 1  # logged by rank 0 only
+
+
+def test_tensorboard_curves(two_epoch_run) -> None:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    config, _ = two_epoch_run
+    events = EventAccumulator(str(Path(config.out) / "tb"), size_guidance={"scalars": 0})
+    events.Reload()
+    tags = set(events.Tags()["scalars"])
+    assert {"train/train_loss", "val/val_l1", "lr/lr"} <= tags
+    assert {f"val/val_abs_rel_{d}" for d in config.dims} <= tags
+    assert [e.step for e in events.Scalars("val/val_l1")] == [0, 1, 2]  # epoch 0: before training
