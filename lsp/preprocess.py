@@ -89,7 +89,7 @@ def as_image_and_mask(crop: Crop) -> tuple[np.ndarray, np.ndarray]:
         )
     mask = mask.astype(bool, copy=False)
     if not mask.any():
-        raise CropError("empty_mask", "mask selects no pixel")
+        raise CropError("empty_mask", "mask selects no pixel; the car's pixels must be non-zero")
     return image, mask
 
 
@@ -98,7 +98,7 @@ def mask_bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
     rows = np.flatnonzero(mask.any(axis=1))
     cols = np.flatnonzero(mask.any(axis=0))
     if rows.size == 0:
-        raise CropError("empty_mask", "mask selects no pixel")
+        raise CropError("empty_mask", "mask selects no pixel; the car's pixels must be non-zero")
     return int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
 
 

@@ -128,20 +128,26 @@ def open_image(data: bytes, max_pixels: int, what: str = "image") -> Image.Image
         raise ItemRefusedError(413, "too_many_pixels", f"{what}: {exc}") from exc
     except UnidentifiedImageError as exc:
         raise ItemRefusedError(
-            415, f"unsupported_{what}", f"{what} is not a PNG, JPEG or WebP image ({len(data)} bytes)"
+            415,
+            f"unsupported_{what}",
+            f"{what} is not a PNG, JPEG or WebP image ({len(data)} bytes); send one of those",
         ) from exc
     except (OSError, SyntaxError, ValueError) as exc:
         raise ItemRefusedError(422, f"undecodable_{what}", f"{what} header cannot be read: {exc}") from exc
     w, h = img.size
     if w * h > max_pixels:
         raise ItemRefusedError(
-            413, "too_many_pixels", f"{what} is {w}x{h} = {w * h} px > limit {max_pixels} px"
+            413,
+            "too_many_pixels",
+            f"{what} is {w}x{h} = {w * h} px > limit {max_pixels} px; downscale it (the model sees far less)",
         )
     if w == 0 or h == 0:
         raise ItemRefusedError(422, f"empty_{what}", f"{what} is {w}x{h} px")
     if img.mode not in EIGHT_BIT_MODES | SIXTEEN_BIT_MODES:
         raise ItemRefusedError(
-            415, "unsupported_mode", f"{what} has pixel mode {img.mode!r}, which the service does not read"
+            415,
+            "unsupported_mode",
+            f"{what} has pixel mode {img.mode!r}, which the service does not read; convert it to RGB or L",
         )
     return img
 
@@ -157,13 +163,14 @@ def open_item(item: RawItem, limits: DecodeLimits) -> Opened:
             raise ItemRefusedError(
                 422,
                 "mask_size_mismatch",
-                f"mask is {oriented_size(mask)} (WxH) but image is {size}",
+                f"mask is {oriented_size(mask)} (WxH) but image is {size}; send a mask of the image's size",
             )
     if min(size) < limits.min_crop_px:
         raise ItemRefusedError(
             422,
             "crop_too_small",
-            f"image is {size[0]}x{size[1]} px; the shortest side must be >= {limits.min_crop_px} px",
+            f"image is {size[0]}x{size[1]} px; the shortest side must be >= {limits.min_crop_px} px "
+            "(a car this small has no readable size: leave it out)",
         )
     source = "mask" if mask is not None else "alpha" if _has_alpha(img) else "box"
     return Opened(img, mask, size, source)
@@ -258,7 +265,8 @@ def open_all(items: Sequence[RawItem], limits: DecodeLimits) -> tuple[list[Opene
         raise ProblemError(
             413,
             "too-many-pixels",
-            f"the request's images and masks hold {total} px > limit {limits.max_request_pixels} px",
+            f"the request's images and masks hold {total} px > limit {limits.max_request_pixels} px; "
+            "split it into smaller requests or downscale the crops",
         )
     return opened, errors
 

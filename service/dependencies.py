@@ -50,6 +50,6 @@ def require_token(
         raise ProblemError(
             401,
             "unauthorized",
-            "missing or wrong bearer token",
+            "missing or wrong bearer token; send 'Authorization: Bearer <token>'",
             headers={"WWW-Authenticate": 'Bearer realm="lsp"'},
         )

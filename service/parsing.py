@@ -64,7 +64,9 @@ async def read_body(request: Request, max_bytes: int, timeout_s: float = 30.0) -
             ) from None
         if size > max_bytes:
             raise ProblemError(
-                413, "too-many-bytes", f"body of {size} bytes exceeds the limit of {max_bytes} bytes"
+                413,
+                "too-many-bytes",
+                f"body of {size} bytes exceeds the limit of {max_bytes} bytes; split the request",
             )
     chunks: list[bytes] = []
     total = 0
@@ -81,7 +83,8 @@ async def read_body(request: Request, max_bytes: int, timeout_s: float = 30.0) -
                 break
             total += len(chunk)
             if total > max_bytes:
-                raise ProblemError(413, "too-many-bytes", f"body exceeds the limit of {max_bytes} bytes")
+                detail = f"body exceeds the limit of {max_bytes} bytes; split the request"
+                raise ProblemError(413, "too-many-bytes", detail)
             _hold(request, len(chunk))
             chunks.append(chunk)
     except ClientDisconnect:
@@ -100,9 +103,10 @@ async def read_body(request: Request, max_bytes: int, timeout_s: float = 30.0) -
 
 def _check_count(n: int, max_items: int) -> None:
     if n == 0:
-        raise ProblemError(422, "no-items", "the request holds no crop")
+        raise ProblemError(422, "no-items", "the request holds no crop; send image parts or JSON instances")
     if n > max_items:
-        raise ProblemError(413, "too-many-items", f"{n} crops exceed the limit of {max_items} per request")
+        detail = f"{n} crops exceed the limit of {max_items} per request; split the request"
+        raise ProblemError(413, "too-many-items", detail)
 
 
 def _b64(value: str, index: int, what: str) -> bytes:
@@ -254,5 +258,6 @@ async def parse_items(
     raise ProblemError(
         415,
         "unsupported-media-type",
-        f"Content-Type {ctype or '(none)'!r} is not application/json or multipart/form-data",
+        f"Content-Type {ctype or '(none)'!r} is not application/json or multipart/form-data; send "
+        "multipart 'image' parts or JSON {'instances': [{'image': <base64>}]}",
     )
