@@ -9,7 +9,8 @@ output_names, output_units, version (hash of the weights), config_hash (the trai
 Before the file is written, ONNX Runtime and torch run the same batch of crops (cut from a real KITTI
 frame when ``--parity-kitti`` is given, plus random-masked crops); the export fails when they differ
 by more than ``--tolerance-m``. ``--int8`` also writes ``<out stem>.int8.onnx`` (ONNX Runtime dynamic
-quantisation of MatMul/Gemm weights) and prints its change against fp32.
+quantisation of MatMul/Gemm weights) and prints its change against fp32. ``--triton-repo DIR`` also
+writes a Triton model repository for the fp32 model (``lsp.triton``).
 
     lsp-export --checkpoint runs/lsp/best.pt --out models/lsp.onnx --int8 \
         --parity-kitti tests/data/kitti_object
@@ -39,6 +40,13 @@ from lsp.data.kitti_object import box_mask, read_label
 from lsp.model import SizePriorNet, load_checkpoint
 from lsp.preprocess import Crop, CropSpec, prepare_batch
 from lsp.runtime import INPUT_NAME, OUTPUT_NAME, SizePrior
+from lsp.triton import (
+    DEFAULT_MAX_BATCH,
+    DEFAULT_MODEL_NAME,
+    DEFAULT_QUEUE_DELAY_US,
+    INSTANCE_KINDS,
+    write_triton_repository,
+)
 
 log = logging.getLogger("lsp.export")
 
@@ -306,11 +314,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--parity-random", type=int, default=8, help="random-masked crops in the parity check")
     p.add_argument("--tolerance-m", type=float, default=DEFAULT_TOLERANCE_M, help="max ONNX-torch diff (m)")
     p.add_argument("--report", type=Path, default=None, help="write the export result as JSON here")
+    t = p.add_argument_group("Triton model repository")
+    t.add_argument(
+        "--triton-repo", type=Path, default=None, help="also write DIR/<name>/1/model.onnx and config.pbtxt"
+    )
+    t.add_argument("--triton-name", default=DEFAULT_MODEL_NAME, help="model name in the repository")
+    t.add_argument("--triton-max-batch", type=int, default=DEFAULT_MAX_BATCH, help="max_batch_size")
+    t.add_argument(
+        "--triton-queue-delay-us",
+        type=int,
+        default=DEFAULT_QUEUE_DELAY_US,
+        help="dynamic batching: longest wait for a preferred batch, microseconds",
+    )
+    t.add_argument(
+        "--triton-instances",
+        default="cpu,gpu",
+        help="instance groups, comma-separated of cpu and gpu (a server without a GPU needs cpu)",
+    )
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    instances = [k.strip() for k in args.triton_instances.split(",") if k.strip()]
+    if args.triton_repo is not None and (not instances or set(instances) - set(INSTANCE_KINDS)):
+        parser.error(f"--triton-instances must list cpu and/or gpu, got {args.triton_instances!r}")
     configure_logging()
     crops = parity_crops(args.parity_kitti, args.parity_frame, args.parity_random)
     try:
@@ -336,6 +365,20 @@ def main(argv: list[str] | None = None) -> int:
             f"wrote {result.int8_path}: int8 vs fp32 max |diff| = {result.int8_max_abs_diff_m:.4f} m; "
             f"mean |diff| {per_dim}"
         )
+    if args.triton_repo is not None:
+        try:
+            model_dir = write_triton_repository(
+                result.onnx_path,
+                args.triton_repo,
+                args.triton_name,
+                max_batch=args.triton_max_batch,
+                queue_delay_us=args.triton_queue_delay_us,
+                instances=instances,
+            )
+        except ValueError as exc:
+            log.error("Triton repository not written: %s", exc)
+            return 2
+        print(f"wrote Triton model repository {model_dir} (config.pbtxt, 1/model.onnx)")
     if args.report is not None:
         args.report.parent.mkdir(parents=True, exist_ok=True)
         args.report.write_text(json.dumps(result.to_dict(), indent=2))
