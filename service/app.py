@@ -30,9 +30,10 @@ from service.decoding import DecodeLimits, limit_png_text
 from service.errors import CutoffMiddleware, install_handlers
 from service.metrics import MetricsMiddleware, ServiceMetrics
 from service.predictor import Predictor
-from service.routers import health, metrics, model, predict
+from service.routers import health, metrics, model, predict, v2
 from service.schemas import PredictRequest
 from service.settings import PIXELS_PER_INPUT_SIDE, Settings
+from service.v2_schemas import V2InferRequest
 
 log = logging.getLogger("service")
 API_VERSION = "1.0.0"
@@ -139,6 +140,9 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
     request_schema = PredictRequest.model_json_schema(ref_template="#/components/schemas/{model}")
     components.update(request_schema.pop("$defs", {}))
     components["PredictRequest"] = request_schema
+    v2_schema = V2InferRequest.model_json_schema(ref_template="#/components/schemas/{model}")
+    components.update(v2_schema.pop("$defs", {}))
+    components["V2InferRequest"] = v2_schema
     app.openapi_schema = schema
     return schema
 
@@ -185,7 +189,7 @@ def create_app(settings: Settings, predictor: Predictor | None = None, warmed: b
     install_handlers(app)
     app.add_middleware(CutoffMiddleware, retry_after_s=settings.retry_after_s)
     app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
-    for r in (predict.router, health.router, model.router, metrics.router):
+    for r in (predict.router, health.router, model.router, metrics.router, v2.router):
         app.include_router(r)
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
     return app

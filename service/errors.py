@@ -2,6 +2,10 @@
 
 A refused batch names each bad item: ``{"type", "title", "status", "detail", "instance",
 "errors": [{"index": 3, "reason": "empty_mask", "detail": "mask selects no pixel"}]}``.
+
+Under ``/v2`` (the Open Inference Protocol, ``service.routers.v2``) the same errors, with the same
+status codes, are answered as the protocol specifies: ``application/json`` ``{"error": "<one line>"}``
+(the detail, then each bad item as ``[index] reason: detail``).
 """
 
 from __future__ import annotations
@@ -69,6 +73,21 @@ class ProblemError(Exception):
         )
 
 
+def is_v2_path(path: str) -> bool:
+    """True for the Open Inference Protocol's routes (``/v2`` and below), whose errors are ``{"error"}``."""
+    return path == "/v2" or path.startswith("/v2/")
+
+
+def v2_error_text(detail: str, errors: list[dict[str, Any]] | None = None) -> str:
+    """One line: the detail, then each bad item as ``[index] reason: detail`` (``loc`` for schema errors)."""
+    parts = []
+    for e in errors or []:
+        where = e.get("index", ".".join(str(p) for p in e.get("loc", ())))
+        parts.append(f"[{where}] {e.get('reason', '')}: {e.get('detail', '')}")
+    text = f"{detail}: {'; '.join(parts)}" if parts else detail
+    return " ".join(text.split())
+
+
 def problem_response(
     request: Request,
     status: int,
@@ -77,6 +96,8 @@ def problem_response(
     errors: list[dict[str, Any]] | None = None,
     headers: dict[str, str] | None = None,
 ) -> JSONResponse:
+    if is_v2_path(request.url.path):
+        return JSONResponse({"error": v2_error_text(detail, errors)}, status_code=status, headers=headers)
     body: dict[str, Any] = {
         "type": PROBLEM_BASE + kind,
         "title": HTTPStatus(status).phrase,
@@ -156,13 +177,20 @@ class CutoffMiddleware:
         except asyncio.CancelledError:
             if started:
                 raise
-            body = {
+            detail = "the service shut down before this request was answered"
+            body: dict[str, Any] = {
                 "type": PROBLEM_BASE + "shutting-down",
                 "title": HTTPStatus(503).phrase,
                 "status": 503,
-                "detail": "the service shut down before this request was answered",
+                "detail": detail,
                 "instance": scope.get("path", ""),
             }
             headers = {"Retry-After": str(self.retry_after_s), "Connection": "close"}
-            response = JSONResponse(body, status_code=503, media_type=PROBLEM_JSON, headers=headers)
+            v2 = is_v2_path(scope.get("path", ""))
+            response = JSONResponse(
+                {"error": detail} if v2 else body,
+                status_code=503,
+                media_type="application/json" if v2 else PROBLEM_JSON,
+                headers=headers,
+            )
             await response(scope, receive, send)

@@ -29,6 +29,7 @@ log = logging.getLogger("service")
 
 FLAGS: dict[str, str] = {  # flag -> Settings field
     "--model": "model_path",
+    "--model-name": "model_name",
     "--host": "host",
     "--port": "port",
     "--threads": "threads",
@@ -54,7 +55,7 @@ FLAGS: dict[str, str] = {  # flag -> Settings field
     "--graceful-timeout-s": "graceful_timeout_s",
 }
 BOOL_FLAGS: dict[str, str] = {"--spin-wait": "spin_wait", "--warmup": "warmup", "--access-log": "access_log"}
-_TYPES: dict[str, type] = {"model_path": Path, "host": str, "token": str, "log_level": str}
+_TYPES: dict[str, type] = {"model_path": Path, "model_name": str, "host": str, "token": str, "log_level": str}
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -30,6 +30,11 @@ class Settings(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", protected_namespaces=())
 
     model_path: Path | None = Field(None, description="ONNX model written by lsp-export")
+    model_name: str = Field(
+        "lsp",
+        pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$",
+        description="the model's name in the Open Inference Protocol routes (/v2/models/<name>)",
+    )
     host: str = Field("127.0.0.1", description="interface to bind (0.0.0.0 inside a container)")
     port: int = Field(8000, ge=0, le=65535, description="TCP port (0: any free port)")
     threads: int | None = Field(None, ge=1, description="ONNX Runtime intra-op threads (None: one per core)")

@@ -1,1 +1,1 @@
-"""The API's routers: predict, health, model, metrics."""
+"""The API's routers: predict, health, model, metrics, and v2 (the Open Inference Protocol)."""

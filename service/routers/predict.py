@@ -83,11 +83,11 @@ def _predictions(ids: list[str], dims_m: np.ndarray, dims: tuple[str, ...]) -> l
     ]
 
 
-def _busy(settings: Settings, detail: str) -> ProblemError:
+def busy(settings: Settings, detail: str) -> ProblemError:
     return ProblemError(503, "queue-full", detail, headers={"Retry-After": str(settings.retry_after_s)})
 
 
-async def _decode(request: Request, items: list[RawItem], predictor: Predictor) -> np.ndarray:
+async def decode_items(request: Request, items: list[RawItem], predictor: Predictor) -> np.ndarray:
     """Headers checked in a worker thread (413/415/422 without decoding a pixel), then the pixels
     decoded in the app's pool if the decode gate admits the request (else 503); the gate slot is
     freed once the pool holds no job of this request any more."""
@@ -96,13 +96,13 @@ async def _decode(request: Request, items: list[RawItem], predictor: Predictor) 
     opened, errors = await asyncio.to_thread(open_all, items, limits)
     gate: DecodeGate = request.app.state.decode_gate
     if not gate.try_acquire():
-        raise _busy(settings, f"{gate.admitted} requests are decoding or waiting to; try again later")
+        raise busy(settings, f"{gate.admitted} requests are decoding or waiting to; try again later")
     try:
         return await decode_request(
             opened, errors, predictor.spec, request.app.state.decoder, request.receive, gate.release
         )
     except PoolClosedError:
-        raise _busy(settings, "the service is shutting down") from None
+        raise busy(settings, "the service is shutting down") from None
 
 
 async def predict_dims(
@@ -116,7 +116,7 @@ async def predict_dims(
     gate: DecodeGate = request.app.state.decode_gate
     if gate.full:  # refuse before reading the body: overload costs next to nothing
         metrics.queue_full.inc()
-        raise _busy(settings, f"{gate.admitted} requests are decoding or waiting to; try again later")
+        raise busy(settings, f"{gate.admitted} requests are decoding or waiting to; try again later")
     try:
         return await _answer(request, settings, predictor, batcher, metrics)
     finally:  # the body's bytes leave memory with the request
@@ -132,7 +132,7 @@ async def _answer(
 ) -> Response:
     try:
         items = await parse_items(request, settings.max_items, settings.max_bytes, settings.body_timeout_s)
-        batch = await _decode(request, items, predictor)
+        batch = await decode_items(request, items, predictor)
         dims_m = await until_disconnect(request.receive, batcher.submit(batch))
     except ProblemError as exc:
         if exc.kind == "queue-full":
@@ -142,7 +142,7 @@ async def _answer(
         raise
     except QueueFullError as exc:
         metrics.queue_full.inc()
-        raise _busy(settings, str(exc)) from exc
+        raise busy(settings, str(exc)) from exc
     except ClientDisconnectedError:
         metrics.disconnected.inc()
         return Response(status_code=499)  # nginx's "client closed request": nobody reads it
