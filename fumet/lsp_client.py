@@ -47,7 +47,7 @@ import tenacity
 from PIL import Image
 from tqdm.auto import tqdm
 
-from lsp.preprocess import MIN_CROP_PX, Crop, as_image_and_mask, mask_bbox
+from lsp.preprocess import MIN_CROP_PX, Crop, CropSpec, as_image_and_mask, mask_bbox, prepare_batch
 
 try:
     import fcntl
@@ -58,6 +58,7 @@ log = logging.getLogger(__name__)
 
 T = TypeVar("T")
 DIM_NAMES = ("height_m", "width_m", "length_m")
+ALL_DIMS = ("height", "width", "length")
 CACHE_FILE = "lsp_cache.sqlite"
 MAX_DELAY_S = 30.0  # cap of the retry backoff and of a Retry-After, seconds
 
@@ -78,7 +79,7 @@ class LSPRequestError(RuntimeError):
         self.status_code = status_code
         self.problem = problem
         if isinstance(problem, dict):
-            detail = problem.get("detail") or problem.get("title") or ""
+            detail = problem.get("detail") or problem.get("error") or problem.get("title") or ""
             items = problem.get("errors") or problem.get("items") or []
             text = f"{detail} {items}" if items else str(detail)
         else:
@@ -589,7 +590,7 @@ class LSPClient(_CachedPredictor):
         self, client: httpx.AsyncClient, method: str, url: str, **kwargs: Any
     ) -> httpx.Response:
         self.stats.requests_sent += 1
-        if url.endswith("predict_dims"):
+        if url.endswith(("predict_dims", "/infer")):
             self.stats.predict_requests += 1
         response = await client.request(method, url, **kwargs)
         code = response.status_code
@@ -812,20 +813,213 @@ class LocalLSP(_CachedPredictor):
         return out
 
 
+V2_SCHEMES = ("v2+http://", "v2+https://")
+V2_HEADER_LENGTH = "Inference-Header-Content-Length"
+
+
+def _v2_params(raw: Any) -> dict[str, str]:
+    """Model parameters as strings: ``lsp-serve``'s (``{"k": "v"}``) or a Triton config's
+    (``{"k": {"string_value": "v"}}``); other values are dropped."""
+    out: dict[str, str] = {}
+    for key, value in raw.items() if isinstance(raw, dict) else ():
+        if isinstance(value, dict):
+            value = value.get("string_value")
+        if isinstance(value, str):
+            out[str(key)] = value
+    return out
+
+
+def _json_param(params: Mapping[str, str], key: str) -> Any:
+    try:
+        return json.loads(params[key])
+    except (KeyError, ValueError):
+        return None
+
+
+class V2Client(LSPClient):
+    """Client of any Open Inference Protocol (KServe v2) server serving the LSP: ``lsp-serve`` (``/v2``),
+    NVIDIA Triton on an ``lsp-export --triton-repo`` repository, or KServe.
+
+    Crops are prepared here, by ``lsp.preprocess`` (whitened, letterboxed, resized, normalised: the one
+    crop preparation), and sent as the FP32 tensor [n, 3, S, S] in binary form; the answer is ``dims_m``
+    FP32 [n, D] metres. Batching, the concurrency bound, retries (5xx, connection errors, ``Retry-After``),
+    the per-answer version check and the on-disk cache are ``LSPClient``'s, unchanged.
+
+    What the client needs to prepare crops (input size, mean, std, dims, version) is read once from
+    ``GET /v2/models/<name>`` (``lsp-serve`` lists it in ``parameters``) or, where that has no
+    parameters (Triton), from ``GET /v2/models/<name>/config`` (``config.pbtxt``'s parameters). The
+    cache is keyed by the weights' hash (the ``version`` parameter); every answer's ``model_version``
+    must be the served version of the metadata (``versions``: the hash for ``lsp-serve``, the
+    repository's version folder for Triton), else ``LSPModelChangedError``.
+
+    Args:
+        base_url: the server root (``http://host:port``, or below a path prefix).
+        model_name: the model's name on the server (``lsp`` for ``lsp-serve`` and ``--triton-repo``).
+        Others as ``LSPClient``.
+    """
+
+    def __init__(self, base_url: str, model_name: str = "lsp", **kwargs: Any) -> None:
+        super().__init__(base_url, **kwargs)
+        if not model_name or "/" in model_name:
+            raise ValueError(f"bad v2 model name {model_name!r}")
+        self.model_name = model_name
+        self._spec: CropSpec | None = None
+
+    @classmethod
+    def from_url(cls, url: str, **kwargs: Any) -> V2Client:
+        """From the ``--lsp`` spelling ``v2+http://host:port/<model>`` (the model name is the last part)."""
+        if not url.startswith(V2_SCHEMES):
+            raise ValueError(f"a v2 LSP URL starts with v2+http:// or v2+https://, got {url!r}")
+        base, _, name = url.removeprefix("v2+").rstrip("/").rpartition("/")
+        if base.endswith(":/") or not name:
+            raise ValueError(
+                f"the v2 LSP URL must end with the model name (v2+http://host:port/lsp), got {url!r}"
+            )
+        return cls(base, model_name=name, **kwargs)
+
+    @property
+    def _model_path(self) -> str:
+        return f"/v2/models/{self.model_name}"
+
+    async def amodel_info(self) -> dict[str, Any]:
+        """The model as this client uses it (fetched once): name, version (the cache key), served_version,
+        input_name, output_name, input_size, mean, std, dims, min_crop_px."""
+        if self._model_info is not None:
+            return self._model_info
+        where = f"GET {self._model_path}"
+        async with self._client() as client:
+            meta = _json_body(await self._send(client, "GET", self._model_path), where)
+            params = _v2_params(meta.get("parameters"))
+            if not {"version", "mean", "std"} <= set(params):  # Triton: the parameters are in the config
+                config_path = f"{self._model_path}/config"
+                config = _json_body(await self._send(client, "GET", config_path), f"GET {config_path}")
+                params = {**_v2_params(config.get("parameters")), **params}
+        try:
+            tin, tout = meta["inputs"][0], meta["outputs"][0]
+            shape = [int(d) for d in tin["shape"]]
+            versions = [str(v) for v in meta.get("versions") or []]
+        except (KeyError, IndexError, TypeError, ValueError):
+            raise LSPRequestError(200, f"{where} answered without inputs/outputs: {meta}") from None
+        mean, std, dims = _json_param(params, "mean"), _json_param(params, "std"), _json_param(params, "dims")
+        if not (isinstance(mean, list) and isinstance(std, list)):
+            raise LSPRequestError(
+                200, f"{where} (and its config) name no mean/std parameters: is this an lsp-export model?"
+            )
+        served = versions[-1] if versions else None
+        if not isinstance(dims, list):  # no dims parameter: the full LSP (3 columns) or height only (1)
+            dims = ["height"] if int(tout.get("shape", [-1, 3])[-1]) == 1 else list(ALL_DIMS)
+        if any(d not in ALL_DIMS for d in dims):
+            raise LSPRequestError(200, f"{where}: dims parameter {dims} names unknown dimensions")
+        self._model_info = {
+            "name": self.model_name,
+            "version": params.get("version") or f"{self.model_name}/{served}",
+            "served_version": served,
+            "input_name": str(tin["name"]),
+            "output_name": str(tout["name"]),
+            "input_size": int(_json_param(params, "input_size") or shape[-1]),
+            "mean": mean,
+            "std": std,
+            "dims": dims,
+            "min_crop_px": int(_json_param(params, "min_crop_px") or MIN_CROP_PX),
+        }
+        self._spec = CropSpec(int(self._model_info["input_size"]), tuple(mean), tuple(std))
+        return self._model_info
+
+    async def _predict_batch(
+        self, client: httpx.AsyncClient, crops: Sequence[Crop]
+    ) -> tuple[np.ndarray, str]:
+        """Dimensions (n, 3) in metres of one ``infer`` request's crops, and the version that answered."""
+        info = await self.amodel_info()
+        assert self._spec is not None
+        batch = await asyncio.to_thread(prepare_batch, list(crops), self._spec)
+        raw = np.ascontiguousarray(batch, "<f4").tobytes()
+        header = json.dumps(
+            {
+                "inputs": [
+                    {
+                        "name": info["input_name"],
+                        "shape": list(batch.shape),
+                        "datatype": "FP32",
+                        "parameters": {"binary_data_size": len(raw)},
+                    }
+                ],
+                "outputs": [{"name": info["output_name"], "parameters": {"binary_data": True}}],
+            }
+        ).encode()
+        path = f"{self._model_path}/infer"
+        response = await self._send(
+            client,
+            "POST",
+            path,
+            content=header + raw,
+            headers={V2_HEADER_LENGTH: str(len(header)), "Content-Type": "application/octet-stream"},
+        )
+        values, served = _v2_output(response, str(info["output_name"]), len(crops), f"POST {path}")
+        if not served:
+            raise LSPRequestError(response.status_code, f"the infer answer of {path} names no model_version")
+        got = str(info["version"]) if served == info["served_version"] else served
+        names = list(info["dims"])
+        if values.shape[1] != len(names):
+            raise LSPRequestError(response.status_code, f"{values.shape[1]} output columns for dims {names}")
+        out = np.full((len(crops), 3), np.nan, np.float64)
+        for col, name in enumerate(names):
+            out[:, ALL_DIMS.index(name)] = values[:, col]
+        return out, got
+
+
+def _v2_output(response: httpx.Response, name: str, n: int, what: str) -> tuple[np.ndarray, str | None]:
+    """Output ``name`` (n, D) float32 of an infer answer (JSON or binary data) and its model_version."""
+    content = response.content
+    length = response.headers.get(V2_HEADER_LENGTH)
+    try:
+        split = int(length) if length is not None else len(content)
+        body = json.loads(content[:split])
+        offset = split
+        for out in body["outputs"]:
+            size = (out.get("parameters") or {}).get("binary_data_size")
+            if out["name"] == name:
+                if out.get("datatype") != "FP32":
+                    raise ValueError(f"output {name} is {out.get('datatype')}, not FP32")
+                if size is not None:
+                    values = np.frombuffer(content[offset : offset + int(size)], "<f4")
+                else:
+                    values = np.asarray(out["data"], np.float32)
+                values = values.reshape([int(d) for d in out["shape"]])
+                break
+            offset += int(size or 0)
+        else:
+            raise ValueError(f"no output {name!r}")
+    except (ValueError, KeyError, TypeError) as exc:
+        raise LSPRequestError(response.status_code, f"{what} answered an unreadable output: {exc}") from None
+    if values.ndim != 2 or values.shape[0] != n:
+        raise LSPRequestError(
+            response.status_code, f"{what} answered shape {list(values.shape)} for {n} crops"
+        )
+    version = body.get("model_version")
+    return values.astype(np.float32, copy=False), None if version is None else str(version)
+
+
 def make_predictor(
     source: str,
     cache_dir: Path | None = None,
     token: str | None = None,
     **client_kwargs: Any,
 ) -> SizePredictor | None:
-    """The predictor a ``--lsp`` value names: ``http(s)://`` URL, an ``.onnx`` file, or ``npz`` (None)."""
+    """The predictor a ``--lsp`` value names: ``http(s)://`` URL (``/v1/predict_dims``, server-side
+    decoding), ``v2+http(s)://host:port/<model>`` (Open Inference Protocol, client-side preprocessing),
+    an ``.onnx`` file (in process), or ``npz`` (None: the official heights)."""
     if source == "npz":
         return None
+    if source.startswith(V2_SCHEMES):
+        return V2Client.from_url(source, token=token, cache_dir=cache_dir, **client_kwargs)
     if source.startswith(("http://", "https://")):
         return LSPClient(source, token=token, cache_dir=cache_dir, **client_kwargs)
     if source.endswith(".onnx"):
         return LocalLSP(Path(source), cache_dir=cache_dir)
-    raise ValueError(f"--lsp must be an http(s) URL, a .onnx model or 'npz', got {source!r}")
+    raise ValueError(
+        "--lsp must be an http(s) URL, a v2+http(s)://host:port/<model> URL, a .onnx model or 'npz', "
+        f"got {source!r}"
+    )
 
 
 # --- the pre-training pass --------------------------------------------------------------------

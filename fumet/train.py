@@ -9,6 +9,7 @@ A thin loop over named steps::
 Example::
 
     fumet-train --data-path data/kitti --split eigen_zhou --lsp http://127.0.0.1:8000 --out runs/fumet
+    fumet-train ... --lsp v2+http://triton:8000/lsp --out runs/fumet    # Triton / KServe / lsp-serve /v2
     torchrun --nproc_per_node 4 -m fumet.train --data-path ... --lsp lsp.onnx --out runs/fumet4
 
 Outputs in ``--out``: ``config.json`` (resolved; replay with ``--config``), ``train.log``
@@ -153,7 +154,7 @@ def load_car_heights(cfg: TrainConfig, dataset: TrainData, info: DistInfo) -> di
         token=cfg.lsp_token,
         **(
             {"batch_size": cfg.lsp_batch_size, "max_concurrency": cfg.lsp_concurrency}
-            if cfg.lsp.startswith("http")
+            if cfg.lsp.startswith(("http", "v2+http"))
             else {}
         ),
     )
@@ -882,7 +883,9 @@ HELP = {
     "data_path": "dataset root (KITTI raw / synthetic layout, or preprocessed Cityscapes)",
     "split": "split name: <data-path>/splits/NAME/{train,val,test}_files.txt (or a folder)",
     "out": "run folder: config.json, train.log, metrics.jsonl, last.pt",
-    "lsp": "car heights: LSP service URL, a local .onnx model, or 'npz' (official precomputed heights)",
+    "lsp": "car heights: LSP service URL (http://host:port), an Open Inference Protocol server "
+    "(v2+http://host:port/<model>: lsp-serve, Triton, KServe), a local .onnx model, or 'npz' "
+    "(official precomputed heights)",
     "dataset": "loader: kitti (also the synthetic sequences) or cityscapes",
     "mix": "more training sources read at the same size (mixed training), e.g. cityscapes:data/cs:cs_train",
     "width": "training width (px, multiple of 32)",

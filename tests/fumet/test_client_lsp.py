@@ -34,14 +34,17 @@ from fumet.lsp_client import (
     LSPRequestError,
     LSPUnavailableError,
     PredictionCache,
+    V2Client,
     collect_car_heights,
     crop_key,
     frame_car_crops,
+    make_predictor,
 )
 from lsp.preprocess import MIN_CROP_PX
 from service.testing import LiveServer
 
 INPUT_SIZE = 32
+PREDICT_ROUTES = ("predict_dims", "/infer")  # our API's predict route and the v2 protocol's infer
 pytestmark = pytest.mark.timeout(120)
 
 
@@ -55,7 +58,7 @@ class FaultInjector:
         self.fail_next: list[int | None] = []
 
     async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
-        if scope["type"] == "http" and scope["method"] == "POST" and scope["path"].endswith("predict_dims"):
+        if scope["type"] == "http" and scope["method"] == "POST" and scope["path"].endswith(PREDICT_ROUTES):
             self.predict_posts += 1
             status = self.fail_next.pop(0) if self.fail_next else None
             if status is not None:
@@ -216,7 +219,7 @@ def test_collect_car_heights_second_run_asks_nothing(
         np.testing.assert_array_equal(second[key], table[key])
 
 
-@pytest.mark.parametrize("source", ["url", "onnx"])
+@pytest.mark.parametrize("source", ["url", "v2", "onnx"])
 def test_trainer_heights_source(
     service: tuple[LiveServer, FaultInjector], onnx_model: Path, tmp_path: Path, source: str
 ) -> None:
@@ -228,7 +231,8 @@ def test_trainer_heights_source(
     live, app = service
     root = write_world(tmp_path / "world", sequences=1, frames=6, size=(160, 64))
     cfg = TrainConfig(data_path=str(root), split="synth", out=str(tmp_path / "run"), width=160, height=64,
-                      lsp=live.url if source == "url" else str(onnx_model), lsp_batch_size=8)  # fmt: skip
+                      lsp={"url": live.url, "v2": f"v2+{live.url}/lsp"}.get(source, str(onnx_model)),
+                      lsp_batch_size=8)  # fmt: skip
     info = DistInfo(0, 1, 0, torch.device("cpu"))
     ds = make_dataset(cfg, "train", None)
     stats = load_car_heights(cfg, ds, info)
@@ -273,7 +277,7 @@ class ModelSwitch:
                 await receive()  # lifespan.shutdown
             await send({"type": "lifespan.shutdown.complete"})
             return
-        if scope["type"] == "http" and scope["method"] == "POST" and scope["path"].endswith("predict_dims"):
+        if scope["type"] == "http" and scope["method"] == "POST" and scope["path"].endswith(PREDICT_ROUTES):
             if self.switch_after is not None and self.predict_posts >= self.switch_after:
                 self.active = 1
             self.predict_posts += 1
@@ -570,3 +574,78 @@ def test_retry_after_forms() -> None:
     in_ten = _retry_after_s(email.utils.formatdate(time.time() + 10, usegmt=True))
     assert in_ten is not None and 8.0 <= in_ten <= 10.0
     assert _retry_after_s(email.utils.formatdate(time.time() - 60, usegmt=True)) == 0.0
+
+
+# --- the Open Inference Protocol client (v2+http://host:port/<model>) ------------------------------
+
+
+def test_v2_client_matches_local_model_and_caches(
+    service: tuple[LiveServer, FaultInjector], onnx_model: Path, tmp_path: Path
+) -> None:
+    live, app = service
+    items = crops(10, seed=21)
+    local = LocalLSP(onnx_model)
+    client = make_predictor(f"v2+{live.url}/lsp", cache_dir=tmp_path, batch_size=4, max_concurrency=2)
+    assert isinstance(client, V2Client) and client.model_name == "lsp" and client.base_url == live.url
+    assert client.model_version == local.model_version  # the weights' hash, read from /v2/models/lsp
+    before = app.predict_posts
+    dims = client.predict(items)
+    assert app.predict_posts - before == math.ceil(10 / 4)
+    np.testing.assert_allclose(dims, local.predict(items), rtol=1e-5, atol=1e-5)
+    assert client.stats.predict_requests == 3 and client.stats.cache_misses == 10
+    # A second run on the same cache sends nothing; the /v1 client shares that cache (same keys).
+    again = V2Client.from_url(f"v2+{live.url}/lsp", cache_dir=tmp_path)
+    before = app.predict_posts
+    np.testing.assert_array_equal(again.predict(items), dims)
+    assert app.predict_posts == before and again.stats.predict_requests == 0 and again.stats.cache_hits == 10
+    v1 = LSPClient(live.url, cache_dir=tmp_path)
+    np.testing.assert_array_equal(v1.predict(items), dims)
+    assert app.predict_posts == before
+
+
+def test_v2_client_retries_5xx_and_reports_4xx(service: tuple[LiveServer, FaultInjector]) -> None:
+    live, app = service
+    client = V2Client(live.url, batch_size=8, backoff_s=0.01)
+    _ = client.model_version
+    app.fail_next = [503]
+    before = app.predict_posts
+    assert np.isfinite(client.predict(crops(3, seed=22))).all()
+    assert app.predict_posts - before == 2 and client.stats.retries == 1
+    greedy = V2Client(live.url, batch_size=9, backoff_s=0.01)  # the service takes 8 per request
+    before = app.predict_posts
+    with pytest.raises(LSPRequestError, match=r"HTTP 413: 9 crops exceed the limit of 8") as info:
+        greedy.predict(crops(9, seed=23))
+    assert app.predict_posts - before == 1 and greedy.stats.retries == 0
+    assert set(info.value.problem) == {"error"}
+    with pytest.raises(LSPRequestError, match=r"HTTP 404: unknown model 'heights'"):
+        _ = V2Client(live.url, model_name="heights", retries=0).model_version
+
+
+def test_v2_client_checks_the_version_of_every_answer(
+    two_models: tuple[LiveServer, ModelSwitch, Path, Path], tmp_path: Path
+) -> None:
+    live, switch, first_model, second_model = two_models
+    first, second = LocalLSP(first_model), LocalLSP(second_model)
+    client = V2Client(live.url, batch_size=2, max_concurrency=1, cache_dir=tmp_path)
+    assert client.model_version == first.model_version
+    switch.switch_after = 1
+    with pytest.raises(LSPModelChangedError) as info:
+        client.predict(crops(6, seed=24))
+    assert (info.value.expected, info.value.got) == (first.model_version, second.model_version)
+    assert switch.predict_posts == 2
+
+
+@pytest.mark.parametrize(
+    ("url", "message"),
+    [
+        ("v2+http://127.0.0.1:8000", "must end with the model name"),
+        ("v2+http://127.0.0.1:8000/", "must end with the model name"),
+        ("v3+http://127.0.0.1:8000/lsp", "--lsp must be"),
+    ],
+)
+def test_v2_url_spellings(url: str, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        make_predictor(url)
+    client = make_predictor("v2+https://lsp.example:8443/prefix/path/lsp-h")
+    assert isinstance(client, V2Client)
+    assert (client.base_url, client.model_name) == ("https://lsp.example:8443/prefix/path", "lsp-h")

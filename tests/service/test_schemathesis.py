@@ -13,6 +13,7 @@ import httpx
 import pytest
 import schemathesis
 from hypothesis import HealthCheck, given, settings
+from prometheus_client.parser import text_string_to_metric_families
 from schemathesis.checks import not_a_server_error
 
 from service.settings import Settings
@@ -37,6 +38,7 @@ def test_no_server_error_on_any_operation(fuzz_server) -> None:
     operations = [result.ok() for result in schema.get_all_operations()]
     paths = {op.path for op in operations}
     assert {"/predict_dims", "/v1/predict_dims", "/healthz", "/readyz", "/v1/model", "/metrics"} <= paths
+    assert {"/v2", "/v2/health/ready", "/v2/models/{name}", "/v2/models/{name}/infer"} <= paths
     for operation in operations:
 
         @settings(
@@ -50,10 +52,11 @@ def test_no_server_error_on_any_operation(fuzz_server) -> None:
     # The server's own books agree: many requests per route, none answered with a 5xx.
     metrics = httpx.get(fuzz_server.url + "/metrics").text
     counts: dict[tuple[str, str], float] = {}
-    for line in metrics.splitlines():
-        if line.startswith("lsp_http_requests_total{"):
-            labels = dict(kv.split("=", 1) for kv in line[line.index("{") + 1 : line.index("}")].split(","))
-            key = (labels["route"].strip('"'), labels["status"].strip('"'))
-            counts[key] = counts.get(key, 0.0) + float(line.rsplit(" ", 1)[1])
+    for family in text_string_to_metric_families(metrics):  # route labels hold braces: /v2/models/{name}
+        for sample in family.samples:
+            if sample.name == "lsp_http_requests_total":
+                key = (sample.labels["route"], sample.labels["status"])
+                counts[key] = counts.get(key, 0.0) + sample.value
     assert not [k for k in counts if k[1].startswith("5")], counts
-    assert sum(v for (route, _), v in counts.items() if route == "/predict_dims") >= MAX_EXAMPLES // 2, counts
+    for route in ("/predict_dims", "/v2/models/{name}/infer"):
+        assert sum(v for (r, _), v in counts.items() if r == route) >= MAX_EXAMPLES // 2, counts
