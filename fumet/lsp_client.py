@@ -13,7 +13,10 @@ caches answers on disk keyed by (sha256 of the crop's pixels and mask, model ver
 arrive, so a second run, or a retry after a failure, asks only for what is missing. Cache rows carry
 a checksum; damaged rows and files are detected, logged and recomputed (``PredictionCache``).
 ``predict`` works with or without a running event loop; ``apredict`` is its async form.
-``LocalLSP`` wraps ``lsp.runtime.SizePrior`` and shares the cache.
+``LocalLSP`` wraps ``lsp.runtime.SizePrior`` and shares the cache. ``V2Client`` (an ``LSPClient``:
+same batching, retries, version check and cache) speaks the Open Inference Protocol instead, to
+``lsp-serve``'s ``/v2``, Triton or KServe: it prepares the crops itself with ``lsp.preprocess`` and
+sends FP32 tensors. ``make_predictor`` picks one from a ``--lsp`` spelling.
 
 ``collect_car_heights`` is the pre-training pass: every car of the training frames, cut from the
 full-resolution image with its visible mask (the frame's ``segms`` resized nearest to image size),

@@ -45,3 +45,17 @@ def test_build_context_leaves_out_the_heavy_folders() -> None:
     for ignore in (ROOT / ".dockerignore", *(ROOT / "docker").glob("Dockerfile.*.dockerignore")):
         entries = {ln.strip() for ln in ignore.read_text().splitlines() if ln.strip() and ln[0] != "#"}
         assert {".venv", ".git", "runs", "build"} <= entries, ignore
+
+
+def test_kserve_manifest_serves_the_triton_repository_over_v2() -> None:
+    import yaml
+
+    from lsp.triton import DEFAULT_MODEL_NAME
+
+    manifest = yaml.safe_load((ROOT / "docker" / "kserve-inferenceservice.yaml").read_text())
+    assert (manifest["apiVersion"], manifest["kind"]) == ("serving.kserve.io/v1beta1", "InferenceService")
+    model = manifest["spec"]["predictor"]["model"]
+    assert model["protocolVersion"] == "v2" and model["runtime"] == "kserve-tritonserver"
+    assert model["modelFormat"]["name"] == "triton" and model["storageUri"]
+    text = (ROOT / "docker" / "kserve-inferenceservice.yaml").read_text()
+    assert f"--lsp v2+http://<ingress host>/{DEFAULT_MODEL_NAME}" in text  # the client spelling it documents
