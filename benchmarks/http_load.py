@@ -2,15 +2,19 @@
 
 ``concurrency`` clients each send a request, wait for its answer and send the next, until
 ``n_requests`` are done or ``duration_s`` has passed. Request bodies are encoded once beforehand so
-that the client spends its CPU on HTTP, not on PNG encoding.
+that the client spends its CPU on HTTP, not on PNG encoding. ``run_v2_load`` drives the Open
+Inference Protocol's ``infer`` instead, preparing each request's crops on the client (as the FUMET
+v2 client does), so that work is part of every request's time.
 """
 
 from __future__ import annotations
 
 import asyncio
 import io
+import json
 import time
 from collections import Counter
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -18,7 +22,7 @@ import httpx
 import numpy as np
 from PIL import Image
 
-from lsp.preprocess import Crop, as_image_and_mask
+from lsp.preprocess import Crop, CropSpec, as_image_and_mask, prepare_batch
 
 
 def encode_multipart_crops(crops: list[Crop]) -> list[tuple[str, tuple[str, bytes, str]]]:
@@ -77,19 +81,15 @@ class LoadResult:
 
 
 async def _run(
-    url: str,
-    body: bytes,
-    content_type: str,
+    send: Callable[[httpx.AsyncClient], Awaitable[bool]],
     crops_per_request: int,
     concurrency: int,
     n_requests: int | None,
     duration_s: float | None,
-    token: str | None,
 ) -> LoadResult:
+    """Closed loop: ``concurrency`` clients each await ``send`` (one request; True when answered in
+    full) again and again, until ``n_requests`` or ``duration_s``."""
     result = LoadResult()
-    headers = {"content-type": content_type}
-    if token:
-        headers["authorization"] = f"Bearer {token}"
     limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
     issued = 0
     start = time.perf_counter()
@@ -101,12 +101,15 @@ async def _run(
             issued += 1
             t0 = time.perf_counter()
             try:
-                resp = await c.post(url + "/predict_dims", content=body, headers=headers)
-                result.statuses[resp.status_code] += 1
-                ok = resp.status_code == 200 and len(resp.json()["predictions"]) == crops_per_request
+                ok = await send(c)
+            except _RefusedError as exc:
+                result.statuses[exc.status] += 1
+                ok = False
             except (httpx.HTTPError, ValueError, KeyError) as exc:
                 result.errors[type(exc).__name__] += 1
                 ok = False
+            else:
+                result.statuses[200] += 1  # send raises _RefusedError for any other status
             result.latencies_s.append(time.perf_counter() - t0)
             result.requests += 1
             if ok:
@@ -123,6 +126,12 @@ async def _run(
     return result
 
 
+class _RefusedError(Exception):
+    def __init__(self, status: int) -> None:
+        super().__init__(f"HTTP {status}")
+        self.status = status
+
+
 def run_load(
     url: str,
     crops: list[Crop],
@@ -136,7 +145,57 @@ def run_load(
     if n_requests is None and duration_s is None:
         raise ValueError("give n_requests or duration_s")
     body, ctype = build_request(crops)
-    return asyncio.run(_run(url, body, ctype, len(crops), concurrency, n_requests, duration_s, token))
+    headers = {"content-type": ctype, **({"authorization": f"Bearer {token}"} if token else {})}
+
+    async def send(c: httpx.AsyncClient) -> bool:
+        resp = await c.post(url + "/predict_dims", content=body, headers=headers)
+        if resp.status_code != 200:
+            raise _RefusedError(resp.status_code)
+        return len(resp.json()["predictions"]) == len(crops)
+
+    return asyncio.run(_run(send, len(crops), concurrency, n_requests, duration_s))
+
+
+def run_v2_load(
+    url: str,
+    crops: list[Crop],
+    spec: CropSpec,
+    *,
+    concurrency: int,
+    n_requests: int | None = None,
+    duration_s: float | None = None,
+    model: str = "lsp",
+) -> LoadResult:
+    """Closed-loop load on ``POST /v2/models/<model>/infer`` with client-side preprocessing: each
+    request prepares its ``crops`` with ``lsp.preprocess`` (in a worker thread, timed with the request)
+    and sends the FP32 tensor [n, 3, S, S] as binary data, as ``fumet.lsp_client.V2Client`` does."""
+    if n_requests is None and duration_s is None:
+        raise ValueError("give n_requests or duration_s")
+    n = len(crops)
+    out_name = "dims_m"
+
+    async def send(c: httpx.AsyncClient) -> bool:
+        batch = await asyncio.to_thread(prepare_batch, crops, spec)
+        raw = batch.astype("<f4", copy=False).tobytes()
+        tensor = {"name": "crops", "shape": list(batch.shape), "datatype": "FP32"}
+        header = json.dumps(
+            {
+                "inputs": [{**tensor, "parameters": {"binary_data_size": len(raw)}}],
+                "outputs": [{"name": out_name, "parameters": {"binary_data": True}}],
+            }
+        ).encode()
+        headers = {
+            "Inference-Header-Content-Length": str(len(header)),
+            "content-type": "application/octet-stream",
+        }
+        resp = await c.post(f"{url}/v2/models/{model}/infer", content=header + raw, headers=headers)
+        if resp.status_code != 200:
+            raise _RefusedError(resp.status_code)
+        split = int(resp.headers["Inference-Header-Content-Length"])
+        outputs = json.loads(resp.content[:split])["outputs"]
+        return outputs[0]["name"] == out_name and outputs[0]["shape"][0] == n
+
+    return asyncio.run(_run(send, n, concurrency, n_requests, duration_s))
 
 
 def rss_mb(pid: int) -> float:

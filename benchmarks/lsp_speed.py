@@ -10,6 +10,9 @@
    ``--crops-per-request`` RGBA PNG crops per multipart request (closed loop). Reported as images/s, p50
    and p99 latency, and as a ratio to in-process ONNX Runtime at its best batch (network only: the
    service also decodes and prepares every crop, and shares the cores with the clients).
+3. The same server, model and clients on the Open Inference Protocol (``POST /v2/models/lsp/infer``):
+   the clients prepare the crops (``lsp.preprocess``) and send FP32 tensors, as the FUMET v2 client
+   does: images/s, p50, p99 beside ``/predict_dims``.
 
 Writes ``reports/lsp_speed.md`` and ``.json`` and prints the markdown.
 """
@@ -29,7 +32,7 @@ import numpy as np
 import torch
 
 from benchmarks.common import LspService, machine_description, md_table, write_report
-from benchmarks.http_load import run_load
+from benchmarks.http_load import run_load, run_v2_load
 from lsp.cli import HelpFormatter, configure_logging
 from lsp.export import crops_from_kitti_frame, export_onnx, random_masked_crops
 from lsp.model import create_model, load_checkpoint
@@ -116,7 +119,22 @@ def parse_batch_stats(metrics: str) -> dict[str, float]:
     return {"batches": count, "mean_batch": values.get("lsp_batch_size_sum", 0.0) / count if count else 0.0}
 
 
-def service_speed(fp32: Path, crops: list[Crop], args: argparse.Namespace, workdir: Path) -> dict[str, Any]:
+def _measured(before: dict[str, float], after: dict[str, float], summary: dict[str, Any]) -> dict[str, Any]:
+    """``summary`` with the mean batch the server ran between two ``parse_batch_stats`` readings."""
+    batches = after["batches"] - before["batches"]
+    summary["mean_batch"] = (
+        (after["mean_batch"] * after["batches"] - before["mean_batch"] * before["batches"]) / batches
+        if batches
+        else 0.0
+    )
+    return summary
+
+
+def service_speed(
+    fp32: Path, crops: list[Crop], args: argparse.Namespace, workdir: Path
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(``/predict_dims`` with server-side decoding, v2 ``infer`` with client-side preprocessing): the
+    same server, model and clients, one after the other."""
     extra = [
         "--max-batch",
         str(args.max_batch),
@@ -129,19 +147,18 @@ def service_speed(fp32: Path, crops: list[Crop], args: argparse.Namespace, workd
     if args.service_threads:
         extra += ["--threads", str(args.service_threads)]
     request_crops = crops[: args.crops_per_request]
+    spec = SizePrior(fp32).spec
     with LspService(fp32, workdir / "serve.log", extra_args=extra) as svc:
         run_load(svc.url, request_crops, concurrency=args.clients, duration_s=args.warmup_seconds)
         before = parse_batch_stats(svc.metrics_text())
         result = run_load(svc.url, request_crops, concurrency=args.clients, duration_s=args.service_seconds)
         after = parse_batch_stats(svc.metrics_text())
-    batches = after["batches"] - before["batches"]
-    summary = result.summary()
-    summary["mean_batch"] = (
-        (after["mean_batch"] * after["batches"] - before["mean_batch"] * before["batches"]) / batches
-        if batches
-        else 0.0
-    )
-    return summary
+        v1 = _measured(before, after, result.summary())
+        v2_result = run_v2_load(
+            svc.url, request_crops, spec, concurrency=args.clients, duration_s=args.service_seconds
+        )
+        v2 = _measured(after, parse_batch_stats(svc.metrics_text()), v2_result.summary())
+    return v1, v2
 
 
 def render(data: dict[str, Any]) -> str:
@@ -193,6 +210,37 @@ def render(data: dict[str, Any]) -> str:
         f"Target ratio >= 0.8: {'reached' if data['ratio'] >= 0.8 else 'not reached'} ({data['ratio']:.3f}).",
         "",
     ]
+    v2 = data.get("service_v2")
+    if v2:
+        lines += [
+            "## Open Inference Protocol: client-side preprocessing",
+            "",
+            f"Right after, the same server and clients on `POST /v2/models/lsp/infer`: each request's "
+            f"crops prepared by the client (`lsp.preprocess`, timed with the request) and sent as a binary "
+            f"FP32 tensor, {v2['elapsed_s']:.0f} s, {v2['requests']} requests, {v2['failures']} failed.",
+            "",
+            md_table(
+                ["path", "images/s", "p50 ms", "p99 ms", "mean batch"],
+                [
+                    [
+                        "/predict_dims (server decodes PNG)",
+                        svc["crops_per_s"],
+                        svc["p50_ms"],
+                        svc["p99_ms"],
+                        svc["mean_batch"],
+                    ],
+                    [
+                        "v2 infer (client prepares FP32)",
+                        v2["crops_per_s"],
+                        v2["p50_ms"],
+                        v2["p99_ms"],
+                        v2["mean_batch"],
+                    ],
+                ],
+                ".2f",
+            ),
+            "",
+        ]
     return "\n".join(lines)
 
 
@@ -236,7 +284,7 @@ def main(argv: list[str] | None = None) -> int:
         network = network_speed(ckpt, fp32, int8, crops, args.batches, args.threads, args.seconds)
         best_batch = max(network["ONNX Runtime fp32"], key=network["ONNX Runtime fp32"].get)
         load_before = os.getloadavg()[0]
-        service = service_speed(fp32, crops, args, work)
+        service, service_v2 = service_speed(fp32, crops, args, work)
         load_during = os.getloadavg()[0]
         # The machine is shared: measure the in-process baseline again right after the service run
         # and compare against the mean of both, so a change of background load hits both sides.
@@ -265,6 +313,7 @@ def main(argv: list[str] | None = None) -> int:
             "crops_per_request": args.crops_per_request,
         },
         "service": service,
+        "service_v2": service_v2,
         "inprocess_best": round(best, 2),
         "inprocess_best_before_after": [round(best_before, 2), round(again, 2)],
         "load_average_1min": {

@@ -202,3 +202,28 @@ def test_token_and_readiness_answer_v2_errors(serve, prior) -> None:
     assert httpx.get(live.url + "/v2/models/heights", headers=auth).json()["name"] == "heights"
     assert httpx.get(live.url + "/v2/models/lsp", headers=auth).status_code == 404
     assert httpx.get(live.url + "/v2/health/ready").json() == {"ready": True}  # open, like /readyz
+
+
+def test_benchmark_load_generators_drive_both_paths(v2_server, prior, kitti_crops) -> None:
+    from benchmarks.http_load import run_load, run_v2_load
+
+    v2 = run_v2_load(v2_server.url, kitti_crops[:2], prior.spec, concurrency=2, n_requests=4)
+    v1 = run_load(v2_server.url, kitti_crops[:2], concurrency=2, n_requests=4)
+    for result in (v1, v2):
+        assert (result.requests, result.failures, result.crops) == (4, 0, 8) and result.statuses[200] == 4
+    refused = run_v2_load(
+        v2_server.url, kitti_crops[:2], prior.spec, concurrency=1, n_requests=2, model="nope"
+    )
+    assert refused.failures == 2 and refused.statuses[404] == 2
+
+
+def test_model_name_setting_env_and_flag() -> None:
+    from service.main import build_parser
+
+    assert Settings().model_name == "lsp"
+    assert Settings.from_env({"LSP_MODEL_NAME": "heights"}).model_name == "heights"
+    args = build_parser().parse_args(["--model-name", "cars"])
+    assert Settings.from_env({"LSP_MODEL_NAME": "heights"}, **vars(args)).model_name == "cars"
+    with pytest.raises(ValueError, match="LSP_MODEL_NAME / --model-name") as exc:
+        Settings.from_env({"LSP_MODEL_NAME": "a/b"})
+    assert "\n" not in str(exc.value)
