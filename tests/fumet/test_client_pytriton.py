@@ -9,7 +9,9 @@
 Without it (no ``LSP_PYTRITON_PYTHON`` and no ``pytriton`` in this Python) the test is skipped. The
 server is ``pytriton_lsp.py`` beside this file: Triton's own server binary and HTTP front end,
 serving the exported model through the Python backend (the wheel has no ONNX Runtime backend), with
-the names, shapes and metadata parameters of ``lsp-export --triton-repo``'s ``config.pbtxt``.
+the names, shapes and metadata parameters of ``lsp-export --triton-repo``'s ``config.pbtxt``. The
+wheel's ``tritonserver`` binary is also pointed at the written repository itself: it reads the config
+and stops only at the missing ONNX Runtime backend (a full Triton loads it).
 """
 
 from __future__ import annotations
@@ -167,3 +169,61 @@ def test_triton_serves_what_the_repository_declares(triton: str, tiny_onnx: Path
     ]
     params = {k: v["string_value"] for k, v in served["parameters"].items()}
     assert {k: v.string_value for k, v in ours.parameters.items()}.items() <= params.items()
+
+
+def test_triton_reads_the_written_repository(pytriton_exe: str, tiny_onnx: Path, tmp_path: Path) -> None:
+    """Triton's own server (the wheel's binary) reads ``--triton-repo``'s config.pbtxt; loading then
+    needs the ONNX Runtime backend, which the PyTriton wheel lacks (READY where a full Triton runs it).
+    A config Triton cannot read is reported as such: the check can fail."""
+    from lsp.triton import write_triton_repository
+
+    server_dir = (
+        Path(
+            subprocess.run(
+                [
+                    pytriton_exe,
+                    "-c",
+                    "import pathlib, pytriton; print(pathlib.Path(pytriton.__file__).parent)",
+                ],
+                capture_output=True,
+                text=True,
+                timeout=60,
+                check=True,
+            ).stdout.strip()
+        )
+        / "tritonserver"
+    )
+    repo = tmp_path / "repo"
+    model_dir = write_triton_repository(tiny_onnx, repo, instances=("cpu",))
+    broken = write_triton_repository(tiny_onnx, repo, "broken", instances=("cpu",)) / "config.pbtxt"
+    broken.write_text(broken.read_text().replace("max_batch_size:", "max_batch_sizes:"))
+    http_port, grpc_port, metrics_port = free_ports(3)
+    cmd = [str(server_dir / "bin" / "tritonserver"), f"--model-repository={repo}",
+           f"--backend-directory={server_dir / 'backends'}", f"--http-port={http_port}",
+           f"--grpc-port={grpc_port}", f"--metrics-port={metrics_port}", "--exit-on-error=false"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    url = f"http://127.0.0.1:{http_port}"
+    try:
+        deadline = time.monotonic() + 90
+        while True:
+            try:
+                if httpx.get(f"{url}/v2/health/live", timeout=2).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            if proc.poll() is not None or time.monotonic() > deadline:
+                pytest.fail(f"tritonserver did not start: {proc.stdout.read() if proc.stdout else ''}")
+            time.sleep(0.5)
+        index = {m["name"]: m for m in httpx.post(f"{url}/v2/repository/index", timeout=30).json()}
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=30)
+    lsp = index[model_dir.name]
+    assert lsp.get("state") == "READY" or (
+        "unable to find backend library for backend 'onnxruntime'" in lsp.get("reason", "")
+    ), lsp
+    assert "state" not in index["broken"], index["broken"]  # its config could not be read at all
