@@ -154,9 +154,7 @@ async def server_metadata() -> V2ServerMetadata:
     return V2ServerMetadata(name=SERVER_NAME, version=SERVER_VERSION, extensions=EXTENSIONS)
 
 
-async def model_metadata(
-    request: Request, name: str, version: str | None = None, settings: Settings = Depends(get_settings)
-) -> V2ModelMetadata:
+def _metadata(request: Request, name: str, version: str | None, settings: Settings) -> V2ModelMetadata:
     predictor = check_model(request, name, version)
     side = predictor.spec.input_size
     return V2ModelMetadata(
@@ -169,7 +167,24 @@ async def model_metadata(
     )
 
 
-async def model_ready(request: Request, name: str, version: str | None = None) -> V2ModelReady:
+async def model_metadata(
+    request: Request, name: str, settings: Settings = Depends(get_settings)
+) -> V2ModelMetadata:
+    return _metadata(request, name, None, settings)
+
+
+async def model_metadata_version(
+    request: Request, name: str, version: str, settings: Settings = Depends(get_settings)
+) -> V2ModelMetadata:
+    return _metadata(request, name, version, settings)
+
+
+async def model_ready(request: Request, name: str) -> V2ModelReady:
+    check_model(request, name, None)
+    return V2ModelReady(name=name, ready=True)
+
+
+async def model_ready_version(request: Request, name: str, version: str) -> V2ModelReady:
     check_model(request, name, version)
     return V2ModelReady(name=name, ready=True)
 
@@ -353,12 +368,34 @@ def _response(req: V2InferRequest, name: str, predictor: Predictor, dims_m: np.n
 async def infer(
     request: Request,
     name: str,
-    version: str | None = None,
     settings: Settings = Depends(get_settings),
     batcher: DynamicBatcher = Depends(get_batcher),
     metrics: ServiceMetrics = Depends(get_metrics),
 ) -> Response:
     """``dims_m`` FP32 [N, D] (metres) of the crops of one inference request, in order."""
+    return await _infer(request, name, None, settings, batcher, metrics)
+
+
+async def infer_version(
+    request: Request,
+    name: str,
+    version: str,
+    settings: Settings = Depends(get_settings),
+    batcher: DynamicBatcher = Depends(get_batcher),
+    metrics: ServiceMetrics = Depends(get_metrics),
+) -> Response:
+    """``infer`` on a named version (the weights' hash)."""
+    return await _infer(request, name, version, settings, batcher, metrics)
+
+
+async def _infer(
+    request: Request,
+    name: str,
+    version: str | None,
+    settings: Settings,
+    batcher: DynamicBatcher,
+    metrics: ServiceMetrics,
+) -> Response:
     predictor = check_model(request, name, version)
     try:
         body = await read_body(
@@ -388,10 +425,14 @@ async def infer(
 
 
 _AUTH = [Depends(require_token)]
-for _suffix, _op in (("", ""), ("/versions/{version}", "_version")):
+_ROUTES = (
+    ("", "", model_metadata, model_ready, infer),
+    ("/versions/{version}", "_version", model_metadata_version, model_ready_version, infer_version),
+)
+for _suffix, _op, _metadata_route, _ready_route, _infer_route in _ROUTES:
     router.add_api_route(
         "/v2/models/{name}" + _suffix,
-        model_metadata,
+        _metadata_route,
         methods=["GET"],
         name=f"v2_model_metadata{_op}",
         operation_id=f"v2_model_metadata{_op}",
@@ -402,7 +443,7 @@ for _suffix, _op in (("", ""), ("/versions/{version}", "_version")):
     )
     router.add_api_route(
         "/v2/models/{name}" + _suffix + "/ready",
-        model_ready,
+        _ready_route,
         methods=["GET"],
         name=f"v2_model_ready{_op}",
         operation_id=f"v2_model_ready{_op}",
@@ -413,7 +454,7 @@ for _suffix, _op in (("", ""), ("/versions/{version}", "_version")):
     )
     router.add_api_route(
         "/v2/models/{name}" + _suffix + "/infer",
-        infer,
+        _infer_route,
         methods=["POST"],
         name=f"v2_infer{_op}",
         operation_id=f"v2_infer{_op}",
