@@ -37,7 +37,7 @@ from fastapi.responses import JSONResponse, Response
 from pydantic import ValidationError
 
 from lsp.runtime import INPUT_NAME, OUTPUT_NAME
-from service.admission import ClientDisconnectedError, DecodeGate, until_disconnect
+from service.admission import ClientDisconnectedError, until_disconnect
 from service.batcher import DynamicBatcher, QueueFullError
 from service.decoding import RawItem
 from service.dependencies import get_batcher, get_metrics, get_predictor, get_settings, require_token
@@ -341,11 +341,7 @@ async def _batch(
         if len(masks) != len(images):
             raise _bad(f"{len(masks)} masks for {len(images)} images")
     items = [RawItem(img, mask, str(i)) for i, (img, mask) in enumerate(zip(images, masks, strict=True))]
-    gate: DecodeGate = request.app.state.decode_gate
-    if gate.full:
-        request.app.state.metrics.queue_full.inc()
-        raise busy(settings, f"{gate.admitted} requests are decoding or waiting to; try again later")
-    return await decode_items(request, items, predictor)
+    return await decode_items(request, items, predictor)  # header checks, then the decode gate (503)
 
 
 def _response(req: V2InferRequest, name: str, predictor: Predictor, dims_m: np.ndarray) -> Response:

@@ -3,6 +3,7 @@ client against a real uvicorn server, plus its error answers (status and ``{"err
 
 from __future__ import annotations
 
+import base64
 import io
 import json
 from collections.abc import Iterator
@@ -232,3 +233,46 @@ def test_model_name_setting_env_and_flag() -> None:
     with pytest.raises(ValueError, match="LSP_MODEL_NAME / --model-name") as exc:
         Settings.from_env({"LSP_MODEL_NAME": "a/b"})
     assert "\n" not in str(exc.value)
+
+
+def test_full_decode_queue_refuses_encoded_images_but_not_fp32_crops(
+    serve, prior, kitti_crops, monkeypatch
+) -> None:
+    """Encoded images go through the service's decode gate (503 + Retry-After when it is full);
+    prepared FP32 crops need no decoding and still go straight to the batcher."""
+    import threading
+    import time
+
+    from service import decoding
+
+    real = decoding.decode_opened
+
+    def slow(*args: object) -> object:
+        time.sleep(1.5)
+        return real(*args)
+
+    monkeypatch.setattr(decoding, "decode_opened", slow)
+    live = serve(Settings(threads=1, decode_queue=1, decode_threads=1, retry_after_s=2), prior)
+    host = live.url.removeprefix("http://")
+    images = [rgba_png(kitti_crops[0])]
+    first: dict[str, object] = {}
+
+    def decode_one() -> None:
+        c = httpclient.InferenceServerClient(host, network_timeout=30)
+        first["dims"] = c.infer("lsp", [bytes_input("images", images)]).as_numpy("dims_m")
+
+    thread = threading.Thread(target=decode_one)
+    thread.start()
+    time.sleep(0.4)  # the first request is inside the (slow) decode
+    body = {"inputs": [{"name": "images", "shape": [1], "datatype": "BYTES",
+                        "data": [base64.b64encode(images[0]).decode()]}]}  # fmt: skip
+    refused = httpx.post(live.url + "/v2/models/lsp/infer", json=body, timeout=30)
+    assert refused.status_code == 503 and refused.headers["retry-after"] == "2", refused.text
+    assert "decoding or waiting" in refused.json()["error"]
+    client = httpclient.InferenceServerClient(host, network_timeout=30)
+    batch = prepare_batch(kitti_crops[:1], prior.spec)
+    np.testing.assert_allclose(
+        client.infer("lsp", [fp32_input(batch)]).as_numpy("dims_m"), prior.predict_prepared(batch), atol=1e-5
+    )
+    thread.join(30)
+    np.testing.assert_allclose(first["dims"], prior.predict(kitti_crops[:1]), atol=1e-5)
