@@ -85,11 +85,11 @@ def _predictions(
     ]
 
 
-def _busy(settings: Settings, detail: str) -> ProblemError:
+def busy(settings: Settings, detail: str) -> ProblemError:
     return ProblemError(503, "queue-full", detail, headers={"Retry-After": str(settings.retry_after_s)})
 
 
-async def _decode(
+async def decode_items(
     request: Request, items: list[RawItem], predictor: Predictor
 ) -> tuple[np.ndarray, list[str]]:
     """Headers checked in a worker thread (413/415/422 without decoding a pixel), then the pixels
@@ -100,14 +100,14 @@ async def _decode(
     opened, errors = await asyncio.to_thread(open_all, items, limits)
     gate: DecodeGate = request.app.state.decode_gate
     if not gate.try_acquire():
-        raise _busy(settings, f"{gate.admitted} requests are decoding or waiting to; try again later")
+        raise busy(settings, f"{gate.admitted} requests are decoding or waiting to; try again later")
     try:
         batch = await decode_request(
             opened, errors, predictor.spec, request.app.state.decoder, request.receive, gate.release
         )
         return batch, [o.mask_source for o in opened if o is not None]
     except PoolClosedError:
-        raise _busy(settings, "the service is shutting down") from None
+        raise busy(settings, "the service is shutting down") from None
 
 
 async def predict_dims(
@@ -121,7 +121,7 @@ async def predict_dims(
     gate: DecodeGate = request.app.state.decode_gate
     if gate.full:  # refuse before reading the body: overload costs next to nothing
         metrics.queue_full.inc()
-        raise _busy(settings, f"{gate.admitted} requests are decoding or waiting to; try again later")
+        raise busy(settings, f"{gate.admitted} requests are decoding or waiting to; try again later")
     try:
         return await _answer(request, settings, predictor, batcher, metrics)
     finally:  # the body's bytes leave memory with the request
@@ -137,7 +137,7 @@ async def _answer(
 ) -> Response:
     try:
         items = await parse_items(request, settings.max_items, settings.max_bytes, settings.body_timeout_s)
-        batch, mask_sources = await _decode(request, items, predictor)
+        batch, mask_sources = await decode_items(request, items, predictor)
         dims_m = await until_disconnect(request.receive, batcher.submit(batch))
     except ProblemError as exc:
         if exc.kind == "queue-full":
@@ -147,7 +147,7 @@ async def _answer(
         raise
     except QueueFullError as exc:
         metrics.queue_full.inc()
-        raise _busy(settings, str(exc)) from exc
+        raise busy(settings, str(exc)) from exc
     except ClientDisconnectedError:
         metrics.disconnected.inc()
         return Response(status_code=499)  # nginx's "client closed request": nobody reads it
