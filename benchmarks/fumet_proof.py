@@ -216,12 +216,7 @@ def train_argv(
     # --disable_road_masking the pose warm-up of this route diverged (see the README), and this
     # way the two runs differ in the FUMET terms alone.
     argv.append("--road-masking")
-    if fumet:
-        # The Silhouette Projector measured from the road plane: with the official form the
-        # proof's H* drifted 41-57 % low (cars placed too far against their road inflate their
-        # silhouettes, H* falls, L_cam shrinks the road, and so on); see the README.
-        argv += ["--silhouette", "top"]
-    else:
+    if not fumet:
         argv += ["--alpha", "0", "--beta", "0"]  # plain Monodepth2 losses
     return argv
 
@@ -561,9 +556,7 @@ def render_markdown(r: dict[str, Any]) -> str:
         f"{tr['epochs']} epochs, batch {tr['batch_size']}, lr {tr['lr']:g} (x{tr['lr_gamma']:g} after "
         f"epoch {tr['lr_step_epochs']}), pose lr x{tr['pose_lr_scale']:g}, the first "
         f"{tr['freeze_depth_epochs']} epoch(s) training the pose only, tau_mid {tr['tau_mid']}, twice from "
-        f"the same initialisation and seed; FUMET with `--silhouette top` (the Silhouette Projector "
-        "measured from the road plane; the official form is the ablation `official_silhouette`). "
-        f"LSP `{r['lsp_model']}` over HTTP.",
+        f"the same initialisation and seed. LSP `{r['lsp_model']}` over HTTP.",
         "",
         "## Learned camera heights (FUMET)",
         "",
@@ -622,7 +615,7 @@ ABLATIONS: dict[str, tuple[str, list[str]]] = {
     "aux_cars": ("L_aux averaged over cars only (ours)", ["--aux-normalisation", "cars"]),
     "first_update_0": ("first epoch's samples kept in H* (ours)", ["--first-update-epoch", "0"]),
     "official_road": ("road pixels never auto-masked (official)", ["--no-road-masking"]),
-    "official_silhouette": ("official Silhouette Projector, max - min(0, min)", ["--silhouette", "official"]),
+    "top_silhouette": ("Silhouette Projector from the road plane (ours; diverged)", ["--silhouette", "top"]),
 }
 
 
