@@ -63,7 +63,7 @@ def test_pretrain_writes_weights_that_fumet_train_loads(world: Path, tmp_path: P
     # Resume continues the step count; a missing checkpoint is a one-line error.
     assert pretrain_main([*argv, "--steps", "4", "--batch-size", "2", "--resume"]) == 0
     assert torch.load(out / "last.pt", weights_only=False)["step"] == 4
-    with pytest.raises(SystemExit, match="no checkpoint"):
+    with pytest.raises(SystemExit, match=r"last\.pt: no such file"):
         pretrain_main([*argv, "--out", str(tmp_path / "none"), "--resume"])
 
 

@@ -130,7 +130,8 @@ def test_torchrun_two_processes_gloo(train_dvm, tmp_path) -> None:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "NO_ALBUMENTATIONS_UPDATE": "1", "HF_HUB_OFFLINE": "1"}
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert sorted(p.name for p in out.iterdir()) == ["best.pt", "config.json", "last.pt", "metrics.jsonl"]
+    names = sorted(p.name for p in out.iterdir())
+    assert names == ["best.pt", "config.json", "last.pt", "metrics.jsonl", "tb"]
     lines = (out / "metrics.jsonl").read_text().splitlines()
     assert len(lines) == 1
     row = json.loads(lines[0])
