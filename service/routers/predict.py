@@ -9,6 +9,8 @@ batcher's thread, and the event loop only moves bytes.
 from __future__ import annotations
 
 import asyncio
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import numpy as np
 from fastapi import APIRouter, Depends, Request
@@ -89,6 +91,22 @@ def busy(settings: Settings, detail: str) -> ProblemError:
     return ProblemError(503, "queue-full", detail, headers={"Retry-After": str(settings.retry_after_s)})
 
 
+@contextmanager
+def refusals_counted(metrics: ServiceMetrics, settings: Settings) -> Iterator[None]:
+    """Count a request's refusals (queue full, refused items) and answer a full batch queue with 503."""
+    try:
+        yield
+    except ProblemError as exc:
+        if exc.kind == "queue-full":
+            metrics.queue_full.inc()
+        for e in exc.errors:
+            metrics.refused_items.labels(getattr(e, "reason", "invalid_request")).inc()
+        raise
+    except QueueFullError as exc:
+        metrics.queue_full.inc()
+        raise busy(settings, str(exc)) from exc
+
+
 async def decode_items(
     request: Request, items: list[RawItem], predictor: Predictor
 ) -> tuple[np.ndarray, list[str]]:
@@ -136,18 +154,12 @@ async def _answer(
     metrics: ServiceMetrics,
 ) -> Response:
     try:
-        items = await parse_items(request, settings.max_items, settings.max_bytes, settings.body_timeout_s)
-        batch, mask_sources = await decode_items(request, items, predictor)
-        dims_m = await until_disconnect(request.receive, batcher.submit(batch))
-    except ProblemError as exc:
-        if exc.kind == "queue-full":
-            metrics.queue_full.inc()
-        for e in exc.errors:
-            metrics.refused_items.labels(getattr(e, "reason", "invalid_request")).inc()
-        raise
-    except QueueFullError as exc:
-        metrics.queue_full.inc()
-        raise busy(settings, str(exc)) from exc
+        with refusals_counted(metrics, settings):
+            items = await parse_items(
+                request, settings.max_items, settings.max_bytes, settings.body_timeout_s
+            )
+            batch, mask_sources = await decode_items(request, items, predictor)
+            dims_m = await until_disconnect(request.receive, batcher.submit(batch))
     except ClientDisconnectedError:
         metrics.disconnected.inc()
         return Response(status_code=499)  # nginx's "client closed request": nobody reads it

@@ -38,14 +38,14 @@ from pydantic import ValidationError
 
 from lsp.runtime import INPUT_NAME, OUTPUT_NAME
 from service.admission import ClientDisconnectedError, until_disconnect
-from service.batcher import DynamicBatcher, QueueFullError
+from service.batcher import DynamicBatcher
 from service.decoding import RawItem
 from service.dependencies import get_batcher, get_metrics, get_predictor, get_settings, require_token
 from service.errors import ProblemError
 from service.metrics import ServiceMetrics
 from service.parsing import JSON_IN_THREAD_BYTES, read_body
 from service.predictor import Predictor
-from service.routers.predict import busy, decode_items
+from service.routers.predict import decode_items, refusals_counted
 from service.settings import Settings
 from service.v2_schemas import (
     V2Error,
@@ -395,23 +395,15 @@ async def _infer(
 ) -> Response:
     predictor = check_model(request, name, version)
     try:
-        body = await read_body(
-            request, max_body_bytes(settings, predictor.spec.input_size), settings.body_timeout_s
-        )
-        req, parts = await _parse(body, request.headers.get(HEADER_LENGTH))
-        del body
-        _binary_output(req)  # refuse an unknown output before any work
-        batch = await _batch(request, req, parts, predictor)
-        dims_m = await until_disconnect(request.receive, batcher.submit(batch))
-    except ProblemError as exc:
-        if exc.kind == "queue-full":
-            metrics.queue_full.inc()
-        for e in exc.errors:
-            metrics.refused_items.labels(getattr(e, "reason", "invalid_request")).inc()
-        raise
-    except QueueFullError as exc:
-        metrics.queue_full.inc()
-        raise busy(settings, str(exc)) from exc
+        with refusals_counted(metrics, settings):
+            body = await read_body(
+                request, max_body_bytes(settings, predictor.spec.input_size), settings.body_timeout_s
+            )
+            req, parts = await _parse(body, request.headers.get(HEADER_LENGTH))
+            del body
+            _binary_output(req)  # refuse an unknown output before any work
+            batch = await _batch(request, req, parts, predictor)
+            dims_m = await until_disconnect(request.receive, batcher.submit(batch))
     except ClientDisconnectedError:
         metrics.disconnected.inc()
         return Response(status_code=499)
