@@ -76,7 +76,7 @@ from fumet.lsp_client import (
 )
 from fumet.networks import DepthNet, PoseNet, create_depth_net, create_pose_net, disp_to_depth
 from fumet.scale import CameraHeightBank, FrameSamples, all_gather_samples, compute_frame_samples
-from lsp.cli import HelpFormatter
+from lsp.cli import HelpFormatter, add_run_folder_args, tensorboard_writer
 from lsp.utils.distributed import DistInfo, barrier, init_distributed, shutdown
 from lsp.utils.state import (
     atomic_save,
@@ -654,16 +654,9 @@ def diagnostics_dataset(cfg: TrainConfig) -> MonoFrameDataset | None:
     return dataset
 
 
-def tensorboard_writer(cfg: TrainConfig, out: Path) -> Any:
+def run_tensorboard_writer(cfg: TrainConfig, out: Path) -> Any:
     """A ``SummaryWriter`` on ``<out>/tb`` when asked for and tensorboard is installed, else None."""
-    if not cfg.tensorboard:
-        return None
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except ImportError:
-        log.info("tensorboard is not installed: no event files (pip install tensorboard)")
-        return None
-    return SummaryWriter(str(out / "tb"))
+    return tensorboard_writer(out / "tb") if cfg.tensorboard else None
 
 
 def log_epoch_scalars(writer: Any, record: dict[str, Any]) -> None:
@@ -852,7 +845,7 @@ def train(cfg: TrainConfig, resume: str | bool | None = None, overwrite: bool = 
 
     metrics_path = out / "metrics.jsonl"
     diag_data = diagnostics_dataset(cfg) if info.is_main else None
-    writer = tensorboard_writer(cfg, out) if info.is_main else None
+    writer = run_tensorboard_writer(cfg, out) if info.is_main else None
     while state.epoch < cfg.epochs:
         t0 = time.perf_counter()
         stats = reduce_stats(train_one_epoch(state, loader, sampler), info)
@@ -1009,15 +1002,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--config", type=Path, default=None, help="replay a saved config.json (flags override)"
     )
-    parser.add_argument(
-        "--resume",
-        nargs="?",
-        const="auto",
-        default=None,
-        metavar="CHECKPOINT|auto",
-        help="continue exactly from a last.pt (auto, or the flag alone: <out>/last.pt)",
-    )
-    parser.add_argument("--overwrite", action="store_true", help="replace a run already in --out")
+    add_run_folder_args(parser)
     return parser
 
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import logging
+from pathlib import Path
+from typing import Any
 
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 
@@ -29,3 +31,29 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
         if isinstance(action, argparse._StoreTrueAction | argparse._StoreFalseAction):
             return text
         return super()._get_help_string(action)
+
+
+def add_run_folder_args(parser: argparse.ArgumentParser) -> None:
+    """``--resume [CHECKPOINT|auto]`` and ``--overwrite``, with the meaning both trainers share
+    (see :func:`lsp.utils.state.resolve_resume` and :func:`lsp.utils.state.prepare_run_folder`)."""
+    parser.add_argument(
+        "--resume",
+        nargs="?",
+        const="auto",
+        default=None,
+        metavar="CHECKPOINT|auto",
+        help="continue exactly from a last.pt/best.pt (auto, or the flag alone: <out>/last.pt)",
+    )
+    parser.add_argument("--overwrite", action="store_true", help="replace a run already in --out")
+
+
+def tensorboard_writer(folder: Path) -> Any:
+    """A ``SummaryWriter`` on ``folder``, or None (with a log line) when tensorboard is missing."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        logging.getLogger(__name__).info(
+            "tensorboard is not installed: no event files (pip install tensorboard)"
+        )
+        return None
+    return SummaryWriter(str(folder))

@@ -42,7 +42,7 @@ from torch.utils.data import DataLoader, DistributedSampler, Sampler
 from tqdm import tqdm
 
 from lsp.augment import AugmentConfig, build_augmentations
-from lsp.cli import HelpFormatter, configure_logging
+from lsp.cli import HelpFormatter, add_run_folder_args, configure_logging, tensorboard_writer
 from lsp.data.dvmcar import (
     DIMS,
     DvmCarDataset,
@@ -515,7 +515,7 @@ def _train(config: TrainConfig, info: DistInfo) -> TrainResult:
         if info.is_main:
             log.info("before training: val L1 %.4f  AbsRel mean %.4f", va0["val_l1"], va0["val_abs_rel_mean"])
 
-    writer = _tensorboard_writer(out) if info.is_main and config.tensorboard else None
+    writer = tensorboard_writer(out / "tb") if info.is_main and config.tensorboard else None
     if writer is not None and resume_path is None:
         for row in metrics:  # a fresh run's epoch 0 (a resumed run's rows are in its earlier events)
             _log_row(writer, row)
@@ -570,16 +570,6 @@ def _train(config: TrainConfig, info: DistInfo) -> TrainResult:
     if writer is not None:
         writer.close()
     return TrainResult(out, last_path, best_path, metrics, best, chash)
-
-
-def _tensorboard_writer(out: Path) -> Any:
-    """A ``SummaryWriter`` on ``<out>/tb``, or None (with a log line) without tensorboard."""
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except ImportError:
-        log.info("tensorboard is not installed: no event files (pip install tensorboard)")
-        return None
-    return SummaryWriter(str(out / "tb"))
 
 
 def _log_row(writer: Any, row: dict[str, Any]) -> None:
@@ -640,15 +630,7 @@ def build_parser(defaults: TrainConfig | None = None) -> argparse.ArgumentParser
     p.add_argument("--max-images", type=int, default=d.max_images, help="use a subset of N images (0 = all)")
     p.add_argument("--device", default=d.device, help="auto, cpu, cuda")
     p.add_argument("--amp", default=d.amp, choices=["auto", "none", "bf16", "fp16"], help="autocast on CUDA")
-    p.add_argument(
-        "--resume",
-        nargs="?",
-        const="auto",
-        default=None,
-        metavar="CHECKPOINT|auto",
-        help="continue exactly from a last.pt/best.pt (auto, or the flag alone: <out>/last.pt)",
-    )
-    p.add_argument("--overwrite", action="store_true", help="replace a run already in --out")
+    add_run_folder_args(p)
     p.add_argument(
         "--keep-every",
         type=int,
