@@ -63,6 +63,12 @@ def test_serving_extra_installs_without_torch_and_serves(tmp_path: Path, exporte
         "assert 'torch' not in sys.modules\n"
     )
     subprocess.run([str(py), "-c", probe], check=True, timeout=120)
+    # The training tools are installed too; without their extra they say which one to install.
+    for tool in ("fumet-train", "lsp-train", "fumet-predict"):
+        result = subprocess.run([str(bin_dir / tool), "--help"], capture_output=True, text=True, timeout=120)
+        assert result.returncode == 3, (tool, result.stdout, result.stderr)
+        assert result.stderr.strip().endswith("pip install 'lsp-fumet[train]'"), result.stderr
+        assert "Traceback" not in result.stderr and len(result.stderr.strip().splitlines()) == 1
 
     port = _free_port()
     server = subprocess.Popen(
