@@ -37,6 +37,7 @@ from benchmarks.pipeline import (
     fumet_history,
     make_lsp,
     make_world,
+    plot_h_star,
     train_fumet,
     true_camera_heights,
 )
@@ -157,6 +158,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     history = fumet_history(out / "fumet")
     learned = history[-1]["camera_height_m"] if history else {}
+    truth = true_camera_heights(world)
+    plot_h_star(history, truth, out / "h_star.png")
     seconds["total"] = time.perf_counter() - t_start
     return {
         "machine": machine_description(),
@@ -164,7 +167,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "fumet": spec.__dict__,
         "service_url": url,
         "lsp_table": table,
-        "camera_heights": camera_height_rows(learned, true_camera_heights(world)),
+        "camera_heights": camera_height_rows(learned, truth),
         "depth": depth,
         "seconds": seconds,
         "outputs": {
@@ -175,6 +178,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "FUMET run (checkpoint, metrics.jsonl, train.log)": str(out / "fumet"),
             "depth evaluation": str(out / "eval" / "eval.md"),
             "logs of every command": str(logs),
+            "H* per epoch against the truth (PNG)": str(out / "h_star.png"),
             "this summary": str(out / "summary.md"),
         },
     }

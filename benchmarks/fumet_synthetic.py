@@ -48,6 +48,7 @@ from benchmarks.pipeline import (
     fumet_history,
     make_lsp,
     make_world,
+    plot_h_star,
     train_fumet,
     true_camera_heights,
 )
@@ -603,6 +604,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     history = fumet_history(runs["FUMET"])
     learned = history[-1]["camera_height_m"] if history else {}
     heights = camera_height_rows(learned, truth)
+    plot_h_star(history, truth, out / "h_star.png")
     verdict = judge(heights, evals["FUMET"], evals["Monodepth2 (no FUMET)"])
     seconds["total"] = time.perf_counter() - t_start
     result = {

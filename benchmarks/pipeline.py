@@ -183,3 +183,39 @@ def camera_height_rows(learned: dict[str, float], truth: dict[str, float]) -> li
         rel = None if got is None else (got - true_m) / true_m
         rows.append({"rig": rig, "learned_m": got, "true_m": true_m, "rel_error": rel})
     return rows
+
+
+def plot_h_star(history: list[dict[str, Any]], truth: dict[str, float], path: Path) -> Path:
+    """PNG of every rig's H* after each epoch against its true camera height."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(9.0, 4.2), dpi=110)
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i, (rig, true_m) in enumerate(sorted(truth.items())):
+        c = colours[i % len(colours)]
+        pts = [
+            (h["epoch"], h["camera_height_m"][rig]) for h in history if rig in h.get("camera_height_m", {})
+        ]
+        if pts:
+            ax.plot(*zip(*pts, strict=True), "o-", color=c, label=f"{rig.split('/')[-1]}: H*")
+        ax.axhline(true_m, color=c, ls="--", lw=1.0, label=f"true {true_m:.2f} m")
+    if not any(h.get("camera_height_m") for h in history):
+        ax.text(0.5, 0.5, "no H* yet: the first comes after the first update epoch", transform=ax.transAxes,
+                ha="center", va="center", color="0.4")  # fmt: skip
+    epochs = [h["epoch"] for h in history]
+    if epochs:
+        ax.set_xlim(0.5, max(epochs) + 0.5)
+        ax.set_xticks(range(1, max(epochs) + 1))
+    ax.set_xlabel("epoch (H* after it; none before the first update)")
+    ax.set_ylabel("camera height (m)")
+    ax.set_title("FUMET: learned camera height H* per sequence (solid) vs the truth (dashed)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path

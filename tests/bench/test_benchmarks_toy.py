@@ -29,6 +29,7 @@ def test_demo_writes_summary(demo_run: Path, capsys: pytest.CaptureFixture) -> N
     assert [d["dataset"] for d in summary["lsp_table"]["datasets"]][-1] == "Synthetic (KITTI format)"
     assert summary["depth"]["n_images"] > 0 and summary["depth"]["raw"]["abs_rel"] > 0
     assert (demo_run / "lsp" / "lsp.onnx").is_file() and (demo_run / "fumet" / "last.pt").is_file()
+    assert (demo_run / "h_star.png").stat().st_size > 10_000  # the H* plot against the truth
     text = (demo_run / "summary.md").read_text()
     assert "Learned camera height" in text and "| Fixed height |" in text and "| LSP |" in text
     assert "Outputs:" in text
