@@ -3,7 +3,8 @@
 A car crop is an RGB image plus a boolean instance mask of the same size (or one RGBA image whose
 alpha is the mask). The network sees it exactly as DVM-CAR images were made: pixels outside the mask
 set to white, cropped to the mask's bounding box, letterboxed to a square with white (aspect kept),
-resized to the model's input size and normalised with the backbone's mean/std.
+resized to the model's input size and normalised with the backbone's mean/std. The box is resized
+before it is whitened and letterboxed (``whiten_and_letterbox``), so a large crop costs one resize.
 
 Training (on DVM-CAR images after augmentation), export parity checks, the in-process ONNX predictor,
 the HTTP service and the FUMET client all call these functions, so train/serve skew cannot happen.
@@ -102,8 +103,26 @@ def mask_bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
     return int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
 
 
+def _padded(array: np.ndarray, pads: tuple[int, int, int, int], fill: int) -> np.ndarray:
+    """``array`` (H, W[, C]) with (top, bottom, left, right) rows/columns of ``fill`` around it."""
+    top, bottom, left, right = pads
+    h, w = array.shape[:2]
+    out = np.full((h + top + bottom, w + left + right, *array.shape[2:]), fill, dtype=array.dtype)
+    out[top : top + h, left : left + w] = array
+    return out
+
+
 def whiten_and_letterbox(image: np.ndarray, mask: np.ndarray, size: int) -> np.ndarray:
     """The DVM-CAR look: white outside the mask, cropped to its box, padded square, resized.
+
+    The result is that of whitening the box outside the mask, centring it on a white square of its
+    longer side and resizing the square (bilinear) to ``size``, but the work at full resolution is one
+    resize of the box (plus a ring of a few white pixels, so edge pixels blend with white exactly as
+    on the square). Whitening and letterboxing happen at the output resolution: the resized box is
+    blended with white by the resized mask (soft alpha; the mask is taken as set outside the box, where
+    the ring is already white), then pasted on a white square. Differences from resizing the whitened
+    square are confined to pixels next to the mask's inner edges and to rounding (the test keeps that
+    reference and bounds them).
 
     Args:
         image: RGB uint8 (H, W, 3).
@@ -119,12 +138,36 @@ def whiten_and_letterbox(image: np.ndarray, mask: np.ndarray, size: int) -> np.n
     box_mask = mask[y0:y1, x0:x1]
     h, w = box_mask.shape
     side = max(h, w)
-    square = np.full((side, side, 3), WHITE, dtype=np.uint8)
-    top, left = (side - h) // 2, (side - w) // 2
-    square[top : top + h, left : left + w] = np.where(box_mask[..., None], box, WHITE)
+    top, left = (side - h) // 2, (side - w) // 2  # the box's place on the full-resolution square
     if side == size:
+        square = np.full((size, size, 3), WHITE, dtype=np.uint8)
+        square[top : top + h, left : left + w] = np.where(box_mask[..., None], box, WHITE)
         return square
-    return np.asarray(Image.fromarray(square).resize((size, size), Image.Resampling.BILINEAR))
+    r = side / size  # square pixels per output pixel
+    support = max(r, 1.0)  # Pillow's bilinear filter reaches this many square pixels from a centre
+    # Output pixels whose filter reaches the box.
+    u0 = max(0, int(np.floor((left - support) / r)) - 1)
+    u1 = min(size, int(np.ceil((left + w + support) / r)) + 1)
+    v0 = max(0, int(np.floor((top - support) / r)) - 1)
+    v1 = min(size, int(np.ceil((top + h + support) / r)) + 1)
+    # A ring of white around the box, as wide as those pixels' filters reach, but never past the
+    # square's edges (where the square's resize renormalises its filter, as the box's resize must too).
+    ring = int(np.ceil(3 * support + 2 * r)) + 2
+    pads = (min(ring, top), min(ring, side - top - h), min(ring, left), min(ring, side - left - w))
+    # The padded box's place on the square, and the source window of output pixels [v0, v1) x [u0, u1).
+    oy, ox = top - pads[0], left - pads[2]
+    window = (u0 * r - ox, v0 * r - oy, u1 * r - ox, v1 * r - oy)
+    out_wh = (u1 - u0, v1 - v0)
+    rgb = Image.fromarray(_padded(box, pads, WHITE)).resize(out_wh, Image.Resampling.BILINEAR, box=window)
+    alpha = Image.fromarray(_padded(box_mask.view(np.uint8) * np.uint8(255), pads, 255)).resize(
+        out_wh, Image.Resampling.BILINEAR, box=window
+    )
+    # Whiten at the output resolution: alpha * rgb + (1 - alpha) * white, in integers.
+    a = np.asarray(alpha).astype(np.uint16)[..., None]
+    blended = (a * np.asarray(rgb) + (255 - a) * WHITE + 127) // 255
+    square = np.full((size, size, 3), WHITE, dtype=np.uint8)
+    square[v0:v1, u0:u1] = blended.astype(np.uint8)
+    return square
 
 
 def normalise(image: np.ndarray, spec: CropSpec) -> np.ndarray:

@@ -8,6 +8,7 @@ from lsp.preprocess import (
     CropSpec,
     as_image_and_mask,
     mask_bbox,
+    normalise,
     prepare_batch,
     prepare_crop,
     whiten_and_letterbox,
@@ -83,3 +84,105 @@ def test_preprocess_does_not_import_torch() -> None:
 
     code = "import sys, lsp.preprocess; assert 'torch' not in sys.modules and 'timm' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def reference_whiten_and_letterbox(image: np.ndarray, mask: np.ndarray, size: int) -> np.ndarray:
+    """The preprocessing before issue 14: whiten and letterbox at full resolution, then resize."""
+    from PIL import Image
+
+    image, mask = as_image_and_mask((image, mask))
+    y0, y1, x0, x1 = mask_bbox(mask)
+    box, box_mask = image[y0:y1, x0:x1], mask[y0:y1, x0:x1]
+    h, w = box_mask.shape
+    side = max(h, w)
+    square = np.full((side, side, 3), 255, dtype=np.uint8)
+    top, left = (side - h) // 2, (side - w) // 2
+    square[top : top + h, left : left + w] = np.where(box_mask[..., None], box, 255)
+    if side == size:
+        return square
+    return np.asarray(Image.fromarray(square).resize((size, size), Image.Resampling.BILINEAR))
+
+
+def _ellipse_crop(h: int, w: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """A smooth image (gradients, not noise) with an elliptical mask."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:h, 0:w]
+    image = np.stack(
+        [(yy * 200 // h), (xx * 200 // w), ((yy + xx) * 100 // (h + w)) + rng.integers(0, 50)], axis=2
+    ).astype(np.uint8)
+    mask = ((yy - h / 2) / (0.4 * h)) ** 2 + ((xx - w / 2) / (0.45 * w)) ** 2 <= 1.0
+    return image, mask
+
+
+@pytest.mark.parametrize("size", [64, 300])
+@pytest.mark.parametrize(("h", "w"), [(40, 100), (375, 1242), (2000, 1500), (31, 24), (300, 299)])
+def test_resize_first_matches_the_full_resolution_reference(size: int, h: int, w: int) -> None:
+    """Box masks (the KITTI fixture's kind) give the reference's pixels within rounding; other masks
+    differ next to their edges only (the whitening is a soft alpha at the output resolution)."""
+    image, mask = _ellipse_crop(h, w, seed=h + w)
+    box_mask = np.zeros((h, w), bool)
+    box_mask[h // 8 : h - h // 5, w // 10 : w - w // 7] = True
+    for m, max_tol, mean_tol, edge_tol in ((box_mask, 1, 0.5, 0.0), (mask, 255, 1.5, 0.08)):
+        got = whiten_and_letterbox(image, m, size).astype(int)
+        want = reference_whiten_and_letterbox(image, m, size).astype(int)
+        assert got.shape == want.shape == (size, size, 3)
+        diff = np.abs(got - want)
+        assert diff.max() <= max_tol and diff.mean() <= mean_tol, (diff.max(), diff.mean())
+        assert (diff > 2).mean() <= edge_tol, (diff > 2).mean()
+
+
+def test_resize_first_on_kitti_and_synthetic_crops() -> None:
+    """Prepared tensors of the KITTI fixture crops and lsp-synth renders stay close to the reference."""
+    from pathlib import Path
+
+    from lsp.export import crops_from_kitti_frame
+    from synth.catalogue import get_model
+    from synth.lsp_synth import plan_adverts
+    from synth.render import render_car_crop
+
+    kitti = crops_from_kitti_frame(Path(__file__).resolve().parents[1] / "data" / "kitti_object")
+    synthetic = [
+        render_car_crop(get_model(im.model_id), im.colour, im.view, size_px=200)[:2]
+        for advert in plan_adverts(4, seed=3)
+        for im in advert.images
+    ]
+    for size in (64, 300):
+        for kind, crops, max_tol, tol in (("kitti", kitti, 1, 0.5), ("synthetic", synthetic, 255, 2.0)):
+            for image, mask in crops:
+                diff = np.abs(
+                    whiten_and_letterbox(image, mask, size).astype(int)
+                    - reference_whiten_and_letterbox(image, mask, size).astype(int)
+                )
+                assert diff.max() <= max_tol and diff.mean() <= tol, (kind, size, diff.max(), diff.mean())
+                assert (diff > 16).mean() <= 0.05, (kind, size, (diff > 16).mean())
+
+
+def test_resize_first_changes_model_heights_by_at_most_5_mm() -> None:
+    """The network's heights on the KITTI fixture crops and lsp-synth renders, both preparations, at
+    the default input size (300 px; at 64 px this random-init net moved by up to 5.3 mm on renders)."""
+    from pathlib import Path
+
+    import torch
+
+    from lsp.export import crops_from_kitti_frame
+    from lsp.model import create_model
+    from synth.catalogue import get_model
+    from synth.lsp_synth import plan_adverts
+    from synth.render import render_car_crop
+
+    torch.manual_seed(0)
+    model = create_model("convnextv2_atto", input_size=300).eval()
+    spec = model.crop_spec
+    crops = crops_from_kitti_frame(Path(__file__).resolve().parents[1] / "data" / "kitti_object")
+    crops += [
+        render_car_crop(get_model(im.model_id), im.colour, im.view, size_px=200)[:2]
+        for advert in plan_adverts(6, seed=4)
+        for im in advert.images
+    ]
+    new = prepare_batch(crops, spec)
+    old = np.stack([normalise(reference_whiten_and_letterbox(i, m, spec.input_size), spec) for i, m in crops])
+    with torch.inference_mode():
+        heights = model(torch.from_numpy(np.concatenate([new, old])))[:, 0].numpy()
+    change = np.abs(heights[: len(crops)] - heights[len(crops) :])
+    print(f"max height change {change.max() * 1000:.2f} mm")
+    assert change.max() <= 0.005, change
