@@ -8,9 +8,12 @@ output_names, output_units, version (hash of the weights), config_hash (the trai
 
 Before the file is written, ONNX Runtime and torch run the same batch of crops (cut from a real KITTI
 frame when ``--parity-kitti`` is given, plus random-masked crops); the export fails when they differ
-by more than ``--tolerance-m``. ``--int8`` also writes ``<out stem>.int8.onnx`` (ONNX Runtime dynamic
-quantisation of MatMul/Gemm weights) and prints its change against fp32. ``--triton-repo DIR`` also
-writes a Triton model repository for the fp32 model (``lsp.triton``).
+by more than ``--tolerance-m``. ``--int8`` also writes ``<out stem>.int8.onnx``: ONNX Runtime static
+quantisation (per-channel int8 weights, activations calibrated on ``lsp-synth`` renders plus the KITTI
+parity crops) of the convolutions, the fastest of ``lsp.quantize.DEFAULT_VARIANTS`` whose heights stay
+within ``--int8-tolerance-m`` of fp32 on the parity crops and on a synthetic evaluation set; it prints
+every variant's height change and speed ratio against fp32 at the service's batch size.
+``--triton-repo DIR`` also writes a Triton model repository for the fp32 model (``lsp.triton``).
 
     lsp-export --checkpoint runs/lsp/best.pt --out models/lsp.onnx --int8 \
         --parity-kitti tests/data/kitti_object
@@ -39,6 +42,18 @@ from lsp.cli import HelpFormatter, configure_logging
 from lsp.data.kitti_object import box_mask, read_label
 from lsp.model import SizePriorNet, load_checkpoint
 from lsp.preprocess import Crop, CropSpec, prepare_batch
+from lsp.quantize import (
+    DEFAULT_CALIBRATION_SYNTHETIC,
+    DEFAULT_EVAL_SYNTHETIC,
+    DEFAULT_INT8_TOLERANCE_M,
+    DEFAULT_VARIANTS,
+    SERVICE_MAX_BATCH,
+    Int8Report,
+    Variant,
+    build_int8,
+    format_report,
+    synthetic_crops,
+)
 from lsp.runtime import INPUT_NAME, OUTPUT_NAME, SizePrior
 from lsp.triton import (
     DEFAULT_MAX_BATCH,
@@ -53,6 +68,10 @@ log = logging.getLogger("lsp.export")
 DEFAULT_OPSET = 17
 DEFAULT_TOLERANCE_M = 1e-4
 METADATA_FORMAT = "1"
+
+
+class Int8GateError(RuntimeError):
+    """No int8 variant kept the heights within the gate's tolerance of fp32."""
 
 
 class ParityError(RuntimeError):
@@ -77,11 +96,14 @@ class ExportResult:
     int8_path: Path | None = None
     int8_max_abs_diff_m: float | None = None
     int8_mean_abs_diff_m: dict[str, float] = field(default_factory=dict)
+    int8_variant: str | None = None
+    int8_report: Int8Report | None = None
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["onnx_path"] = str(self.onnx_path)
         d["int8_path"] = str(self.int8_path) if self.int8_path else None
+        d["int8_report"] = self.int8_report.to_dict() if self.int8_report else None
         return d
 
 
@@ -199,7 +221,7 @@ def _export_graph(model: SizePriorNet, path: Path, opset: int) -> None:
         )
 
 
-def _write_metadata(path: Path, metadata: dict[str, str], doc: str) -> None:
+def _write_metadata(path: Path, metadata: dict[str, str], doc: str, check: bool = True) -> None:
     proto = onnx.load(str(path))
     del proto.metadata_props[:]
     for key, value in metadata.items():
@@ -207,7 +229,8 @@ def _write_metadata(path: Path, metadata: dict[str, str], doc: str) -> None:
         entry.key, entry.value = key, value
     proto.doc_string = doc
     proto.producer_name = "lsp-export"
-    onnx.checker.check_model(proto)
+    if check:
+        onnx.checker.check_model(proto)
     onnx.save(proto, str(path))
 
 
@@ -224,14 +247,58 @@ def check_parity(
     return diff
 
 
-def quantize_int8(fp32_path: Path, int8_path: Path, metadata: dict[str, str]) -> None:
-    """ONNX Runtime dynamic quantisation (int8 weights of MatMul/Gemm, activations quantised per run)."""
-    from onnxruntime.quantization import QuantType, quantize_dynamic
+def quantize_int8(
+    fp32_path: Path,
+    int8_path: Path,
+    metadata: dict[str, str],
+    spec: CropSpec,
+    dims: Sequence[str],
+    parity: Sequence[Crop],
+    *,
+    calibration: Sequence[Crop] | None = None,
+    synthetic_eval: Sequence[Crop] | None = None,
+    variants: Sequence[Variant] = DEFAULT_VARIANTS,
+    tolerance_m: float = DEFAULT_INT8_TOLERANCE_M,
+    batch_size: int = SERVICE_MAX_BATCH,
+    seconds: float = 6.0,
+) -> Int8Report:
+    """Static int8 variants of ``fp32_path``; the fastest that passes the gate is written at ``int8_path``.
 
-    quantize_dynamic(
-        str(fp32_path), str(int8_path), weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul", "Gemm"]
-    )
-    _write_metadata(int8_path, {**metadata, "quantization": "int8 dynamic (MatMul, Gemm)"}, "LSP int8")
+    Calibration (default): the parity crops plus ``DEFAULT_CALIBRATION_SYNTHETIC`` renders; gate sets:
+    the parity crops and ``synthetic_eval`` (default: ``DEFAULT_EVAL_SYNTHETIC`` other renders). Raises
+    ``Int8GateError`` (nothing written) when no variant passes.
+    """
+    if calibration is None:
+        calibration = [*parity, *synthetic_crops(DEFAULT_CALIBRATION_SYNTHETIC, seed=101)]
+    if synthetic_eval is None:
+        synthetic_eval = synthetic_crops(DEFAULT_EVAL_SYNTHETIC, seed=202)
+    with tempfile.TemporaryDirectory(prefix="lsp-int8-") as tmp:
+        report, paths = build_int8(
+            fp32_path,
+            Path(tmp),
+            spec,
+            dims,
+            calibration,
+            {"parity": parity, "synthetic": synthetic_eval},
+            variants=variants,
+            tolerance_m=tolerance_m,
+            batch_size=batch_size,
+            seconds=seconds,
+        )
+        log.info("%s", format_report(report))
+        if report.chosen is None:
+            raise Int8GateError(
+                f"no int8 variant kept the heights within {tolerance_m} m of fp32\n{format_report(report)}"
+            )
+        chosen = next(v for v in variants if v.name == report.chosen)
+        _write_metadata(
+            paths[chosen.name],
+            {**metadata, "quantization": f"int8 {chosen.describe()}", "int8_variant": chosen.name},
+            "LSP int8",
+            check=chosen.saved_optimisation is None,  # ORT's fused operators are not in the ONNX schema
+        )
+        shutil.move(str(paths[chosen.name]), int8_path)
+    return report
 
 
 def export_onnx(
@@ -243,6 +310,11 @@ def export_onnx(
     name: str | None = None,
     crops: Sequence[Crop] | None = None,
     tolerance_m: float = DEFAULT_TOLERANCE_M,
+    int8_tolerance_m: float = DEFAULT_INT8_TOLERANCE_M,
+    int8_calibration: Sequence[Crop] | None = None,
+    int8_synthetic_eval: Sequence[Crop] | None = None,
+    int8_variants: Sequence[Variant] = DEFAULT_VARIANTS,
+    int8_seconds: float = 6.0,
 ) -> ExportResult:
     """Export an ``lsp-train`` checkpoint to ONNX, check parity with torch, optionally quantise.
 
@@ -250,13 +322,16 @@ def export_onnx(
         checkpoint: the checkpoint (needs ``model_config``, ``model``; ``config_hash`` if present).
         out: fp32 model path; with ``int8`` the quantised one goes to ``<stem>.int8.onnx`` beside it.
         opset: ONNX opset of the legacy exporter.
-        int8: also write the dynamically quantised model and measure its change against fp32.
+        int8: also write the static int8 model (``quantize_int8``) and measure its change against fp32.
         name: model name in the metadata (default: the output file's stem).
         crops: crops of the parity check (default: ``parity_crops()``, random-masked crops).
         tolerance_m: the largest ONNX-vs-torch difference accepted, metres.
+        int8_tolerance_m: the int8 gate, largest height change against fp32, metres.
+        int8_calibration, int8_synthetic_eval, int8_variants, int8_seconds: see ``quantize_int8``.
 
     Returns:
-        an ``ExportResult``; nothing is written at ``out`` when the parity check fails (``ParityError``).
+        an ``ExportResult``; nothing is written at ``out`` when the parity check fails (``ParityError``)
+        or no int8 variant passes its gate (``Int8GateError``).
     """
     out = Path(out)
     model, ckpt = load_checkpoint(checkpoint)
@@ -284,7 +359,20 @@ def export_onnx(
         result = ExportResult(out, metadata, len(crops), diff)
         if int8:
             tmp_int8 = Path(tmp) / "model.int8.onnx"
-            quantize_int8(tmp_fp32, tmp_int8, metadata)
+            result.int8_report = quantize_int8(
+                tmp_fp32,
+                tmp_int8,
+                metadata,
+                spec,
+                model.config.dims,
+                crops,
+                calibration=int8_calibration,
+                synthetic_eval=int8_synthetic_eval,
+                variants=int8_variants,
+                tolerance_m=int8_tolerance_m,
+                seconds=int8_seconds,
+            )
+            result.int8_variant = result.int8_report.chosen
             fp32_pred = SizePrior(tmp_fp32, threads=1).predict_prepared(batch)
             int8_pred = SizePrior(tmp_int8, threads=1).predict_prepared(batch)
             err = np.abs(int8_pred - fp32_pred)
@@ -306,7 +394,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--checkpoint", required=True, type=Path, help="lsp-train checkpoint (.pt)")
     p.add_argument("--out", required=True, type=Path, help="output ONNX model (fp32)")
-    p.add_argument("--int8", action="store_true", help="also write <out stem>.int8.onnx, dynamic int8")
+    p.add_argument("--int8", action="store_true", help="also write <out stem>.int8.onnx, static int8")
+    p.add_argument(
+        "--int8-tolerance-m",
+        type=float,
+        default=DEFAULT_INT8_TOLERANCE_M,
+        help="int8 gate: max height change against fp32 (m) on the parity and synthetic crops",
+    )
+    p.add_argument(
+        "--int8-seconds", type=float, default=6.0, help="timing of each int8 variant and fp32, seconds"
+    )
     p.add_argument("--opset", type=int, default=DEFAULT_OPSET, help="ONNX opset (legacy exporter)")
     p.add_argument("--name", default=None, help="model name in the metadata (default: output file stem)")
     p.add_argument("--parity-kitti", type=Path, default=None, help="KITTI object root for parity crops")
@@ -351,14 +448,18 @@ def main(argv: list[str] | None = None) -> int:
             name=args.name,
             crops=crops,
             tolerance_m=args.tolerance_m,
+            int8_tolerance_m=args.int8_tolerance_m,
+            int8_seconds=args.int8_seconds,
         )
-    except ParityError as exc:
+    except (ParityError, Int8GateError) as exc:
         log.error("export refused: %s", exc)
         return 1
     print(f"wrote {result.onnx_path} (version {result.metadata['version']})")
     print(
         f"parity: max |onnx - torch| = {result.parity_max_abs_diff_m:.3g} m over {result.parity_crops} crops"
     )
+    if result.int8_report is not None:
+        print(format_report(result.int8_report))
     if result.int8_path is not None:
         per_dim = ", ".join(f"{d} {v * 100:.2f} cm" for d, v in result.int8_mean_abs_diff_m.items())
         print(

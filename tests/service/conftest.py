@@ -49,11 +49,13 @@ def kitti_crops() -> list[tuple[np.ndarray, np.ndarray]]:
 
 @pytest.fixture(scope="session")
 def exported(tmp_path_factory: pytest.TempPathFactory, kitti_crops: list) -> dict[str, Path]:
-    """A checkpoint per the lsp-train contract and its lsp-export outputs (fp32 + int8)."""
+    """A checkpoint per the lsp-train contract and its lsp-export outputs (fp32 + static int8, its
+    variants timed briefly: their speeds mean little here, the gate and the graph do)."""
     import torch
 
     from lsp.export import export_onnx, random_masked_crops
     from lsp.model import create_model
+    from lsp.quantize import synthetic_crops
 
     torch.manual_seed(0)
     root = tmp_path_factory.mktemp("lsp_model")
@@ -71,7 +73,13 @@ def exported(tmp_path_factory: pytest.TempPathFactory, kitti_crops: list) -> dic
         ckpt,
     )
     result = export_onnx(
-        ckpt, root / "tiny.onnx", int8=True, crops=list(kitti_crops) + random_masked_crops(4, seed=1)
+        ckpt,
+        root / "tiny.onnx",
+        int8=True,
+        crops=list(kitti_crops) + random_masked_crops(4, seed=1),
+        int8_calibration=list(kitti_crops) + synthetic_crops(8, seed=101, size_px=96),
+        int8_synthetic_eval=synthetic_crops(8, seed=202, size_px=96),
+        int8_seconds=0.3,
     )
     return {"checkpoint": ckpt, "onnx": result.onnx_path, "int8": result.int8_path, "result": result}
 

@@ -11,10 +11,12 @@ import pytest
 import torch
 
 from lsp import export as lsp_export
-from lsp.export import ParityError, export_onnx, random_masked_crops
+from lsp.export import Int8GateError, ParityError, export_onnx, random_masked_crops
 from lsp.model import create_model, load_checkpoint
 from lsp.preprocess import prepare_batch
+from lsp.quantize import DEFAULT_INT8_TOLERANCE_M, DEFAULT_VARIANTS, SERVICE_MAX_BATCH, conv_coverage
 from lsp.runtime import SizePrior
+from service.settings import Settings
 
 
 def test_runtime_and_service_import_without_torch() -> None:
@@ -49,13 +51,64 @@ def test_export_metadata_and_parity(exported, prior, kitti_crops) -> None:
 
 def test_int8_export(exported, kitti_crops) -> None:
     result = exported["result"]
+    assert exported["int8"] == exported["onnx"].with_name("tiny.int8.onnx") and exported["int8"].is_file()
     int8 = SizePrior(exported["int8"], threads=1)
-    assert int8.metadata["quantization"].startswith("int8") and int8.version == result.metadata["version"]
+    assert int8.metadata["quantization"].startswith("int8 static")
+    assert int8.version == result.metadata["version"]
+    assert int8.metadata["int8_variant"] == result.int8_variant == result.int8_report.chosen
     dims = int8.predict(kitti_crops)
     assert dims.shape == (6, 3) and np.isfinite(dims).all()
     assert result.int8_max_abs_diff_m is not None and result.int8_max_abs_diff_m < 0.05
     assert set(result.int8_mean_abs_diff_m) == {"height", "width", "length"}
     assert exported["int8"].stat().st_size < exported["onnx"].stat().st_size
+
+
+def test_int8_is_static_and_covers_every_convolution(exported) -> None:
+    """Static quantisation: QDQ pairs or QLinearConv on all convolutions, no dynamic quantisation."""
+    import onnx
+
+    ops = {n.op_type for n in onnx.load(str(exported["int8"])).graph.node}
+    assert ops & {"QuantizeLinear", "DequantizeLinear", "QLinearConv"}
+    assert not ops & {"DynamicQuantizeLinear", "MatMulInteger", "ConvInteger"}
+    fp32_convs = sum(n.op_type == "Conv" for n in onnx.load(str(exported["onnx"])).graph.node)
+    quantised, total = conv_coverage(exported["int8"])
+    chosen = exported["result"].int8_report.result(exported["result"].int8_variant)
+    assert total == fp32_convs > 0
+    # Every conv, or every pointwise one where the chosen variant leaves the depthwise convs in fp32.
+    assert quantised == chosen.quantized_convs and quantised >= total * 2 // 3
+
+
+def test_int8_passes_the_gate_on_the_kitti_crops(exported, kitti_crops) -> None:
+    report = exported["result"].int8_report
+    assert report.batch_size == SERVICE_MAX_BATCH == Settings.model_fields["max_batch"].default
+    chosen = report.result(report.chosen)
+    assert chosen.passed_gate and set(chosen.max_height_change_m) == {"parity", "synthetic"}
+    assert max(chosen.max_height_change_m.values()) <= DEFAULT_INT8_TOLERANCE_M == 0.005
+    assert chosen.ratio_vs_fp32 is not None and chosen.ratio_vs_fp32 > 0
+    fp32 = SizePrior(exported["onnx"], threads=1).predict(kitti_crops)[:, 0]
+    int8 = SizePrior(exported["int8"], threads=1).predict(kitti_crops)[:, 0]
+    assert np.abs(int8 - fp32).max() <= DEFAULT_INT8_TOLERANCE_M
+    # Every variant was tried and reported; the chosen one is the fastest of those that passed.
+    assert [v.name for v in report.variants] == [v.name for v in DEFAULT_VARIANTS]
+    passing = [v for v in report.variants if v.passed_gate]
+    assert chosen.ratio_vs_fp32 == max(v.ratio_vs_fp32 for v in passing)
+
+
+def test_int8_gate_refuses_when_no_variant_passes(exported, kitti_crops, tmp_path) -> None:
+    out = tmp_path / "strict.onnx"
+    with pytest.raises(Int8GateError, match="no int8 variant"):
+        export_onnx(
+            exported["checkpoint"],
+            out,
+            int8=True,
+            crops=kitti_crops[:2],
+            int8_calibration=kitti_crops,
+            int8_synthetic_eval=kitti_crops[2:4],
+            int8_variants=DEFAULT_VARIANTS[:1],
+            int8_tolerance_m=1e-9,
+            int8_seconds=0.05,
+        )
+    assert not out.exists() and not out.with_name("strict.int8.onnx").exists()
 
 
 def test_parity_failure_refuses_the_export(exported, tmp_path, monkeypatch) -> None:
