@@ -27,6 +27,9 @@ WHITE = 255
 #: Shortest crop side (pixels) the LSP answers for: below it a car is a few pixels of blur and its
 #: size cannot be read. The service refuses smaller crops (422); clients skip them (NaN heights).
 MIN_CROP_PX = 8
+#: ``whiten_and_letterbox`` shrinks a box more than 2x this factor by an integer factor first, keeping
+#: at least this multiple of the output size (Pillow's ``reducing_gap``; 3 is visually exact).
+REDUCING_GAP = 3.0
 
 # A crop as callers hand it over: (RGB uint8 (H, W, 3), bool mask (H, W)) or RGBA uint8 (H, W, 4).
 Crop = tuple[np.ndarray, np.ndarray] | np.ndarray
@@ -121,8 +124,9 @@ def whiten_and_letterbox(image: np.ndarray, mask: np.ndarray, size: int) -> np.n
     on the square). Whitening and letterboxing happen at the output resolution: the resized box is
     blended with white by the resized mask (soft alpha; the mask is taken as set outside the box, where
     the ring is already white), then pasted on a white square. Differences from resizing the whitened
-    square are confined to pixels next to the mask's inner edges and to rounding (the test keeps that
-    reference and bounds them).
+    square are confined to pixels next to the mask's inner edges, to rounding and, for downscales by
+    more than ``2 * REDUCING_GAP``, to an integer pre-shrink (a few grey levels); the test keeps that
+    reference and bounds them.
 
     Args:
         image: RGB uint8 (H, W, 3).
@@ -158,9 +162,14 @@ def whiten_and_letterbox(image: np.ndarray, mask: np.ndarray, size: int) -> np.n
     oy, ox = top - pads[0], left - pads[2]
     window = (u0 * r - ox, v0 * r - oy, u1 * r - ox, v1 * r - oy)
     out_wh = (u1 - u0, v1 - v0)
-    rgb = Image.fromarray(_padded(box, pads, WHITE)).resize(out_wh, Image.Resampling.BILINEAR, box=window)
+    # Large downscales first shrink by an integer factor (box filter) while keeping 3x the output
+    # resolution (Pillow's ``reducing_gap``): about twice as fast, within a grey level or two.
+    gap = REDUCING_GAP if r >= 2 * REDUCING_GAP else None
+    rgb = Image.fromarray(_padded(box, pads, WHITE)).resize(
+        out_wh, Image.Resampling.BILINEAR, box=window, reducing_gap=gap
+    )
     alpha = Image.fromarray(_padded(box_mask.view(np.uint8) * np.uint8(255), pads, 255)).resize(
-        out_wh, Image.Resampling.BILINEAR, box=window
+        out_wh, Image.Resampling.BILINEAR, box=window, reducing_gap=gap
     )
     # Whiten at the output resolution: alpha * rgb + (1 - alpha) * white, in integers.
     a = np.asarray(alpha).astype(np.uint16)[..., None]

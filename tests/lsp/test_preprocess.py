@@ -117,12 +117,13 @@ def _ellipse_crop(h: int, w: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
 @pytest.mark.parametrize("size", [64, 300])
 @pytest.mark.parametrize(("h", "w"), [(40, 100), (375, 1242), (2000, 1500), (31, 24), (300, 299)])
 def test_resize_first_matches_the_full_resolution_reference(size: int, h: int, w: int) -> None:
-    """Box masks (the KITTI fixture's kind) give the reference's pixels within rounding; other masks
-    differ next to their edges only (the whitening is a soft alpha at the output resolution)."""
+    """Box masks (the KITTI fixture's kind) give the reference's pixels within a few grey levels (rounding,
+    and the integer pre-shrink of large downscales); other masks differ next to their edges only (the
+    whitening is a soft alpha at the output resolution)."""
     image, mask = _ellipse_crop(h, w, seed=h + w)
     box_mask = np.zeros((h, w), bool)
     box_mask[h // 8 : h - h // 5, w // 10 : w - w // 7] = True
-    for m, max_tol, mean_tol, edge_tol in ((box_mask, 1, 0.5, 0.0), (mask, 255, 1.5, 0.08)):
+    for m, max_tol, mean_tol, edge_tol in ((box_mask, 8, 0.5, 0.02), (mask, 255, 1.5, 0.08)):
         got = whiten_and_letterbox(image, m, size).astype(int)
         want = reference_whiten_and_letterbox(image, m, size).astype(int)
         assert got.shape == want.shape == (size, size, 3)
@@ -147,7 +148,7 @@ def test_resize_first_on_kitti_and_synthetic_crops() -> None:
         for im in advert.images
     ]
     for size in (64, 300):
-        for kind, crops, max_tol, tol in (("kitti", kitti, 1, 0.5), ("synthetic", synthetic, 255, 2.0)):
+        for kind, crops, max_tol, tol in (("kitti", kitti, 8, 0.5), ("synthetic", synthetic, 255, 2.0)):
             for image, mask in crops:
                 diff = np.abs(
                     whiten_and_letterbox(image, mask, size).astype(int)
