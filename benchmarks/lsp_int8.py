@@ -228,7 +228,9 @@ def render(data: dict[str, Any]) -> str:
         "",
         f"Chosen (fastest that passes the gate): **{rep['chosen'] or 'none'}**"
         + (f", {chosen['ratio_vs_fp32']:.2f}x fp32." if chosen else "."),
-        f"Target int8 >= 1.5x fp32: **{'reached' if target else 'not reached'}**.",
+        f"Target int8 >= 1.5x fp32: **{'reached' if target else 'not reached'}**. The per-round ratios "
+        "show how much the shared machine's load moved the figures; variants within a few hundredths of "
+        "each other are not told apart by this run.",
         "",
         "## Where fp32 spends its time",
         "",
@@ -262,8 +264,8 @@ def render(data: dict[str, Any]) -> str:
             ".2f",
         ),
         "",
-        "bf16 / fp16: not tried; this ONNX Runtime CPU build has no bf16 convolution kernels, AMX is "
-        "reachable only through other execution providers (oneDNN, OpenVINO) not installed here.",
+        "Not tried: a bf16 / fp16 model, and other execution providers (oneDNN, OpenVINO) that might use "
+        "the AMX tiles; whether ONNX Runtime's own int8 kernels use AMX or VNNI here was not checked.",
         "",
     ]
     return "\n".join(lines)
@@ -284,12 +286,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--int8-seconds", type=float, default=6.0, help="timing per model, over 3 rounds")
     p.add_argument("--preprocess-seconds", type=float, default=0.5, help="timing per crop size and round")
     p.add_argument("--out", type=Path, default=REPO / "reports" / "lsp_int8", help="report path stem")
+    p.add_argument(
+        "--rerender", action="store_true", help="only rewrite <out>.md from the figures in <out>.json"
+    )
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     configure_logging()
+    if args.rerender:
+        data = json.loads(args.out.with_suffix(".json").read_text())
+        md, _ = write_report(args.out, render(data), data)
+        print(render(data))
+        return 0
     load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory(prefix="lsp-int8-") as tmp:
         work = Path(tmp)
