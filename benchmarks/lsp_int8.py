@@ -201,8 +201,8 @@ def render(data: dict[str, Any]) -> str:
         + (f" (absent: {', '.join(cpu['missing_flags'])})" if cpu["missing_flags"] else "")
         + ".",
         f"1-minute load average: {load['before']:.2f} before, {load['after_export']:.2f} after the int8 "
-        f"export, {load['after']:.2f} at the end (the machine is shared; ratios are from one process, "
-        "models timed in interleaved rounds).",
+        f"export, {load['after']:.2f} at the end (the later two include this benchmark's own threads; the "
+        "machine is shared; ratios are from one process, models timed in interleaved rounds).",
         "",
         "## Static int8 variants (`lsp-export --int8`)",
         "",
