@@ -87,6 +87,10 @@ class TrainSpec:
     encoder: str = "resnet18"
     seed: int = 0
     max_steps_per_epoch: int | None = None
+    # FUMET only, our options (official: per-pixel, 0, False; measured in the ablation):
+    scale_losses: str = "global"
+    min_car_height_frac: float = 0.3  # of the training height: 29 px at 96, 58 px at 192
+    skip_border_cars: bool = True
 
 
 @dataclass
@@ -219,6 +223,10 @@ def train_argv(
     argv.append("--road-masking")
     if not fumet:
         argv += ["--alpha", "0", "--beta", "0"]  # plain Monodepth2 losses
+    else:
+        min_px = round(t.min_car_height_frac * spec.world.height)
+        argv += ["--scale-losses", t.scale_losses, "--min-car-height-px", str(min_px)]
+        argv.append("--skip-border-cars" if t.skip_border_cars else "--no-skip-border-cars")
     return argv
 
 
@@ -580,6 +588,11 @@ def render_markdown(r: dict[str, Any]) -> str:
 
 ABLATIONS: dict[str, tuple[str, list[str]]] = {
     "proof": ("the proof's FUMET settings (reference)", []),
+    "official_scale_losses": ("L_cam and L_aux per pixel (official)", ["--scale-losses", "per-pixel"]),
+    "all_cars": (
+        "every car gives samples and L_aux (official)",
+        ["--min-car-height-px", "0", "--no-skip-border-cars"],
+    ),
     "aux_cars": ("L_aux averaged over cars only (ours)", ["--aux-normalisation", "cars"]),
     "first_update_0": ("first epoch's samples kept in H* (ours)", ["--first-update-epoch", "0"]),
     "official_road": ("road pixels never auto-masked (official)", ["--no-road-masking"]),

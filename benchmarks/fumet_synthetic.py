@@ -410,6 +410,8 @@ def bank_estimates(
         "min_road_fraction": cfg.min_road_fraction,
         "rel_tol": cfg.outlier_rel_tol,
         "silhouette": cfg.silhouette,
+        "min_car_height_px": cfg.min_car_height_px,
+        "skip_border_cars": cfg.skip_border_cars,
     }
     args = (depth, frames.K, frames.inv_K, masks.road, masks.cars, masks.heights_m)
     bank = CameraHeightBank()

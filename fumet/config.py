@@ -101,6 +101,7 @@ class TrainConfig:
     aux_space: str = "height"
     aux_normalisation: str = "official"
     road_masking: bool = False
+    scale_losses: str = "per-pixel"
     # camera height
     camera_height_mode: str = "online"
     initial_camera_height: str | None = None
@@ -109,6 +110,8 @@ class TrainConfig:
     outlier_rel_tol: float = 0.2
     first_update_epoch: int = 1
     silhouette: str = "official"
+    min_car_height_px: int = 0
+    skip_border_cars: bool = False
     # logging and diagnostics
     log_every: int = 50
     diagnose_frames: int = 32
@@ -127,6 +130,10 @@ class TrainConfig:
             raise ValueError("camera_height_mode offline needs --init-checkpoint or --initial-camera-height")
         if self.silhouette not in ("official", "top"):
             raise ValueError(f"silhouette must be official or top, got {self.silhouette!r}")
+        if self.scale_losses not in ("per-pixel", "global"):
+            raise ValueError(f"scale_losses must be per-pixel or global, got {self.scale_losses!r}")
+        if self.min_car_height_px < 0:
+            raise ValueError(f"min_car_height_px must be >= 0, got {self.min_car_height_px}")
         if self.aux_normalisation not in ("official", "cars"):
             raise ValueError(f"aux_normalisation must be official or cars, got {self.aux_normalisation!r}")
         if self.pose_lr_scale <= 0 or self.freeze_depth_epochs < 0:

@@ -28,6 +28,7 @@ __all__ = [
     "frame_camera_height",
     "horizon_line",
     "interior_mask",
+    "mask_row_extent",
     "masked_median",
     "pixel_camera_height",
     "pixel_grid",
@@ -230,6 +231,23 @@ def frame_camera_height(
     heights, count = masked_median(flat_h, flat_m)
     valid = count > min_road_fraction * flat_h.shape[1]
     return torch.where(valid, heights, torch.zeros_like(heights)), valid
+
+
+def mask_row_extent(masks: Tensor) -> Tensor:
+    """Pixel height of each mask: the rows it spans, inclusive (0 for an empty mask).
+
+    Args:
+        masks: (B, N, H, W) bool.
+
+    Returns:
+        (B, N) int64 row counts; a mask covering rows 10..19 has extent 10.
+    """
+    H = masks.shape[2]
+    rows = masks.bool().any(dim=3)  # (B, N, H)
+    idx = torch.arange(H, device=masks.device).expand_as(rows)
+    top = torch.where(rows, idx, torch.full_like(idx, H)).amin(dim=2)
+    bottom = torch.where(rows, idx, torch.full_like(idx, -1)).amax(dim=2)
+    return (bottom - top + 1).clamp_min(0)
 
 
 def interior_mask(mask: Tensor) -> Tensor:

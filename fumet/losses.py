@@ -16,12 +16,15 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from fumet import geometry as G
+
 __all__ = [
     "LossWeights",
     "aux_height_loss",
     "camera_height_loss",
     "dssim",
     "edge_aware_smoothness",
+    "global_scale_loss",
     "lambda_schedule",
     "min_reprojection_loss",
     "reprojection_loss",
@@ -30,6 +33,7 @@ __all__ = [
 ]
 
 AUX_NORMALISATIONS = ("official", "cars")
+SCALE_LOSS_FORMS = ("per-pixel", "global")
 _C1 = 0.01**2
 _C2 = 0.03**2
 
@@ -182,16 +186,6 @@ def camera_height_loss(pixel_heights: Tensor, road_mask: Tensor, target: Tensor,
     return per_frame[use].mean()
 
 
-def _mask_row_extent(car_masks: Tensor) -> Tensor:
-    """(B, N, H, W) bool -> (B, N) pixel height of each mask (rows spanned, inclusive; 0 if empty)."""
-    H = car_masks.shape[2]
-    rows = car_masks.any(dim=3)  # (B, N, H)
-    idx = torch.arange(H, device=car_masks.device).expand_as(rows)
-    top = torch.where(rows, idx, torch.full_like(idx, H)).amin(dim=2)
-    bottom = torch.where(rows, idx, torch.full_like(idx, -1)).amax(dim=2)
-    return (bottom - top + 1).clamp_min(0)
-
-
 def aux_height_loss(
     depth: Tensor,
     K: Tensor,
@@ -234,7 +228,7 @@ def aux_height_loss(
         return (depth * 0).sum()
     masks = car_masks.bool()
     fy = (K if K.dim() == 3 else K.unsqueeze(0)).to(depth.dtype)[:, 1, 1].expand(B).reshape(B, 1)
-    h_pix = _mask_row_extent(masks).to(depth.dtype)  # (B, N)
+    h_pix = G.mask_row_extent(masks).to(depth.dtype)  # (B, N)
     lsp = car_heights_m.to(depth.dtype)
     valid = masks.any(dim=(2, 3)) & (h_pix > 0) & torch.isfinite(lsp) & (lsp > 0)
     if car_valid is not None:
@@ -253,6 +247,36 @@ def aux_height_loss(
     if normalisation == "official":
         loss = loss / valid.any(dim=1).sum()
     return loss
+
+
+def global_scale_loss(depth: Tensor, log_ratio: Tensor, valid: Tensor) -> Tensor:
+    """A metric term as a pure change of scale: every pixel's log depth is pushed by the same amount.
+
+    Per frame the mean over its pixels of ``|log D(p) - sg(log D(p) + r)|``, then the mean over
+    valid frames. Its value is ``|r|`` and its gradient on each ``log D(p)`` is ``-sign(r) / (H W)``,
+    the same for every pixel: the frame's depth is rescaled towards ``exp(r) D`` and its shape is
+    left to the photometric loss. This is the ``--scale-losses global`` form of L_cam (``r = log(H* /
+    h)``, ``h`` the frame's road camera height) and L_aux (``r = log`` of the frame's scale from its
+    cars); the official per-pixel forms can bend the road or move cars against it instead.
+
+    Args:
+        depth: (B, 1, H, W) positive depth (metres).
+        log_ratio: (B,) target log scale change per frame (detached inside; non-finite entries
+            count as invalid).
+        valid: (B,) bool, frames that count.
+
+    Returns:
+        scalar; 0 (still attached to the graph) when no frame is valid.
+    """
+    B = depth.shape[0]
+    r = log_ratio.detach().to(depth.dtype).reshape(B)
+    use = valid.bool().reshape(B) & torch.isfinite(r)
+    if not bool(use.any()):
+        return (depth * 0).sum()
+    log_d = depth.clamp_min(1e-6).log().reshape(B, -1)
+    target = (log_d + torch.where(use, r, torch.zeros_like(r)).unsqueeze(1)).detach()
+    per_frame = (log_d - target).abs().mean(dim=1)
+    return per_frame[use].mean()
 
 
 def lambda_schedule(epoch: int, tau_mid: int, eps: float = 0.005) -> tuple[float, float]:

@@ -34,6 +34,7 @@ __all__ = [
     "estimate_frame_scale",
     "frame_scale",
     "outlier_mask",
+    "sample_cars",
     "silhouette_heights",
 ]
 
@@ -111,6 +112,32 @@ def silhouette_heights(
         bottom = -_masked_max(-above, car_masks)
         sil = top - torch.clamp(bottom, max=0.0)
     return torch.where(car_masks.any(dim=(2, 3)) & torch.isfinite(sil), sil, torch.zeros_like(sil))
+
+
+def sample_cars(car_masks: Tensor, min_height_px: int = 0, skip_border: bool = False) -> Tensor:
+    """Which cars may give a scale sample: tall enough, and (optionally) whole in the image.
+
+    The official code uses every car. Small cars measure badly in a network's depth: on the proof
+    world's training frames, a Monodepth2 network's H* from all cars was 32-65 % high, from cars at
+    least 30 px tall (at 320x96) -1.7 to +7.6 %; exact depth gives +2..+4 % and 0.0..0.1 %.
+
+    Args:
+        car_masks: (B, N, H, W) bool.
+        min_height_px: cars spanning fewer rows are left out (0: keep all).
+        skip_border: leave out cars touching the left, right or bottom image edge (truncated:
+            their visible part is not the car the LSP was asked about).
+
+    Returns:
+        (B, N) bool.
+    """
+    masks = car_masks.bool()
+    keep = masks.any(dim=(2, 3))
+    if min_height_px > 0:
+        keep = keep & (G.mask_row_extent(masks) >= min_height_px)
+    if skip_border:
+        edge = masks[..., :, 0].any(-1) | masks[..., :, -1].any(-1) | masks[..., -1, :].any(-1)
+        keep = keep & ~edge
+    return keep
 
 
 def outlier_mask(
@@ -237,6 +264,8 @@ def compute_frame_samples(
     points: Tensor | None = None,
     normals: Tensor | None = None,
     silhouette: str = "official",
+    min_car_height_px: int = 0,
+    skip_border_cars: bool = False,
 ) -> FrameSamples:
     """Batched scale estimation for the trainer: one metric camera-height sample per frame.
 
@@ -259,6 +288,8 @@ def compute_frame_samples(
             :func:`fumet.geometry.road_normal`); False is the paper's plain sum.
         points, normals: optional precomputed (B, 3, H, W) tensors for ``depth``.
         silhouette: the Silhouette Projector's mode (see :func:`silhouette_heights`).
+        min_car_height_px, skip_border_cars: which cars give samples (see :func:`sample_cars`);
+            the defaults keep every car, as the official code does.
 
     Returns:
         :class:`FrameSamples`, all detached.
@@ -276,7 +307,7 @@ def compute_frame_samples(
     normal = G.road_normal(normals, road_mask, interior_only=interior_road_normal)
     fy = G._batched_matrix(K, B, "K")[:, 1, 1]
     sil = silhouette_heights(points, normal, heights, car_masks, mode=silhouette, fy_px=fy)
-    valid = car_masks.any(dim=(2, 3))
+    valid = sample_cars(car_masks, min_car_height_px, skip_border_cars)
     if car_valid is not None:
         valid = valid & car_valid.bool()
     inliers = valid.clone()

@@ -61,6 +61,7 @@ from fumet.losses import (
     aux_height_loss,
     camera_height_loss,
     edge_aware_smoothness,
+    global_scale_loss,
     lambda_schedule,
     min_reprojection_loss,
     smoothness_weight,
@@ -375,7 +376,7 @@ def compute_losses(
         target_s = target if s == 0 else F.interpolate(target, size=disp.shape[-2:], mode="area")
         smooth = smoothness_weight(s, cfg.smoothness_weight) * edge_aware_smoothness(disp, target_s)
         points = normals = None
-        if (metric and s == cfg.scales[0]) or use_cam:
+        if (metric and s == cfg.scales[0]) or (use_cam and cfg.scale_losses == "per-pixel"):
             points = G.backproject(depth, inv_K)
             normals = G.surface_normals(points)
         if metric and samples is None:
@@ -385,15 +386,24 @@ def compute_losses(
                 car_valid=masks.valid, prior_valid=has_camera_height,
                 min_road_fraction=cfg.min_road_fraction, rel_tol=cfg.outlier_rel_tol,
                 points=points, normals=normals, silhouette=cfg.silhouette,
+                min_car_height_px=cfg.min_car_height_px, skip_border_cars=cfg.skip_border_cars,
             )  # fmt: skip
-        if use_cam:
+        if use_cam and cfg.scale_losses == "global":
+            assert samples is not None
+            h = samples.unscaled_height
+            valid = has_camera_height & samples.road_valid & (h > 0)
+            cam = global_scale_loss(depth, torch.log(prior.clamp_min(1e-6) / h.clamp_min(1e-6)), valid)
+        elif use_cam:
             pixel_heights = G.pixel_camera_height(points, normals)
             assert samples is not None
             valid = has_camera_height & samples.road_valid
             cam = camera_height_loss(pixel_heights, masks.road, prior, valid)
         else:
             cam = torch.zeros((), device=raw.device)
-        if use_aux and samples is not None:
+        if use_aux and samples is not None and cfg.scale_losses == "global":
+            # samples.scale is metres per unit of this depth: 1 for a metric network.
+            aux = global_scale_loss(depth, torch.log(samples.scale.clamp_min(1e-12)), samples.has_scale)
+        elif use_aux and samples is not None:
             inliers = masks.valid & samples.inliers
             aux = aux_height_loss(
                 depth, K, masks.cars, masks.heights_m, inliers, cfg.aux_space, cfg.aux_normalisation
@@ -599,6 +609,8 @@ def estimate_camera_heights(
             car_valid=masks.valid,
             min_road_fraction=cfg.min_road_fraction,
             silhouette=cfg.silhouette,
+            min_car_height_px=cfg.min_car_height_px,
+            skip_border_cars=cfg.skip_border_cars,
         )
         for r, h, ok in zip(
             batch["rig_index"].tolist(), s.scaled_height.tolist(), s.has_scale.tolist(), strict=True
@@ -929,6 +941,10 @@ HELP = {
     "road_masking": "auto-mask road pixels like any other (off: the official --disable_road_masking)",
     "silhouette": "Silhouette Projector: official (max - min(0, min) of heights above the road) or top "
     "(road plane to the top pixel's upper edge; no feedback from cars misplaced against the road)",
+    "scale_losses": "form of L_cam and L_aux: per-pixel (official: each road pixel's height, each car "
+    "pixel's depth) or global (a frame-wide change of scale; leaves the geometry to L_rec)",
+    "min_car_height_px": "cars spanning fewer rows give no scale sample and no L_aux (0: all, official)",
+    "skip_border_cars": "cars touching the left, right or bottom edge give no scale sample and no L_aux",
     "first_update_epoch": "0-based epoch whose samples first enter H* (official 1: epoch 1's are dropped)",
     "diagnose_frames": "val frames with ground-truth depth used for the per-epoch diagnostics (0: off)",
     "tensorboard": "write TensorBoard events to <out>/tb (when tensorboard is installed)",
@@ -994,6 +1010,8 @@ def build_parser() -> argparse.ArgumentParser:
             kwargs["choices"] = ("height", "depth")
         if f.name in ("silhouette", "aux_normalisation"):
             kwargs["choices"] = ("official", "top") if f.name == "silhouette" else ("official", "cars")
+        if f.name == "scale_losses":
+            kwargs["choices"] = ("per-pixel", "global")
         if f.name == "rig_mode":
             kwargs["choices"] = ("sequence", "rig")
         if f.name == "dataset":

@@ -175,3 +175,26 @@ def test_ssim_weight_reaches_the_minimum_reprojection() -> None:
     l1 = (target - warped).abs().mean()
     loss, _ = L.min_reprojection_loss(target[None], [warped[None]], automask=False, ssim_weight=0.0)
     assert math.isclose(loss.item(), l1.item(), rel_tol=1e-6)
+
+
+def test_global_scale_loss_pushes_every_pixel_alike() -> None:
+    # Frame 0 should grow by e^0.3, frame 1 shrink by e^-0.2, frame 2 does not count.
+    depth = (torch.rand(3, 1, 6, 8) * 20 + 1).requires_grad_(True)
+    r = torch.tensor([0.3, -0.2, 5.0])
+    valid = torch.tensor([True, True, False])
+    loss = L.global_scale_loss(depth, r, valid)
+    assert math.isclose(loss.item(), 0.25, rel_tol=1e-6)  # mean of |r| over valid frames
+    loss.backward()
+    grad_log = depth.grad * depth.detach()  # d loss / d log D
+    n = 6 * 8
+    assert torch.allclose(grad_log[0], torch.full_like(grad_log[0], -1 / (2 * n)), atol=1e-7)  # grow
+    assert torch.allclose(grad_log[1], torch.full_like(grad_log[1], 1 / (2 * n)), atol=1e-7)  # shrink
+    assert torch.count_nonzero(depth.grad[2]) == 0
+    # A gradient step on log D is a pure rescaling: the depth's shape (ratios) is kept.
+    log_d = depth.detach().log() - 10.0 * grad_log
+    ratio = (log_d - depth.detach().log()).exp()
+    assert torch.allclose(ratio[0], ratio[0].flatten()[0].expand_as(ratio[0]))
+    # No valid frame, or a non-finite ratio: zero, still attached.
+    nan_first = torch.tensor([float("nan"), 0.1, 0.1])
+    none = L.global_scale_loss(depth, nan_first, torch.tensor([True, False, False]))
+    assert none.item() == 0 and none.requires_grad

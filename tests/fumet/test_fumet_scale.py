@@ -313,3 +313,35 @@ def test_compute_frame_samples_on_cuda_float32() -> None:
     )
     assert s.scaled_height.is_cuda and s.has_scale.item() and s.n_inliers.item() == 2
     assert math.isclose(s.scaled_height.item(), 1.65, rel_tol=1e-3)
+
+
+def test_sample_cars_by_height_and_image_edge() -> None:
+    masks = torch.zeros(1, 4, 40, 60, dtype=torch.bool)
+    masks[0, 0, 5:35, 10:30] = True  # 30 rows, inside
+    masks[0, 1, 20:30, 35:45] = True  # 10 rows, inside
+    masks[0, 2, 5:35, 0:8] = True  # 30 rows, cut by the left edge
+    masks[0, 3, 15:40, 40:50] = True  # 25 rows, cut by the bottom edge
+    assert S.sample_cars(masks).tolist() == [[True, True, True, True]]  # official: every car
+    assert S.sample_cars(masks, min_height_px=25).tolist() == [[True, False, True, True]]
+    assert S.sample_cars(masks, skip_border=True).tolist() == [[True, True, False, False]]
+    assert S.sample_cars(masks, 25, True).tolist() == [[True, False, False, False]]
+    assert G.mask_row_extent(masks).tolist() == [[30, 10, 30, 25]]
+
+
+def test_compute_frame_samples_ignores_small_cars() -> None:
+    near = Box(x_m=-1.5, z_m=8.0, height_m=1.5)
+    far = Box(x_m=2.0, z_m=30.0, height_m=1.5)
+    scene = render(CAM, cars=[near, far])
+    extent = G.mask_row_extent(scene.car_masks[None])[0]
+    assert extent[0] > 2 * extent[1] > 0
+    depth = scene.depth.clone()
+    far_pixels = scene.car_masks[1]
+    depth[far_pixels] *= 1.6  # the far car is badly placed
+    heights = scene.car_heights_m[None]
+    args = (depth[None, None], scene.intrinsics[None], torch.linalg.inv(scene.intrinsics)[None],
+            scene.road_mask[None, None], scene.car_masks[None], heights)  # fmt: skip
+    everyone = S.compute_frame_samples(*args)
+    tall = S.compute_frame_samples(*args, min_car_height_px=int(extent[1]) + 1)
+    assert tall.inliers.tolist() == [[True, False]] and everyone.inliers.tolist() == [[True, True]]
+    assert math.isclose(float(tall.scaled_height[0]), 1.65, rel_tol=1e-6)
+    assert abs(float(everyone.scaled_height[0]) - 1.65) > 0.05
