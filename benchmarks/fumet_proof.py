@@ -17,8 +17,13 @@ project's real CLIs and reused when its output is already there:
 3. An LSP is trained (``lsp-synth`` -> ``lsp-train`` -> ``lsp-export``) unless ``--lsp-model`` is
    given, and ``lsp-serve`` serves it on loopback.
 4. From the same initialisation and seed, ``fumet-train`` trains (a) plain Monodepth2 (alpha = beta
-   = 0, auto-masking on every pixel) and (b) FUMET with the official defaults, car heights from the
-   service over HTTP. On CPU the two runs share the cores, one thread each.
+   = 0, auto-masking on every pixel) and (b) FUMET, car heights from the service over HTTP, with
+   four of our options (``TrainSpec``; the ablation runs the official forms): L_cam and L_aux as a
+   frame-wide change of scale (``--scale-losses global``) acting on one learnt metric scale shared
+   by depth and pose translation (``--scale-parameter``: the photometric loss cannot see it, so the
+   networks learn exactly what the baseline's learn), and scale samples only from cars at least 0.3
+   of the image height tall and whole in the image (``--min-car-height-px``, ``--skip-border-cars``).
+   On CPU the two runs share the cores, one thread each.
 5. ``fumet-eval`` scores both on the proof world's held-out test frames (chunks across every
    sequence, all with cars, never trained on) without and with per-image median scaling; the
    benchmark scores two trivial predictions the same way: a constant depth, and the per-pixel mean
@@ -89,6 +94,7 @@ class TrainSpec:
     max_steps_per_epoch: int | None = None
     # FUMET only, our options (official: per-pixel, 0, False; measured in the ablation):
     scale_losses: str = "global"
+    scale_parameter: bool = True
     min_car_height_frac: float = 0.3  # of the training height: 29 px at 96, 58 px at 192
     skip_border_cars: bool = True
 
@@ -226,6 +232,7 @@ def train_argv(
     else:
         min_px = round(t.min_car_height_frac * spec.world.height)
         argv += ["--scale-losses", t.scale_losses, "--min-car-height-px", str(min_px)]
+        argv.append("--scale-parameter" if t.scale_parameter else "--no-scale-parameter")
         argv.append("--skip-border-cars" if t.skip_border_cars else "--no-skip-border-cars")
     return argv
 
@@ -588,7 +595,14 @@ def render_markdown(r: dict[str, Any]) -> str:
 
 ABLATIONS: dict[str, tuple[str, list[str]]] = {
     "proof": ("the proof's FUMET settings (reference)", []),
-    "official_scale_losses": ("L_cam and L_aux per pixel (official)", ["--scale-losses", "per-pixel"]),
+    "official_scale_losses": (
+        "L_cam and L_aux per pixel on the network (official)",
+        ["--scale-losses", "per-pixel", "--no-scale-parameter"],
+    ),
+    "no_scale_parameter": (
+        "global L_cam and L_aux on the network, no scale parameter",
+        ["--no-scale-parameter"],
+    ),
     "all_cars": (
         "every car gives samples and L_aux (official)",
         ["--min-car-height-px", "0", "--no-skip-border-cars"],

@@ -102,6 +102,8 @@ class TrainConfig:
     aux_normalisation: str = "official"
     road_masking: bool = False
     scale_losses: str = "per-pixel"
+    scale_parameter: bool = False
+    scale_lr: float = 0.02
     # camera height
     camera_height_mode: str = "online"
     initial_camera_height: str | None = None
@@ -132,6 +134,10 @@ class TrainConfig:
             raise ValueError(f"silhouette must be official or top, got {self.silhouette!r}")
         if self.scale_losses not in ("per-pixel", "global"):
             raise ValueError(f"scale_losses must be per-pixel or global, got {self.scale_losses!r}")
+        if self.scale_parameter and self.scale_losses != "global":
+            raise ValueError("--scale-parameter needs --scale-losses global")
+        if self.scale_lr <= 0:
+            raise ValueError(f"scale_lr must be > 0, got {self.scale_lr}")
         if self.min_car_height_px < 0:
             raise ValueError(f"min_car_height_px must be >= 0, got {self.min_car_height_px}")
         if self.aux_normalisation not in ("official", "cars"):

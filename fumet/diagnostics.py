@@ -86,9 +86,11 @@ def epoch_diagnostics(
     min_depth_m: float = 0.1,
     max_depth_m: float = 100.0,
     max_frames: int = 32,
+    depth_scale: float = 1.0,
 ) -> dict[str, Any] | None:
     """The diagnostics above over up to ``max_frames`` frames of ``dataset`` (None without GT).
 
+    ``depth_scale`` multiplies the network's depth and the pose translation (``--scale-parameter``).
     ``dataset`` must hold the true car heights (``set_car_heights``) and, for the translation
     ratio, frame offset +1 as its second frame. Networks are put in eval mode and restored.
     """
@@ -112,6 +114,7 @@ def epoch_diagnostics(
             gt = gt.to(device)
             disp = depth_net(image[0:1])[("disp", 0)].float()
             _, pred = disp_to_depth(disp, min_depth_m, max_depth_m)
+            pred = pred * depth_scale
             valid = (gt > 1e-3) & (gt < 80.0)
             if int(valid.sum()) < 16:
                 continue
@@ -140,7 +143,7 @@ def epoch_diagnostics(
                 truth = true_translation_m(dataset, index, 1)
                 if truth:
                     _, t = pose_net(image[0:1], image[1:2])
-                    trans.append(float(t.float().norm()) * s / truth)
+                    trans.append(float(t.float().norm()) * depth_scale * s / truth)
     finally:
         depth_net.train(was[0])
         if pose_net is not None:

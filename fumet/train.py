@@ -25,6 +25,7 @@ import argparse
 import dataclasses
 import json
 import logging
+import math
 import os
 import random
 import sys
@@ -207,13 +208,37 @@ class Models:
     pose: nn.Module
     depth_module: DepthNet
     pose_module: PoseNet
+    scale: MetricScale | None = None
 
     def train(self) -> None:
         self.depth.train()
         self.pose.train()
 
     def parameters(self) -> list[nn.Parameter]:
-        return [*self.depth_module.parameters(), *self.pose_module.parameters()]
+        extra = list(self.scale.parameters()) if self.scale is not None else []
+        return [*self.depth_module.parameters(), *self.pose_module.parameters(), *extra]
+
+    def depth_scale(self) -> float:
+        """Metres per unit of the depth network's output (1 without ``--scale-parameter``)."""
+        return 1.0 if self.scale is None else float(self.scale().detach())
+
+
+class MetricScale(nn.Module):
+    """``--scale-parameter``: the metric scale as one learnt factor on depth and pose translation.
+
+    Depth ``s D`` and translation ``s t`` warp every pixel exactly as ``D`` and ``t`` do, so the
+    photometric loss cannot see ``s``; only L_cam and L_aux (global form, on ``s`` alone) move it,
+    and they never touch the networks' geometry. Stored in checkpoints as ``metric_log_scale``;
+    :func:`load_depth_model` folds it into the depth range (``s D`` is ``disp_to_depth`` with
+    ``min_depth_m`` and ``max_depth_m`` times ``s``).
+    """
+
+    def __init__(self, log_scale: float = 0.0) -> None:
+        super().__init__()
+        self.log_scale = nn.Parameter(torch.tensor(float(log_scale)))
+
+    def forward(self) -> Tensor:
+        return self.log_scale.exp()
 
 
 def build_models(cfg: TrainConfig, info: DistInfo) -> Models:
@@ -230,6 +255,7 @@ def build_models(cfg: TrainConfig, info: DistInfo) -> Models:
     if cfg.channels_last:  # NHWC convolutions: ~1.6x faster on CPU (oneDNN), the fast path with AMP on GPUs
         depth = depth.to(memory_format=torch.channels_last)
         pose = pose.to(memory_format=torch.channels_last)
+    scale = MetricScale().to(info.device) if cfg.scale_parameter else None
     if info.world_size > 1:
         ids = [info.device.index] if info.device.type == "cuda" else None
         return Models(
@@ -237,8 +263,9 @@ def build_models(cfg: TrainConfig, info: DistInfo) -> Models:
             nn.parallel.DistributedDataParallel(pose, device_ids=ids),
             depth,
             pose,
+            scale,  # one parameter, the same on every rank: its gradient is all-reduced in the step
         )
-    return Models(depth, pose, depth, pose)
+    return Models(depth, pose, depth, pose, scale)
 
 
 def build_optimizer(cfg: TrainConfig, models: Models) -> tuple[torch.optim.Optimizer, Any]:
@@ -252,6 +279,7 @@ def build_optimizer(cfg: TrainConfig, models: Models) -> tuple[torch.optim.Optim
         [
             {"params": list(models.depth_module.parameters()), "lr": cfg.lr},
             {"params": list(models.pose_module.parameters()), "lr": cfg.lr * cfg.pose_lr_scale},
+            *([{"params": list(models.scale.parameters()), "lr": cfg.scale_lr}] if models.scale else []),
         ],
         lr=cfg.lr,
     )
@@ -303,16 +331,16 @@ def forward_batch(
     images = batch["image"]
     with torch.set_grad_enabled(torch.is_grad_enabled() and not frozen_depth):
         outputs = models.depth(images[:, 0])
+    scale = models.scale() if models.scale is not None else None
     transforms = {}
     for j, offset in enumerate(cfg.frame_offsets[1:], start=1):
         if offset < 0:
             axis_angle, translation = models.pose(images[:, j], images[:, 0])
         else:
             axis_angle, translation = models.pose(images[:, 0], images[:, j])
-        transforms[j] = G.transformation_from_parameters(
-            axis_angle.float(), translation.float(), invert=offset < 0
-        )
-    return {"disp": {s: outputs[("disp", s)] for s in cfg.scales}, "T": transforms}
+        translation = translation.float() if scale is None else translation.float() * scale
+        transforms[j] = G.transformation_from_parameters(axis_angle.float(), translation, invert=offset < 0)
+    return {"disp": {s: outputs[("disp", s)] for s in cfg.scales}, "T": transforms, "depth_scale": scale}
 
 
 @dataclass
@@ -361,12 +389,19 @@ def compute_losses(
     use_cam = bool(has_camera_height.any()) and cfg.alpha * lam_cam > 0
     use_aux = cfg.beta * lam_aux > 0
     metric = cfg.alpha > 0 or cfg.beta > 0  # else plain Monodepth2: no geometry, no samples
+    scale = outputs.get("depth_scale")
     rec_sum = smooth_sum = cam_sum = aux_sum = torch.zeros((), device=raw.device)
     samples: FrameSamples | None = None
     for s in cfg.scales:
         disp = outputs["disp"][s].float()
         disp_up = F.interpolate(disp, size=(H, W), mode="bilinear", align_corners=False)
         _, depth = disp_to_depth(disp_up, cfg.min_depth_m, cfg.max_depth_m)
+        # With --scale-parameter the metric terms see s times the network's depth with the network
+        # detached: they move s alone; the warp sees both (and cannot tell s from the translation's).
+        metric_depth = depth
+        if scale is not None:
+            metric_depth = scale * depth.detach()
+            depth = scale * depth
         sources = [raw[:, j] for j in range(1, raw.shape[1])]
         warped = [G.warp_image(raw[:, j], depth, K, inv_K, outputs["T"][j]) for j in range(1, raw.shape[1])]
         rec, _ = min_reprojection_loss(
@@ -377,11 +412,11 @@ def compute_losses(
         smooth = smoothness_weight(s, cfg.smoothness_weight) * edge_aware_smoothness(disp, target_s)
         points = normals = None
         if (metric and s == cfg.scales[0]) or (use_cam and cfg.scale_losses == "per-pixel"):
-            points = G.backproject(depth, inv_K)
+            points = G.backproject(metric_depth, inv_K)
             normals = G.surface_normals(points)
         if metric and samples is None:
             samples = compute_frame_samples(
-                depth, K, inv_K, masks.road, masks.cars, masks.heights_m,
+                metric_depth, K, inv_K, masks.road, masks.cars, masks.heights_m,
                 camera_height_prior_m=prior if bool(has_camera_height.any()) else None,
                 car_valid=masks.valid, prior_valid=has_camera_height,
                 min_road_fraction=cfg.min_road_fraction, rel_tol=cfg.outlier_rel_tol,
@@ -392,7 +427,7 @@ def compute_losses(
             assert samples is not None
             h = samples.unscaled_height
             valid = has_camera_height & samples.road_valid & (h > 0)
-            cam = global_scale_loss(depth, torch.log(prior.clamp_min(1e-6) / h.clamp_min(1e-6)), valid)
+            cam = global_scale_loss(metric_depth, torch.log(prior.clamp_min(1e-6) / h.clamp_min(1e-6)), valid)
         elif use_cam:
             pixel_heights = G.pixel_camera_height(points, normals)
             assert samples is not None
@@ -402,11 +437,13 @@ def compute_losses(
             cam = torch.zeros((), device=raw.device)
         if use_aux and samples is not None and cfg.scale_losses == "global":
             # samples.scale is metres per unit of this depth: 1 for a metric network.
-            aux = global_scale_loss(depth, torch.log(samples.scale.clamp_min(1e-12)), samples.has_scale)
+            aux = global_scale_loss(
+                metric_depth, torch.log(samples.scale.clamp_min(1e-12)), samples.has_scale
+            )
         elif use_aux and samples is not None:
             inliers = masks.valid & samples.inliers
             aux = aux_height_loss(
-                depth, K, masks.cars, masks.heights_m, inliers, cfg.aux_space, cfg.aux_normalisation
+                metric_depth, K, masks.cars, masks.heights_m, inliers, cfg.aux_space, cfg.aux_normalisation
             )
         else:
             aux = torch.zeros((), device=raw.device)
@@ -688,7 +725,9 @@ def log_epoch_scalars(writer: Any, record: dict[str, Any]) -> None:
 
 
 @torch.no_grad()
-def log_sample_depth(writer: Any, depth_net: nn.Module, dataset: Any, cfg: TrainConfig, step: int) -> None:
+def log_sample_depth(
+    writer: Any, depth_net: nn.Module, dataset: Any, cfg: TrainConfig, step: int, depth_scale: float = 1.0
+) -> None:
     """One fixed frame above its colour-mapped depth (near bright), as a TensorBoard image."""
     from fumet.predict import colour_map
 
@@ -701,7 +740,7 @@ def log_sample_depth(writer: Any, depth_net: nn.Module, dataset: Any, cfg: Train
         disp = depth_net(image)[("disp", 0)].float()
     finally:
         depth_net.train(was)
-    depth = disp_to_depth(disp, cfg.min_depth_m, cfg.max_depth_m)[1][0, 0].cpu().numpy()
+    depth = depth_scale * disp_to_depth(disp, cfg.min_depth_m, cfg.max_depth_m)[1][0, 0].cpu().numpy()
     frame = (image[0].permute(1, 2, 0).clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
     panel = np.concatenate([frame, colour_map(depth)], axis=0)
     writer.add_image("depth/sample", panel, step, dataformats="HWC")
@@ -721,6 +760,7 @@ def save_checkpoint(state: TrainState, path: Path) -> None:
         "step": state.step,
         "depth": state.models.depth_module.state_dict(),
         "pose": state.models.pose_module.state_dict(),
+        "metric_log_scale": None if state.models.scale is None else float(state.models.scale.log_scale),
         "optimizer": state.optimizer.state_dict(),
         "scheduler": state.scheduler.state_dict(),
         "scaler": state.scaler.state_dict(),
@@ -749,6 +789,9 @@ def restore_checkpoint(state: TrainState, path: Path) -> None:
     check_resumable(ckpt["config"], state.cfg)
     state.models.depth_module.load_state_dict(ckpt["depth"])
     state.models.pose_module.load_state_dict(ckpt["pose"])
+    if state.models.scale is not None and ckpt.get("metric_log_scale") is not None:
+        with torch.no_grad():
+            state.models.scale.log_scale.fill_(float(ckpt["metric_log_scale"]))
     state.optimizer.load_state_dict(ckpt["optimizer"])
     state.scheduler.load_state_dict(ckpt["scheduler"])
     state.scaler.load_state_dict(ckpt["scaler"])
@@ -784,6 +827,9 @@ def load_depth_model(checkpoint: Path, device: str | torch.device = "cpu") -> tu
     cfg = TrainConfig.from_dict(ckpt["config"])
     net = create_depth_net(cfg.encoder, scales=tuple(cfg.scales))
     net.load_state_dict(ckpt["depth"])
+    if ckpt.get("metric_log_scale") is not None:  # --scale-parameter: s D is the range times s
+        s = math.exp(float(ckpt["metric_log_scale"]))
+        cfg = dataclasses.replace(cfg, min_depth_m=cfg.min_depth_m * s, max_depth_m=cfg.max_depth_m * s)
     return net.to(device).eval(), cfg
 
 
@@ -869,7 +915,7 @@ def train(cfg: TrainConfig, resume: str | bool | None = None, overwrite: bool = 
         if diag_data is not None:
             record["diagnostics"] = epoch_diagnostics(
                 state.models.depth_module, state.models.pose_module, diag_data, info.device,
-                cfg.min_depth_m, cfg.max_depth_m, cfg.diagnose_frames,
+                cfg.min_depth_m, cfg.max_depth_m, cfg.diagnose_frames, state.models.depth_scale(),
             )  # fmt: skip
         state.history.append(record)
         if info.is_main:
@@ -890,7 +936,10 @@ def train(cfg: TrainConfig, resume: str | bool | None = None, overwrite: bool = 
                 log.info("epoch %d diagnostics (1.0 is right): %s", state.epoch, diag)
             if writer is not None:
                 log_epoch_scalars(writer, record)
-                log_sample_depth(writer, state.models.depth_module, diag_data or dataset, cfg, state.epoch)
+                log_sample_depth(
+                    writer, state.models.depth_module, diag_data or dataset, cfg, state.epoch,
+                    state.models.depth_scale(),
+                )  # fmt: skip
                 writer.flush()
         barrier(info)
     if writer is not None:
@@ -944,6 +993,9 @@ HELP = {
     "scale_losses": "form of L_cam and L_aux: per-pixel (official: each road pixel's height, each car "
     "pixel's depth) or global (a frame-wide change of scale; leaves the geometry to L_rec)",
     "min_car_height_px": "cars spanning fewer rows give no scale sample and no L_aux (0: all, official)",
+    "scale_parameter": "learn the metric scale as one factor on depth and pose translation, moved by "
+    "L_cam and L_aux only (needs --scale-losses global; the photometric loss cannot see it)",
+    "scale_lr": "Adam learning rate of --scale-parameter's log scale",
     "skip_border_cars": "cars touching the left, right or bottom edge give no scale sample and no L_aux",
     "first_update_epoch": "0-based epoch whose samples first enter H* (official 1: epoch 1's are dropped)",
     "diagnose_frames": "val frames with ground-truth depth used for the per-epoch diagnostics (0: off)",

@@ -113,6 +113,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
         max_batch=settings.max_batch,
         max_wait_s=settings.max_wait_ms / 1000.0,
         queue_size=settings.queue_size,
+        max_queue_delay_s=settings.max_queue_delay_s,
         metrics=m,
     )
     batcher.start()

@@ -5,6 +5,10 @@ queued requests in arrival order while they fit in ``max_batch`` crops, waits at
 after the oldest one arrived for more, runs the merged batch in a dedicated inference thread and
 hands each request its own rows. While one batch runs, the next one fills. The queue is bounded in
 crops: a request that does not fit is refused at once (``QueueFullError``), which the API answers 503.
+It is also bounded in time: once the network's speed is known (crops per second over the recent
+batches), a request whose crops would wait longer than ``max_queue_delay_s`` behind the queue is
+refused the same way, so under overload the requests that are admitted are served within about that
+delay instead of queueing for the whole ``queue_size`` (512 crops at 50 crops/s: ten seconds).
 """
 
 from __future__ import annotations
@@ -47,6 +51,9 @@ class DynamicBatcher:
         max_batch: most crops per call of ``run`` (a request larger than this runs alone, in chunks).
         max_wait_s: longest the oldest queued request waits for others before its batch runs.
         queue_size: most crops queued (not yet running); beyond it ``submit`` raises ``QueueFullError``.
+        max_queue_delay_s: refuse (``QueueFullError``) a request whose crops would wait longer than
+            this, estimated as queued crops / measured crops per second; None: no time bound. An
+            empty queue always admits.
         metrics: where batch sizes, queue depth and inference time go (optional).
     """
 
@@ -57,10 +64,15 @@ class DynamicBatcher:
         max_batch: int,
         max_wait_s: float,
         queue_size: int,
+        max_queue_delay_s: float | None = None,
         metrics: ServiceMetrics | None = None,
     ) -> None:
         if max_batch < 1 or queue_size < 1 or max_wait_s < 0:
             raise ValueError("need max_batch >= 1, queue_size >= 1, max_wait_s >= 0")
+        if max_queue_delay_s is not None and max_queue_delay_s <= 0:
+            raise ValueError(f"max_queue_delay_s must be > 0 or None, got {max_queue_delay_s}")
+        self.max_queue_delay_s = max_queue_delay_s
+        self._crops_per_s: float | None = None  # EWMA over batches, written by the inference thread
         self._run = run
         self.max_batch = max_batch
         self.max_wait_s = max_wait_s
@@ -77,6 +89,16 @@ class DynamicBatcher:
     def pending(self) -> int:
         """Crops queued and not yet running."""
         return self._pending
+
+    @property
+    def crops_per_s(self) -> float | None:
+        """The network's measured speed (moving average over batches); None before the first batch."""
+        return self._crops_per_s
+
+    def expected_wait_s(self, n: int) -> float | None:
+        """Seconds ``n`` more crops would wait behind the queue (None while the speed is unknown)."""
+        rate = self._crops_per_s
+        return None if rate is None or rate <= 0 else (self._pending + n) / rate
 
     @property
     def running(self) -> bool:
@@ -96,6 +118,13 @@ class DynamicBatcher:
         if self._pending + n > self.queue_size:
             raise QueueFullError(
                 f"{self._pending} crops queued; {n} more exceed the queue size {self.queue_size}"
+            )
+        wait = self.expected_wait_s(n)
+        limit = self.max_queue_delay_s
+        if limit is not None and self._pending and wait is not None and wait > limit:
+            raise QueueFullError(
+                f"{self._pending} crops queued: about {wait:.1f} s of work, more than the "
+                f"{limit:g} s a request may wait"
             )
         job = _Job(batch, asyncio.get_running_loop().create_future())
         self._jobs.append(job)
@@ -200,8 +229,13 @@ class DynamicBatcher:
         out = outs[0] if len(outs) == 1 else np.concatenate(outs, axis=0)
         if out.shape[0] != batch.shape[0]:
             raise RuntimeError(f"predictor answered {out.shape[0]} rows for {batch.shape[0]} crops")
+        seconds = time.perf_counter() - t0
+        if seconds > 0:
+            rate = batch.shape[0] / seconds
+            prev = self._crops_per_s
+            self._crops_per_s = rate if prev is None else 0.7 * prev + 0.3 * rate
         if self._metrics is not None:
-            self._metrics.inference.observe(time.perf_counter() - t0)
+            self._metrics.inference.observe(seconds)
             for i in range(0, batch.shape[0], self.max_batch):
                 self._metrics.batch_size.observe(min(self.max_batch, batch.shape[0] - i))
         return out

@@ -37,6 +37,7 @@ FLAGS: dict[str, str] = {  # flag -> Settings field
     "--max-batch": "max_batch",
     "--max-wait-ms": "max_wait_ms",
     "--queue-size": "queue_size",
+    "--max-queue-delay-s": "max_queue_delay_s",
     "--max-items": "max_items",
     "--max-bytes": "max_bytes",
     "--max-inflight-bytes": "max_inflight_bytes",

@@ -45,6 +45,12 @@ class Settings(BaseModel):
     max_batch: int = Field(32, ge=1, description="most crops in one ONNX Runtime run")
     max_wait_ms: float = Field(5.0, ge=0, description="longest a crop waits for others to fill a batch")
     queue_size: int = Field(512, ge=1, description="most crops waiting for the network; beyond: 503")
+    max_queue_delay_s: float = Field(
+        1.0,
+        gt=0,
+        description="refuse a request whose crops would wait longer than this for the network "
+        "(queued crops / measured crops per s); 503",
+    )
     max_items: int = Field(64, ge=1, description="most crops in one request; beyond: 413")
     max_bytes: int = Field(
         16 * 1024 * 1024, ge=1024, description="largest request body in bytes; beyond: 413"

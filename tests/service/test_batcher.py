@@ -1,0 +1,90 @@
+"""The dynamic batcher's merging, order and admission rules, with a fake network (no model)."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import numpy as np
+import pytest
+
+from service.batcher import DynamicBatcher, QueueFullError
+
+
+def _slow_network(seconds_per_crop: float, calls: list[int]):
+    def run(batch: np.ndarray) -> np.ndarray:
+        calls.append(int(batch.shape[0]))
+        time.sleep(seconds_per_crop * batch.shape[0])
+        return batch.reshape(batch.shape[0], -1)[:, :3].copy()  # (n, 3): rows traceable to the input
+
+    return run
+
+
+def _crops(n: int, first: float) -> np.ndarray:
+    return np.arange(first, first + n, dtype=np.float32).reshape(n, 1, 1, 1).repeat(3, axis=1)
+
+
+def test_concurrent_requests_are_merged_and_answered_in_order() -> None:
+    calls: list[int] = []
+
+    async def main() -> list[np.ndarray]:
+        b = DynamicBatcher(_slow_network(0.001, calls), max_batch=8, max_wait_s=0.05, queue_size=64)
+        b.start()
+        outs = await asyncio.gather(*(b.submit(_crops(2, 10 * i)) for i in range(4)))
+        await b.stop()
+        return list(outs)
+
+    outs = asyncio.run(main())
+    assert calls == [8]  # four requests of two crops, one network call
+    for i, out in enumerate(outs):
+        assert out[:, 0].tolist() == [10 * i, 10 * i + 1]
+
+
+def test_a_request_that_would_wait_too_long_is_refused_at_once() -> None:
+    calls: list[int] = []
+
+    async def main() -> tuple[float | None, list[str], float]:
+        # 20 ms a crop: 50 crops/s, so a 1 s delay bound admits about 50 queued crops.
+        b = DynamicBatcher(
+            _slow_network(0.02, calls), max_batch=4, max_wait_s=0.0, queue_size=512, max_queue_delay_s=1.0
+        )
+        b.start()
+        await b.submit(_crops(4, 0))  # measures the speed
+        rate = b.crops_per_s
+        tasks = [asyncio.ensure_future(b.submit(_crops(4, 0))) for _ in range(40)]  # 160 crops: ~3 s
+        t0 = time.perf_counter()
+        results = await asyncio.gather(*tasks, return_exceptions=True)
+        refused_s = time.perf_counter() - t0
+        await b.stop()
+        return rate, [type(r).__name__ for r in results], refused_s
+
+    rate, kinds, _ = asyncio.run(main())
+    assert rate is not None and 30 < rate < 60
+    served, refused = kinds.count("ndarray"), kinds.count("QueueFullError")
+    assert served + refused == 40
+    # About 1 s of work is admitted (50 crops = 12-13 requests of 4), the rest refused.
+    assert 8 <= served <= 18 and refused >= 20
+
+
+def test_an_empty_queue_admits_even_a_huge_request_and_the_size_bound_still_holds() -> None:
+    calls: list[int] = []
+
+    async def main() -> None:
+        b = DynamicBatcher(
+            _slow_network(0.001, calls), max_batch=4, max_wait_s=0.0, queue_size=16, max_queue_delay_s=1e-6
+        )
+        b.start()
+        await b.submit(_crops(2, 0))
+        out = await b.submit(_crops(12, 0))  # alone in the queue: runs (in chunks of 4)
+        assert out.shape == (12, 3)
+        with pytest.raises(QueueFullError, match="queue size"):
+            await b.submit(_crops(17, 0))
+        await b.stop()
+
+    asyncio.run(main())
+    assert calls[-3:] == [4, 4, 4]
+
+
+def test_bad_delay_bound_is_refused() -> None:
+    with pytest.raises(ValueError, match="max_queue_delay_s"):
+        DynamicBatcher(lambda b: b, max_batch=1, max_wait_s=0, queue_size=1, max_queue_delay_s=0)
