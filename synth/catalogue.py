@@ -9,6 +9,12 @@ Dimensions are readable from appearance as they are for real cars: the wheel rad
 The catalogue depends on nothing random at run time: every number comes from a fixed hash of the
 model's name, so it is the same on every machine and numpy version.
 
+Held-out models: ``catalogue_part("train")`` / ``catalogue_part("test")`` split the catalogue by
+model (``model_part``: a fixed hash of ``"<maker>/<model>"`` below ``TEST_FRACTION`` puts a model in
+test), so that an LSP trained on the train part can be evaluated on car models it never saw. The
+rule depends on the model's name only: adding models never moves an existing one between parts.
+Every body type has models in both parts.
+
 Ids: ``model_id`` is a stable integer (1..N, catalogue order); ``maker_id`` is the maker's stable
 integer; ``genmodel_id`` is the DVM-CAR style string ``"<maker_id>_<k>"`` (k-th model of that
 maker), which is what ``Genmodel_ID`` looks like in the real release.
@@ -147,6 +153,34 @@ _MAKERS: tuple[tuple[str, tuple[tuple[str, str], ...]], ...] = (
     ("Juniper", (("Sprig", "city car"), ("Grove", "estate"), ("Canopy", "MPV"), ("Thicket", "SUV"))),
     ("Kestrel", (("Hover", "hatchback"), ("Stoop", "sports"), ("Talon", "sedan"))),
     ("Lumen", (("Glow", "hatchback"), ("Beam", "van"), ("Flare", "sports"), ("Halo", "MPV"))),
+    # Added after the first twelve makers (their ids and dimensions are unchanged).
+    ("Meridian", (("Noon", "city car"), ("Zenith", "sedan"), ("Equinox", "SUV"), ("Solstice", "van"))),
+    ("Nimbus", (("Drizzle", "SUV"), ("Cumulus", "van"), ("Stratus", "sports"), ("Cirrus", "hatchback"))),
+    ("Obsidian", (("Shard", "sports"), ("Flint", "hatchback"), ("Basalt", "estate"), ("Onyx", "MPV"))),
+    ("Pavona", (("Plume", "estate"), ("Quill", "MPV"), ("Crest", "pickup"), ("Strut", "city car"))),
+    ("Quasar", (("Pulse", "pickup"), ("Nova", "city car"), ("Orbit", "sedan"), ("Vector", "SUV"))),
+    ("Rosalind", (("Petal", "sedan"), ("Thorn", "SUV"), ("Bloom", "van"), ("Briar", "sports"))),
+    ("Solano", (("Siesta", "van"), ("Mesa", "sports"), ("Sierra", "hatchback"), ("Pampa", "estate"))),
+    ("Tessera", (("Tile", "hatchback"), ("Mosaic", "estate"), ("Grout", "MPV"), ("Inlay", "pickup"))),
+    ("Umbra", (("Dusk", "MPV"), ("Eclipse", "pickup"), ("Shade", "city car"), ("Penumbra", "sedan"))),
+    ("Valkyr", (("Rune", "hatchback"), ("Saga", "estate"), ("Shield", "MPV"), ("Raven", "pickup"))),
+    ("Wexford", (("Harbour", "MPV"), ("Quay", "pickup"), ("Slipway", "city car"), ("Pier", "sedan"))),
+    ("Xylo", (("Chime", "city car"), ("Mallet", "sedan"), ("Octave", "SUV"), ("Tremolo", "van"))),
+    ("Yarrow", (("Meadow", "SUV"), ("Hedge", "van"), ("Furrow", "sports"), ("Paddock", "hatchback"))),
+    ("Zentara", (("Koan", "sports"), ("Lotus", "hatchback"), ("Mantra", "estate"), ("Tempel", "MPV"))),
+    ("Albion", (("Chalk", "estate"), ("Downs", "MPV"), ("Moor", "pickup"), ("Tor", "city car"))),
+    ("Brisa", (("Soplo", "pickup"), ("Marea", "city car"), ("Oleaje", "sedan"), ("Rafaga", "SUV"))),
+    ("Corvid", (("Rook", "sedan"), ("Jackdaw", "SUV"), ("Magpie", "van"), ("Jay", "sports"))),
+    ("Delphin", (("Pod", "van"), ("Fin", "sports"), ("Wake", "hatchback"), ("Reef", "estate"))),
+    ("Ember", (("Cinder", "sedan"), ("Kindle", "SUV"), ("Hearth", "van"), ("Blaze", "sports"))),
+    ("Falkner", (("Jess", "van"), ("Lure", "sports"), ("Hood", "hatchback"), ("Perch", "estate"))),
+    ("Glacier", (("Serac", "hatchback"), ("Moraine", "estate"), ("Crevasse", "MPV"), ("Cirque", "pickup"))),
+    ("Harrow", (("Tine", "MPV"), ("Plough", "pickup"), ("Sickle", "city car"), ("Scythe", "sedan"))),
+    ("Isola", (("Atoll", "city car"), ("Lagoon", "sedan"), ("Cove", "SUV"), ("Islet", "van"))),
+    ("Jasper", (("Agate", "SUV"), ("Opal", "van"), ("Topaz", "sports"), ("Beryl", "hatchback"))),
+    ("Kairos", (("Moment", "sports"), ("Epoch", "hatchback"), ("Era", "estate"), ("Instant", "MPV"))),
+    ("Larkspur", (("Trill", "estate"), ("Warble", "MPV"), ("Lilt", "pickup"), ("Carol", "city car"))),
+    ("Monolith", (("Slab", "pickup"), ("Pillar", "city car"), ("Plinth", "sedan"), ("Obelisk", "SUV"))),
 )
 
 _RANGES: dict[str, dict[str, tuple[float, float]]] = {
@@ -381,6 +415,31 @@ def catalogue() -> tuple[CarModel, ...]:
         for k, (name, body) in enumerate(entries, start=1):
             models.append(_build_model(len(models) + 1, maker, maker_id, k, name, body))
     return tuple(models)
+
+
+#: The parts ``catalogue_part`` accepts.
+PARTS: tuple[str, ...] = ("train", "test", "all")
+#: Share of models (in expectation) that the name hash puts in the test part.
+TEST_FRACTION = 0.25
+
+
+def model_part(maker: str, model: str) -> str:
+    """``"test"`` or ``"train"``: the held-out part of the model ``maker``/``model`` (name hash)."""
+    return "test" if _unit(f"heldout/{maker}/{model}") < TEST_FRACTION else "train"
+
+
+@lru_cache(maxsize=len(PARTS))
+def catalogue_part(part: str) -> tuple[CarModel, ...]:
+    """The models of one part (``train``, ``test`` or ``all``), in ``model_id`` order.
+
+    Raises ValueError naming the valid parts for any other value.
+    """
+    if part not in PARTS:
+        raise ValueError(f"catalogue part must be one of {', '.join(PARTS)}, got {part!r}")
+    models = catalogue()
+    if part == "all":
+        return models
+    return tuple(m for m in models if model_part(m.maker, m.model) == part)
 
 
 def get_model(model_id: int) -> CarModel:

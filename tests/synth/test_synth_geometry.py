@@ -11,7 +11,7 @@ import pytest
 
 from synth.camera import Camera, kitti_intrinsics
 from synth.carshape import build_solids
-from synth.catalogue import BODY_TYPES, catalogue, get_model
+from synth.catalogue import BODY_TYPES, PARTS, catalogue, catalogue_part, get_model, model_part
 from synth.scene import LANE_HALF_M, ROAD_HALF_M, PlacedCar, make_world, render_scene
 
 
@@ -40,7 +40,7 @@ def read_p_rect_02(calib: Path) -> np.ndarray:
 
 def test_catalogue_is_large_varied_and_plausible() -> None:
     models = catalogue()
-    assert len(models) >= 40
+    assert len(models) >= 150
     assert {m.body_type for m in models} == set(BODY_TYPES)
     assert [m.model_id for m in models] == list(range(1, len(models) + 1))
     assert len({m.genmodel_id for m in models}) == len(models)
@@ -51,6 +51,22 @@ def test_catalogue_is_large_varied_and_plausible() -> None:
     assert catalogue() == models  # deterministic
     with pytest.raises(KeyError, match="not in the catalogue"):
         get_model(len(models) + 1)
+
+
+def test_catalogue_parts_hold_out_models_of_every_body_type() -> None:
+    train, test, everything = (catalogue_part(p) for p in PARTS)
+    assert everything == catalogue()
+    assert {m.model_id for m in train} | {m.model_id for m in test} == {m.model_id for m in everything}
+    assert not {m.model_id for m in train} & {m.model_id for m in test}
+    assert len(test) >= 0.2 * len(everything) and len(train) >= 0.6 * len(everything)
+    for body in BODY_TYPES:
+        assert any(m.body_type == body for m in train) and any(m.body_type == body for m in test), body
+    assert all(model_part(m.maker, m.model) == "test" for m in test)
+    # The first twelve makers' models (ids 1..46) keep their ids and dimensions.
+    assert (get_model(1).model, get_model(1).dims_m) == ("Piccola", (1.52, 1.69, 3.4))
+    assert (get_model(46).model, get_model(46).dims_m) == ("Halo", (1.75, 1.8, 4.81))
+    with pytest.raises(ValueError, match="one of train, test, all"):
+        catalogue_part("val")
 
 
 def test_solids_span_exactly_the_catalogue_box() -> None:
@@ -120,7 +136,10 @@ def test_fully_visible_cars_in_sequences_reach_their_heights(fumet_dir: Path) ->
                 if car["visible_px"] != car["amodal_px"] or border or car["visible_px"] < 300:
                     continue
                 top = (backproject(depth, K, mask) @ n + h).max()
-                assert top == pytest.approx(car["h"], rel=0.02), (drive, name, car)
+                # Pixel centres sample the roof: the top may sit up to one pixel (z / fy metres) low.
+                pixel_m = float(depth[mask].max()) / K[1, 1]
+                assert top <= car["h"] * 1.02, (drive, name, car)
+                assert top >= car["h"] - max(0.02 * car["h"], pixel_m), (drive, name, car, pixel_m)
                 checked += 1
     assert checked >= 3
 
