@@ -38,7 +38,10 @@ Colour is anti-aliased by default: ``--supersample S`` casts S x S rays per pixe
 them (``synth.scene.render_scene``); depth and masks are exact at the pixel centres.
 
 ``--kitti-object N`` also writes N frames of a KITTI-object-format evaluation set (see
-``synth.kitti_object_synth``). Same arguments and seed give byte-identical files.
+``synth.kitti_object_synth``) whose cars come from ``--catalogue-part`` (default ``test``: the car
+models ``lsp-synth`` holds out of its default training set). The driving sequences always use every
+catalogue model (``all``); the config JSON records both parts. Same arguments and seed give
+byte-identical files.
 """
 
 from __future__ import annotations
@@ -58,7 +61,7 @@ from tqdm import tqdm
 
 from lsp.cli import HelpFormatter, configure_logging
 from synth.camera import Camera, kitti_intrinsics
-from synth.catalogue import catalogue, get_model
+from synth.catalogue import PARTS, catalogue, get_model
 from synth.io import rounded, save_jpeg, save_json, save_npz
 from synth.scene import (
     LANE_HALF_M,
@@ -429,6 +432,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="N",
         help="also write N frames of a KITTI-object-format evaluation set under kitti_object/",
     )
+    ap.add_argument(
+        "--catalogue-part",
+        choices=PARTS,
+        default="test",
+        help="car models of the KITTI-object set (the driving sequences use all models)",
+    )
     ap.add_argument("--kitti-width", type=int, default=1242, help="KITTI-object image width")
     ap.add_argument("--kitti-height", type=int, default=375, help="KITTI-object image height")
     ap.add_argument(
@@ -485,18 +494,22 @@ def main(argv: list[str] | None = None) -> int:
         for k, v in vars(args).items()
         if k not in ("out", "workers")
     }
+    config["sequences_catalogue_part"] = "all"
     config["rigs"] = [{"date": p.date, "drive": p.drive, "camera_height_m": p.camera_height_m} for p in plans]
     if args.kitti_object > 0:
         from synth.kitti_object_synth import write_kitti_object
 
-        write_kitti_object(
+        counts = write_kitti_object(
             out / "kitti_object",
             args.kitti_object,
             args.seed,
             args.kitti_width,
             args.kitti_height,
             args.workers,
+            args.catalogue_part,
         )
+        config["kitti_object_cars_by_level"] = counts
+        LOG.info("kitti-object cars per level: %s", counts)
     (out / "fumet_synth_config.json").write_text(json.dumps(config, indent=1) + "\n")
     LOG.info("done: %s", out)
     return 0

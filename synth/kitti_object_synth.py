@@ -6,7 +6,8 @@ Written under ``DIR`` (``fumet-synth --kitti-object N`` puts it at ``<out>/kitti
     DIR/training/label_2/<frame:06d>.txt     one KITTI label line per visible car (15 fields)
     DIR/training/calib/<frame:06d>.txt       P0..P3, R0_rect, Tr_velo_to_cam, Tr_imu_to_velo; P2 = [K | 0]
     DIR/training/instance_2/<frame:06d>.png  uint16 label map: value i + 1 = visible mask of label line i
-    DIR/meta.json                            per frame: camera height, model id / track of each line
+    DIR/meta.json                            the catalogue part, the cars per difficulty level and per
+                                             frame: camera height, model id / track / levels of each line
 
 Label fields (see ``lsp.data.kitti_object``), computed from the render:
 - type ``Car`` for every visible car (at least one visible pixel; no DontCare lines);
@@ -19,6 +20,13 @@ Label fields (see ``lsp.data.kitti_object``), computed from the render:
 - h w l = the catalogue dimensions; x y z = bottom centre of the box in the camera frame;
   rotation_y and alpha as KITTI defines them. The camera has no pitch or roll here, so the box is
   exactly a KITTI box (a rotation about the camera y axis).
+
+Cars come from one part of the catalogue (``synth.catalogue.catalogue_part``; ``fumet-synth``
+defaults to ``test``, the models held out of ``lsp-synth``'s default training set).
+
+Difficulty is KITTI's rule (``lsp.data.kitti_object.difficulty_levels``, the same function the LSP
+table uses), applied to these labels: Easy needs a box of at least 40 px, occlusion level 0 and
+truncation <= 0.15; Moderate 25 px, level <= 1, <= 0.30; Hard 25 px, level <= 2, <= 0.50 (cumulative).
 
 Scenes are denser than the driving sequences (parked rows seen obliquely, lane traffic, cars at the
 image edge close to the camera), so Easy, Moderate and Hard are all populated.
@@ -36,10 +44,18 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
-from lsp.data.kitti_object import KittiObject, observation_angle, write_calib, write_instance_map, write_label
+from lsp.data.kitti_object import (
+    DIFFICULTIES,
+    KittiObject,
+    difficulty_levels,
+    observation_angle,
+    write_calib,
+    write_instance_map,
+    write_label,
+)
 from synth.camera import Camera, kitti_intrinsics
 from synth.carshape import box_corners
-from synth.catalogue import catalogue
+from synth.catalogue import catalogue_part
 from synth.io import save_json
 from synth.scene import LANE_HALF_M, ROAD_HALF_M, PlacedCar, SceneRender, make_world, render_scene
 
@@ -109,11 +125,14 @@ def label_render(render: SceneRender, cam: Camera) -> list[LabelledCar]:
     return out
 
 
-def plan_frame(index: int, seed: int) -> tuple[Any, list[PlacedCar], float, float, float]:
-    """(world, cars, camera height, camera lateral offset, camera z) of evaluation frame ``index``."""
+def plan_frame(index: int, seed: int, part: str = "test") -> tuple[Any, list[PlacedCar], float, float, float]:
+    """(world, cars, camera height m, camera lateral offset m, camera z m) of evaluation frame ``index``.
+
+    Cars are models of the catalogue part ``part`` (``train``, ``test`` or ``all``).
+    """
     rng = np.random.default_rng([seed, 1_000_003, index])
     world = make_world(rng, -30.0, 120.0, seed=int(rng.integers(1 << 30)))
-    models = catalogue()
+    models = catalogue_part(part)
     cam_h = float(rng.uniform(1.50, 1.85))
     cam_d = LANE_HALF_M + float(rng.normal(0, 0.15))
     cars: list[PlacedCar] = []
@@ -144,9 +163,9 @@ def plan_frame(index: int, seed: int) -> tuple[Any, list[PlacedCar], float, floa
     return world, kept, cam_h, cam_d, 0.0
 
 
-def _render_one(job: tuple[int, int, str, int, int]) -> dict[str, Any]:
-    index, seed, out_dir, width, height = job
-    world, cars, cam_h, cam_d, cam_z = plan_frame(index, seed)
+def _render_one(job: tuple[int, int, str, int, int, str]) -> dict[str, Any]:
+    index, seed, out_dir, width, height, part = job
+    world, cars, cam_h, cam_d, cam_z = plan_frame(index, seed, part)
     K = kitti_intrinsics(width, height)
     x, z = world.road.point(cam_z, cam_d)
     cam = Camera.on_road(K, width, height, x, z, cam_h, float(world.road.heading(cam_z)), 0.0)
@@ -168,19 +187,36 @@ def _render_one(job: tuple[int, int, str, int, int]) -> dict[str, Any]:
                 "genmodel_id": lc.car.model.genmodel_id,
                 "track_id": lc.car.track_id,
                 "visible_px": int(lc.visible.sum()),
+                "levels": list(difficulty_levels(lc.obj)),
             }
             for j, lc in enumerate(labels)
         ],
     }
 
 
+def level_counts(meta_frames: list[dict[str, Any]]) -> dict[str, int]:
+    """Cars per difficulty column (cumulative, as the LSP table counts them) and in all."""
+    objects = [o for f in meta_frames for o in f["objects"]]
+    counts = {level: sum(level in o["levels"] for o in objects) for level in DIFFICULTIES}
+    counts["all"] = len(objects)
+    return counts
+
+
 def write_kitti_object(
-    out: Path, n_frames: int, seed: int, width: int = 1242, height: int = 375, workers: int = 1
-) -> None:
-    """Render ``n_frames`` evaluation frames into ``out`` (layout in the module docstring)."""
+    out: Path,
+    n_frames: int,
+    seed: int,
+    width: int = 1242,
+    height: int = 375,
+    workers: int = 1,
+    part: str = "test",
+) -> dict[str, int]:
+    """Render ``n_frames`` evaluation frames of catalogue part ``part`` into ``out`` (layout in the
+    module docstring); returns the cars per difficulty column (``level_counts``)."""
+    catalogue_part(part)  # a bad part fails here, before any rendering
     for sub in ("image_2", "label_2", "calib", "instance_2"):
         (out / "training" / sub).mkdir(parents=True, exist_ok=True)
-    jobs = [(i, seed, str(out), width, height) for i in range(n_frames)]
+    jobs = [(i, seed, str(out), width, height, part) for i in range(n_frames)]
     if workers > 1:
         with get_context("spawn").Pool(workers) as pool:
             meta = list(
@@ -188,4 +224,9 @@ def write_kitti_object(
             )
     else:
         meta = [_render_one(j) for j in tqdm(jobs, desc="kitti-object", unit="frame")]
-    save_json(out / "meta.json", {"image_size_wh": [width, height], "frames": meta})
+    counts = level_counts(meta)
+    save_json(
+        out / "meta.json",
+        {"image_size_wh": [width, height], "catalogue_part": part, "cars_by_level": counts, "frames": meta},
+    )
+    return counts

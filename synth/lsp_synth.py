@@ -2,14 +2,15 @@
 
 Written under ``--out DIR``::
 
-    DIR/Basic_table.csv           Automaker, Automaker_ID, Genmodel, Genmodel_ID (every catalogue model)
+    DIR/Basic_table.csv           Automaker, Automaker_ID, Genmodel, Genmodel_ID (every catalogue model,
+                                  whatever ``--catalogue-part``)
     DIR/Ad_table.csv              16 columns (Maker, Genmodel, Genmodel_ID, Adv_ID, ..., Seat_num, Door_num)
     DIR/Ad_table (extra).csv      24 columns: adds Engine_power, Annual_Tax, Wheelbase, Height, Width,
                                   Length (millimetres), Average_mpg, Top_speed
     DIR/Image_table.csv           Genmodel_ID, Image_ID, Image_name, Predicted_viewpoint, Quality_check
     DIR/resized_DVM/<Maker>/<Genmodel>/<Year>/<Color>/<Maker$$Genmodel$$Year$$Color$$Genmodel_ID$$AdvIndex$$image_K.jpg>
     DIR/synth_views.csv           ground truth per image: model_id, azimuth, elevation, distance
-    DIR/lsp_synth_config.json     the arguments
+    DIR/lsp_synth_config.json     the arguments (``catalogue_part`` included)
 
 As in the real release: ``Genmodel_ID`` is ``"<Automaker_ID>_<k>"``, ``Adv_ID`` is
 ``"<Genmodel_ID>$$<AdvIndex>"``, ``Image_ID`` is ``"<Adv_ID>$$<K>"``; some headers carry a leading
@@ -20,9 +21,11 @@ rounded to 45 degrees (0 = front, 90 = the car's right side, 180 = rear, 270 = l
 ``Quality_check`` is ``P`` for front-ish views (0, 45, 315) and empty otherwise. Dimensions are
 the catalogue's, exact, in every advert.
 
-Each advert shows one model in one colour from several viewpoints (azimuth anywhere, elevation
-0-30 degrees, distance 1.1-3 car lengths). Same ``--images`` and ``--seed`` give byte-identical
-files whatever ``--workers``.
+Adverts (and so photos) show only the models of ``--catalogue-part`` (default ``train``: the test
+part of ``synth.catalogue.catalogue_part`` is held out for evaluation on unseen car models; ``all``
+uses every model). Each advert shows one model in one colour from several viewpoints (azimuth
+anywhere, elevation 0-30 degrees, distance 1.1-3 car lengths). Same ``--images`` and ``--seed`` give
+byte-identical files whatever ``--workers``.
 """
 
 from __future__ import annotations
@@ -40,7 +43,7 @@ from tqdm import tqdm
 
 from lsp.cli import HelpFormatter, configure_logging
 from lsp.preprocess import whiten_and_letterbox
-from synth.catalogue import DVM_BODYTYPE, CarModel, catalogue, get_model
+from synth.catalogue import DVM_BODYTYPE, PARTS, CarModel, catalogue, catalogue_part, get_model
 from synth.io import save_jpeg
 from synth.render import CarView, render_car_crop
 
@@ -98,12 +101,17 @@ def image_name(m: CarModel, year: int, colour: str, adv_index: int, k: int) -> s
     return f"{m.maker}$${m.model}$${year}$${colour}$${m.genmodel_id}$${adv_index}$$image_{k}.jpg"
 
 
-def plan_adverts(n_images: int, seed: int, min_per_ad: int = 2, max_per_ad: int = 6) -> list[Advert]:
-    """Plan adverts until ``n_images`` photos (models in shuffled rounds, so all appear evenly)."""
+def plan_adverts(
+    n_images: int, seed: int, min_per_ad: int = 2, max_per_ad: int = 6, part: str = "train"
+) -> list[Advert]:
+    """Plan adverts until ``n_images`` photos (models in shuffled rounds, so all appear evenly).
+
+    Only models of the catalogue part ``part`` (``train``, ``test`` or ``all``) are advertised.
+    """
     if not 1 <= min_per_ad <= max_per_ad:
         raise ValueError(f"need 1 <= min_per_ad <= max_per_ad, got {min_per_ad}, {max_per_ad}")
     rng = np.random.default_rng([seed, 7])
-    models = catalogue()
+    models = catalogue_part(part)
     adverts: list[Advert] = []
     counters: dict[int, int] = {}
     total = 0
@@ -233,6 +241,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--size", type=int, default=300, help="image side in pixels (DVM-CAR: 300)")
     ap.add_argument("--min-per-advert", type=int, default=2, help="fewest photos per advert")
     ap.add_argument("--max-per-advert", type=int, default=6, help="most photos per advert")
+    ap.add_argument(
+        "--catalogue-part",
+        choices=PARTS,
+        default="train",
+        help="car models the adverts show (test is held out for evaluation on unseen models)",
+    )
     ap.add_argument("--workers", type=int, default=1, help="worker processes (output does not depend on it)")
     return ap
 
@@ -244,7 +258,9 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit("--images must be >= 1 and --size >= 16")
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
-    adverts = plan_adverts(args.images, args.seed, args.min_per_advert, args.max_per_advert)
+    adverts = plan_adverts(
+        args.images, args.seed, args.min_per_advert, args.max_per_advert, args.catalogue_part
+    )
     specs = [s for a in adverts for s in a.images]
     LOG.info("rendering %d photos of %d adverts into %s", len(specs), len(adverts), out)
     write_tables(out, adverts)

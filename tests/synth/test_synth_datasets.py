@@ -15,6 +15,7 @@ from lsp.data.dvmcar import load_records
 from lsp.data.kitti_object import (
     KittiObject,
     difficulty,
+    difficulty_levels,
     format_label_line,
     parse_label_line,
     read_calib,
@@ -23,7 +24,10 @@ from lsp.data.kitti_object import (
     write_label,
 )
 from synth import fumet_synth, lsp_synth
-from synth.catalogue import catalogue
+from synth.camera import Camera, kitti_intrinsics
+from synth.catalogue import catalogue, catalogue_part
+from synth.kitti_object_synth import label_render, occlusion_level, truncation
+from synth.scene import PlacedCar, make_world, render_scene
 
 from .conftest import FUMET_ARGS, LSP_ARGS, tree_bytes
 
@@ -76,6 +80,18 @@ def test_lsp_synth_loads_through_the_dvm_car_reader(lsp_dir: Path) -> None:
         m = by_gid[r.genmodel_id]
         assert (r.height_m, r.width_m, r.length_m) == pytest.approx(m.dims_m, abs=1e-9)
         assert r.viewpoint is not None
+
+
+def test_lsp_synth_shows_only_its_catalogue_part(lsp_dir: Path) -> None:
+    train_ids = {m.genmodel_id for m in catalogue_part("train")}
+    ads = _rows(lsp_dir / "Ad_table.csv")
+    assert ads and {a["Genmodel_ID"] for a in ads} <= train_ids
+    assert len(_rows(lsp_dir / "Basic_table.csv")) == len(catalogue())  # every model is listed
+    assert json.loads((lsp_dir / "lsp_synth_config.json").read_text())["catalogue_part"] == "train"
+    test_ids = {m.model_id for m in catalogue_part("test")}
+    adverts = lsp_synth.plan_adverts(60, seed=1, part="test")
+    assert {a.model_id for a in adverts} <= test_ids and len({a.model_id for a in adverts}) > 5
+    assert {a.model_id for a in lsp_synth.plan_adverts(600, seed=1, part="all")} - test_ids
 
 
 def test_lsp_synth_is_byte_reproducible(lsp_dir: Path, tmp_path: Path) -> None:
@@ -153,6 +169,50 @@ def test_kitti_object_labels_round_trip_and_match_instance_maps(fumet_dir: Path,
         assert set(calib) == {"P0", "P1", "P2", "P3", "R0_rect", "Tr_velo_to_cam", "Tr_imu_to_velo"}
         assert calib["P2"][0, 0] == pytest.approx(721.5377 * 621 / 1242)
     assert {"easy", "moderate"} <= seen_difficulties
+
+
+def test_kitti_object_set_uses_test_models_and_counts_levels(fumet_dir: Path) -> None:
+    meta = json.loads((fumet_dir / "kitti_object/meta.json").read_text())
+    config = json.loads((fumet_dir / "fumet_synth_config.json").read_text())
+    assert meta["catalogue_part"] == config["catalogue_part"] == "test"
+    assert config["sequences_catalogue_part"] == "all"
+    test_ids = {m.model_id for m in catalogue_part("test")}
+    objects = [o for f in meta["frames"] for o in f["objects"]]
+    assert objects and {o["model_id"] for o in objects} <= test_ids
+    # Levels in meta.json are the benchmark's rule applied to the written labels.
+    root = fumet_dir / "kitti_object/training/label_2"
+    for f in meta["frames"]:
+        labels = read_label(root / f"{f['frame']}.txt")
+        assert [tuple(o["levels"]) for o in f["objects"]] == [difficulty_levels(o) for o in labels]
+    counts = meta["cars_by_level"]
+    assert counts == config["kitti_object_cars_by_level"] and counts["all"] == len(objects)
+    assert counts["easy"] <= counts["moderate"] <= counts["hard"] <= counts["all"]
+    with pytest.raises(SystemExit):
+        fumet_synth.main(["--out", str(fumet_dir / "x"), "--catalogue-part", "val"])
+
+
+def test_kitti_object_occlusion_and_truncation_from_the_render() -> None:
+    """A car hidden behind another gets an occlusion level; a car cut by the image edge a truncation."""
+    world = make_world(np.random.default_rng(4), -20.0, 120.0, seed=3, curvy=False)
+    w, h = 320, 96
+    cam = Camera.on_road(kitti_intrinsics(w, h), w, h, 0.0, 0.0, 1.6, 0.0, 0.0)
+    m = catalogue()[10]
+
+    def car(z: float, d: float, k: int) -> PlacedCar:
+        x, zz = world.road.point(z, d)
+        return PlacedCar(m, m.palette[0], x, zz, float(world.road.heading(z)), k)
+
+    # Straight ahead at 12 m and 20 m (the nearer hides most of the farther); one beside the camera.
+    cars = [car(12.0, 0.0, 1), car(20.0, 1.3, 2), car(5.0, 4.0, 3)]
+    render = render_scene(world, cars, cam)
+    labels = {lc.car.track_id: lc.obj for lc in label_render(render, cam)}
+    assert labels[1].occluded == 0 and labels[1].truncated == 0.0
+    vis, amodal = int(render.visible[1].sum()), int(render.amodal[1].sum())
+    assert 0.4 < 1 - vis / amodal <= 0.8  # hidden fraction of its unoccluded mask
+    assert labels[2].occluded == 2 and labels[2].truncated == 0.0
+    assert 0.15 < labels[3].truncated < 1.0 and labels[3].truncated == truncation(cars[2], cam)
+    assert "moderate" not in difficulty_levels(labels[2]) and "easy" not in difficulty_levels(labels[3])
+    assert occlusion_level(100, 100) == 0 and occlusion_level(70, 100) == 1 and occlusion_level(0, 100) == 3
 
 
 def test_kitti_label_parser_rejects_bad_lines_and_rates_difficulty() -> None:
