@@ -64,6 +64,60 @@ class ModelConfig:
         return cls(**{k: v for k, v in d.items() if k in cls.__dataclass_fields__})
 
 
+#: Containers a weights file may nest its state dict in (timm training checkpoints, EMA, ...).
+STATE_DICT_KEYS: tuple[str, ...] = ("state_dict", "model", "state_dict_ema", "model_ema")
+
+
+def _examples(keys: Sequence[str], n: int = 2) -> str:
+    return ", ".join(keys[:n]) + (", ..." if len(keys) > n else "")
+
+
+def load_backbone_weights(backbone: nn.Module, path: str | Path, name: str) -> None:
+    """Load a local timm state dict of the model ``name`` into ``backbone`` (never a download).
+
+    The file is a ``torch.save``'d state dict (or ``.safetensors``), possibly nested under one of
+    ``STATE_DICT_KEYS`` and with DDP's ``module.`` prefix; its classifier (timm's
+    ``pretrained_cfg["classifier"]``, e.g. ``head.fc``) is dropped, since the size prior's head is new.
+    Every backbone tensor must be in the file with the backbone's shape: otherwise a one-line
+    ValueError names the file and the mismatch (counts and examples of missing, unexpected and
+    differently shaped tensors). A missing file is a FileNotFoundError.
+    """
+    path = Path(path)
+    what = "--pretrained weights"
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} {path}: no such file (weights are never downloaded)")
+    if path.suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        state: dict[str, Any] = dict(load_file(str(path)))
+    else:
+        state = load_torch_file(path, what)
+    for key in STATE_DICT_KEYS:
+        if isinstance(state.get(key), dict):
+            state = state[key]
+            break
+    tensors = {k.removeprefix("module."): v for k, v in state.items() if isinstance(v, torch.Tensor)}
+    if not tensors:
+        raise ValueError(f"{what} {path}: holds no tensors (not a state dict)")
+    own = backbone.state_dict()
+    classifier = str(getattr(backbone, "pretrained_cfg", {}).get("classifier") or "head.fc")
+    missing = [k for k in own if k not in tensors]
+    unexpected = [k for k in tensors if k not in own and not k.startswith(classifier + ".")]
+    shapes = [
+        f"{k} {tuple(tensors[k].shape)} in the file vs {tuple(own[k].shape)}"
+        for k in own
+        if k in tensors and tensors[k].shape != own[k].shape
+    ]
+    if missing or unexpected or shapes:
+        raise ValueError(
+            f"{what} {path}: not a {name} state dict: {len(missing)} of the backbone's {len(own)} "
+            f"tensors missing ({_examples(missing) or 'none'}), {len(unexpected)} unexpected "
+            f"({_examples(unexpected) or 'none'}), {len(shapes)} of another shape "
+            f"({_examples(shapes, 1) or 'none'})"
+        )
+    backbone.load_state_dict({k: tensors[k] for k in own})
+
+
 class SizePriorNet(nn.Module):
     """ConvNeXt V2 features -> Linear -> GELU -> Linear -> standardised dims -> metres.
 
@@ -72,16 +126,15 @@ class SizePriorNet(nn.Module):
     """
 
     def __init__(self, config: ModelConfig, pretrained: str | Path | None = None) -> None:
+        """Build the net; ``pretrained`` is a local timm weights file of the backbone (see
+        ``load_backbone_weights``) or None (random init). The head is always newly initialised."""
         super().__init__()
         self.config = config
-        kwargs: dict[str, Any] = {"num_classes": 0, "drop_path_rate": config.drop_path_rate}
+        self.backbone = timm.create_model(
+            config.backbone, pretrained=False, num_classes=0, drop_path_rate=config.drop_path_rate
+        )
         if pretrained is not None:
-            path = Path(pretrained)
-            if not path.is_file():
-                raise FileNotFoundError(f"pretrained backbone checkpoint not found: {path}")
-            # timm loads a local file through the pretrained machinery (head filtered); never a download.
-            kwargs.update(pretrained=True, pretrained_cfg_overlay={"file": str(path)})
-        self.backbone = timm.create_model(config.backbone, **kwargs)
+            load_backbone_weights(self.backbone, pretrained, config.backbone)
         n_out = len(config.dims)
         self.head = nn.Sequential(
             nn.Linear(self.backbone.num_features, config.hidden_dim),
