@@ -20,7 +20,16 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from lsp.bench_table import ALL_DIMS, COLUMNS, DatasetTable, abs_rel_by_level, predict_samples, to_markdown
+from lsp.bench_table import (
+    ALL_DIMS,
+    COLUMNS,
+    DatasetTable,
+    FixedPrior,
+    abs_rel_by_level,
+    baseline_rows,
+    predict_samples,
+    to_markdown,
+)
 from lsp.data import kitti_object
 
 log = logging.getLogger("lsp.bench.ablation")
@@ -146,6 +155,7 @@ def run_ablation(cfg: AblationConfig) -> AblationResult:
     )
     for s in samples:
         table.mask_sources[s.mask_source.value] = table.mask_sources.get(s.mask_source.value, 0) + 1
+    table.rows.extend(baseline_rows(samples, FixedPrior()))
     training: dict[str, Any] = {}
     labels = dict(ROWS)
     for k, name in enumerate(names, 1):

@@ -1,7 +1,11 @@
 """The paper's LSP table: absolute relative error of car height, width and length by KITTI difficulty.
 
-Rows: the fixed car-size prior (height 1.59 m, the paper's fixed-height baseline), then each LSP
-model, labelled from its output dims (``LSP`` for height/width/length, ``LSP (only height)`` for a
+Rows: two baselines, then each LSP model. The baselines are the fixed car-size prior (height
+1.59 m, the paper's fixed-height baseline) and the best constant per dimension for this evaluation
+set, labelled an oracle (``best_constant``: the weighted median of the true sizes that minimises the
+set's mean AbsRel over all its cars; it needs the ground truth, so no predictor can use it). An LSP
+that does not beat the oracle has learnt nothing about individual cars. Each LSP
+model is labelled from its output dims (``LSP`` for height/width/length, ``LSP (only height)`` for a
 height-only model). Columns: Easy / Moderate / Hard (cumulative, see ``lsp.data.kitti_object``) and
 All, each with the mean of |pred - gt| / gt for height, width and length. Car class only.
 
@@ -50,6 +54,22 @@ class SizeModel(Protocol):
     def predict(self, crops: Sequence[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
         """(image, mask) crops -> float (N, len(dims)) metres."""
         ...
+
+
+def best_constant(values_m: np.ndarray) -> float:
+    """The constant c minimising mean |c - g| / g over the true values g (float (N,) metres, > 0).
+
+    The objective is convex and piecewise linear in c with slope sum(sign(c - g) / g), so the
+    minimiser is a weighted median of g with weights 1 / g: the smallest g at which the cumulative
+    weight reaches half of the total.
+    """
+    g = np.sort(np.asarray(values_m, dtype=np.float64).ravel())
+    if g.size == 0 or not np.all(g > 0):
+        raise ValueError(
+            f"best_constant needs positive true sizes, got {g.size} values (min {g.min(initial=0)})"
+        )
+    cum = np.cumsum(1.0 / g)
+    return float(g[int(np.searchsorted(cum, 0.5 * cum[-1]))])
 
 
 @dataclass
@@ -138,6 +158,36 @@ class DatasetTable:
         }
 
 
+#: Row labels of the two baselines in every LSP table.
+FIXED_LABEL = "Fixed height"
+ORACLE_LABEL = "Best constant (oracle)"
+
+
+def baseline_rows(samples: Sequence[CarSample], fixed: FixedPrior) -> list[dict[str, Any]]:
+    """The fixed prior's row and the oracle best-constant row (``best_constant`` per dimension over
+    all the samples) of one evaluation set, in the layout of ``evaluate_dataset``'s rows."""
+    gt = np.array([s.dims_hwl_m for s in samples], dtype=np.float64).reshape(-1, 3)
+    consts = [best_constant(gt[:, k]) for k in range(len(ALL_DIMS))]
+    oracle = FixedPrior(*consts, name="oracle")
+    text = " x ".join(f"{c:.2f}" for c in consts)
+    return [
+        {
+            "label": FIXED_LABEL,
+            "model": f"fixed {fixed.height_m} x {fixed.width_m} x {fixed.length_m} m (h x w x l)",
+            "dims": list(ALL_DIMS),
+            "abs_rel": abs_rel_by_level(samples, fixed.predict([None] * len(samples)), ALL_DIMS),
+        },
+        {
+            "label": ORACLE_LABEL,
+            "model": f"oracle {text} m (h x w x l): the constants minimising AbsRel over all "
+            f"{len(samples)} cars of this set",
+            "dims": list(ALL_DIMS),
+            "constants_m": dict(zip(ALL_DIMS, consts, strict=True)),
+            "abs_rel": abs_rel_by_level(samples, oracle.predict([None] * len(samples)), ALL_DIMS),
+        },
+    ]
+
+
 def evaluate_dataset(
     dataset: str,
     root: str,
@@ -147,7 +197,7 @@ def evaluate_dataset(
     batch_size: int = 32,
     progress: Callable | None = None,
 ) -> DatasetTable:
-    """Evaluate the fixed prior and every model on one dataset's car samples."""
+    """Evaluate the baselines (``baseline_rows``) and every model on one dataset's car samples."""
     if not samples:
         raise ValueError(f"{dataset} at {root}: no Car samples to evaluate")
     table = DatasetTable(
@@ -156,15 +206,7 @@ def evaluate_dataset(
         n_by_column={c: sum(c == "all" or c in s.levels for s in samples) for c in COLUMNS},
         mask_sources=dict(Counter(s.mask_source.value for s in samples)),
     )
-    fixed = fixed or FixedPrior()
-    table.rows.append(
-        {
-            "label": "Fixed height",
-            "model": f"fixed {fixed.height_m} x {fixed.width_m} x {fixed.length_m} m (h x w x l)",
-            "dims": list(ALL_DIMS),
-            "abs_rel": abs_rel_by_level(samples, fixed.predict([None] * len(samples)), ALL_DIMS),
-        }
-    )
+    table.rows.extend(baseline_rows(samples, fixed or FixedPrior()))
     several = len(models) > 1
     for model in models:
         pred = predict_samples(model, samples, batch_size, progress)
@@ -220,7 +262,9 @@ def report_markdown(tables: Sequence[DatasetTable], fixed: FixedPrior) -> str:
     blocks = ["## LSP table", ""]
     blocks.append(
         f"Fixed prior: height {fixed.height_m} m (the paper's fixed car height); width {fixed.width_m} m "
-        f"and length {fixed.length_m} m (mean KITTI car size, the common Car anchor)."
+        f"and length {fixed.length_m} m (mean KITTI car size, the common Car anchor). "
+        f"{ORACLE_LABEL}: per dimension, the one size that minimises the mean AbsRel over all cars of "
+        "that set (it uses the set's ground truth: a bound for any car-independent prior)."
     )
     for t in tables:
         blocks += ["", to_markdown(t)]

@@ -105,5 +105,7 @@ def test_ablation_toy(demo_run: Path, tmp_path: Path) -> None:
     argv += ["--batch-size", "8", "--only", "none", "all", "--threads", "1"]
     assert bench.main(argv) == 0
     data = json.loads((tmp_path / "ablation.json").read_text())
-    assert [r["model"] for r in data["table"]["rows"]] == ["none", "all"]
+    rows = data["table"]["rows"]
+    assert [r["label"] for r in rows[:2]] == ["Fixed height", "Best constant (oracle)"]
+    assert [r["model"] for r in rows[2:]] == ["none", "all"]
     assert data["training"]["none"]["config_hash"] != data["training"]["all"]["config_hash"]

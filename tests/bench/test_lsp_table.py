@@ -10,7 +10,7 @@ import pytest
 from PIL import Image
 
 from lsp import bench
-from lsp.bench_table import FixedPrior, abs_rel_by_level, evaluate_dataset, row_label
+from lsp.bench_table import FixedPrior, abs_rel_by_level, best_constant, evaluate_dataset, row_label
 from lsp.data import cityscapes3d, kitti_object
 from lsp.data.kitti_object import MaskSource, difficulty_levels, parse_label_line
 
@@ -127,6 +127,31 @@ def test_abs_rel_and_columns() -> None:
     assert row_label(("height",)) == "LSP (only height)" and row_label(("height", "width", "length")) == "LSP"
 
 
+def test_oracle_row_is_the_best_constant_per_dimension() -> None:
+    img, mask = np.zeros((4, 4, 3), np.uint8), np.ones((4, 4), bool)
+    rng = np.random.default_rng(0)
+    dims = rng.uniform([1.3, 1.6, 3.5], [1.9, 2.1, 5.4], size=(9, 3))
+    samples = [
+        kitti_object.CarSample("f", i, tuple(d), ("hard",), MaskSource.BOX, img, mask, 50.0)
+        for i, d in enumerate(dims)
+    ]
+    table = evaluate_dataset("toy", "-", samples, [], FixedPrior())
+    fixed, oracle = table.rows
+    assert oracle["label"] == "Best constant (oracle)" and "9 cars" in oracle["model"]
+    for k, dim in enumerate(("height", "width", "length")):
+        c = oracle["constants_m"][dim]
+        assert c in dims[:, k]  # a weighted median is one of the true sizes
+        best = oracle["abs_rel"]["all"][dim]
+        assert best == pytest.approx(np.mean(np.abs(c - dims[:, k]) / dims[:, k]))
+        grid = np.linspace(dims[:, k].min() - 0.2, dims[:, k].max() + 0.2, 2001)
+        brute = np.mean(np.abs(grid[:, None] - dims[None, :, k]) / dims[None, :, k], axis=1)
+        assert best <= brute.min() + 1e-12 and best < fixed["abs_rel"]["all"][dim]
+    # Weights 1/g pull the constant below the plain median: 1 m and 3 m -> 1 m is optimal.
+    assert best_constant(np.array([1.0, 3.0])) == 1.0
+    with pytest.raises(ValueError, match="positive"):
+        best_constant(np.array([1.5, 0.0]))
+
+
 def test_cityscapes_reader_and_height_difficulty(tmp_path: Path) -> None:
     city = "aachen"
     for sub in ("gtBbox3d", "leftImg8bit", "gtFine"):
@@ -191,8 +216,14 @@ def test_cli_table_on_kitti_fixture(
     assert ds["n_by_column"] == {"easy": 1, "moderate": 4, "hard": 4, "all": 6}
     assert ds["mask_sources"] == {"box": 6}
     labels = [r["label"] for r in ds["rows"]]
-    assert labels == ["Fixed height", "LSP [tiny_lsp]", "LSP (only height) [tiny_lsp_height]"]
-    assert ds["rows"][2]["abs_rel"]["all"]["width"] is None
-    for row in ds["rows"][:2]:
+    assert labels == [
+        "Fixed height",
+        "Best constant (oracle)",
+        "LSP [tiny_lsp]",
+        "LSP (only height) [tiny_lsp_height]",
+    ]
+    assert "| Best constant (oracle) |" in text
+    assert ds["rows"][3]["abs_rel"]["all"]["width"] is None
+    for row in ds["rows"][:3]:
         assert all(v is not None and v >= 0 for v in row["abs_rel"]["all"].values())
     assert out.with_suffix(".md").read_text().startswith("## LSP table")
