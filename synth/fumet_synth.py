@@ -32,7 +32,8 @@ when c % 10 == 1, else to train. So test frames are spread over the whole length
 and every rig. Shorter sequences are split in order: the first 70 % train, the next 15 % test, the
 rest val. Train frames need both neighbours -1 and +1 in the sequence and neither may be a test
 frame (no training step sees a test frame, even as a source); val frames need both neighbours; test
-lists its frames that show at least one car (``--test-without-cars`` lists them all).
+lists its frames that show at least one car (``--test-without-cars`` lists them all; a sequence
+whose test frames all show no car lists them all too, rather than none).
 
 Colour is anti-aliased by default: ``--supersample S`` casts S x S rays per pixel and box-filters
 them (``synth.scene.render_scene``); depth and masks are exact at the pixel centres.
@@ -359,9 +360,14 @@ def split_lines(
     out: dict[str, list[str]] = {"train": [], "val": [], "test": []}
     for p in plans:
         part_of = frame_parts(p.frames)
+        test_frames = [f for f, part in enumerate(part_of) if part == "test"]
+        # A sequence whose test frames all show no car keeps them all rather than no test frame.
+        keep_empty = test_without_cars or cars_in_view is None or not any(
+            cars_in_view[p.index][f] for f in test_frames
+        )
         for f, part in enumerate(part_of):
             if part == "test":
-                if cars_in_view is not None and not test_without_cars and cars_in_view[p.index][f] == 0:
+                if not keep_empty and cars_in_view is not None and cars_in_view[p.index][f] == 0:
                     continue
             elif not 0 < f < p.frames - 1:
                 continue  # a source frame -1 or +1 is missing

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -67,11 +68,17 @@ def test_oracle_geometry_is_scale_free_and_exact(demo_run: Path, tmp_path: Path)
     truth = true_camera_heights(Path(cfg.data_path))
     metres = fumet_synthetic.bank_estimates(frames.depth_gt_m, frames, frames.true_heights_m, cfg)
     unitless = fumet_synthetic.bank_estimates(frames.depth_gt_m / 7.3, frames, frames.true_heights_m, cfg)
+    # Only the cars at least 0.3 of the image tall and whole in the image: exact up to pixel
+    # sampling. Every car (the official rule) reads high at this tiny size: small cars' silhouettes
+    # miss up to a pixel at the top (+2..+4 % on the 320x96 proof world, more here).
+    tall = dataclasses.replace(cfg, min_car_height_px=round(0.3 * cfg.height), skip_border_cars=True)
+    chosen = fumet_synthetic.bank_estimates(frames.depth_gt_m, frames, frames.true_heights_m, tall)
     assert set(metres["no_filter"]) == set(truth)
     for rig, true_m in truth.items():
         for mode in ("no_filter", "filtered"):
             assert unitless[mode][rig] == pytest.approx(metres[mode][rig], rel=1e-4)
-        assert metres["no_filter"][rig] == pytest.approx(true_m, rel=0.1)
+        assert metres["no_filter"][rig] == pytest.approx(true_m, rel=0.2)
+        assert chosen["no_filter"][rig] == pytest.approx(true_m, rel=0.03)
     figures = fumet_synthetic.geometry_figures(frames.depth_gt_m, frames, cfg, truth)
     assert figures["road_height_ratio"] == pytest.approx(1.0, rel=0.05)
 

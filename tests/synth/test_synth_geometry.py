@@ -236,7 +236,14 @@ def test_test_frames_span_every_sequence_and_never_touch_training() -> None:
         test_frames = sorted(f for folder, f in by_part["test"] if folder == f"{p.date}/{p.drive}")
         assert test_frames[0] < 60 and test_frames[-1] > 180  # spread over the whole sequence
     no_cars = {p.index: dict.fromkeys(range(240), 0) for p in plans}
-    assert split_lines(plans, no_cars)["test"] == []
+    # A sequence none of whose test frames shows a car keeps them all rather than none.
+    assert split_lines(plans, no_cars)["test"] == lines["test"]
     assert split_lines(plans, no_cars, test_without_cars=True)["test"] == lines["test"]
+    first = sorted(by_part["test"])[0]
+    one_car = {p.index: dict.fromkeys(range(240), 0) for p in plans}
+    one_car[0][first[1]] = 1  # sequence 0 shows a car in its first test frame only
+    test = split_lines(plans, one_car)["test"]
+    assert [ln for ln in test if ln.startswith(first[0])] == [f"{first[0]} {first[1]} l"]
+    assert len(test) == 1 + 2 * 48
     short = frame_parts(12)
     assert short == ["train"] * 8 + ["test"] * 2 + ["val"] * 2
