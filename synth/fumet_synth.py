@@ -362,8 +362,10 @@ def split_lines(
         part_of = frame_parts(p.frames)
         test_frames = [f for f, part in enumerate(part_of) if part == "test"]
         # A sequence whose test frames all show no car keeps them all rather than no test frame.
-        keep_empty = test_without_cars or cars_in_view is None or not any(
-            cars_in_view[p.index][f] for f in test_frames
+        keep_empty = (
+            test_without_cars
+            or cars_in_view is None
+            or not any(cars_in_view[p.index][f] for f in test_frames)
         )
         for f, part in enumerate(part_of):
             if part == "test":
