@@ -369,3 +369,45 @@ def test_tensorboard_has_curves_heights_and_a_depth_picture(full_run: dict) -> N
     assert [e.step for e in events.Scalars("loss/rec")] == [1, 2]
     (first, second) = events.Images("depth/sample")
     assert (first.step, second.step) == (1, 2) and first.height == 2 * SIZE[1] and first.width == SIZE[0]
+
+
+def test_warp_cannot_see_a_scale_shared_by_depth_and_translation() -> None:
+    # Why --scale-parameter leaves the photometric loss alone: s D with s t warps every pixel alike.
+    from fumet import geometry as G
+
+    torch.manual_seed(0)
+    K = torch.tensor([[[60.0, 0, 32], [0, 60.0, 16], [0, 0, 1]]])
+    src = torch.rand(1, 3, 32, 64)
+    depth = 5 + 10 * torch.rand(1, 1, 32, 64)
+    axis_angle, t = torch.tensor([[0.01, -0.02, 0.005]]), torch.tensor([[0.1, -0.05, 0.8]])
+    plain = G.warp_image(src, depth, K, torch.linalg.inv(K), G.transformation_from_parameters(axis_angle, t))
+    T_scaled = G.transformation_from_parameters(axis_angle, 7.3 * t)
+    scaled = G.warp_image(src, 7.3 * depth, K, torch.linalg.inv(K), T_scaled)
+    assert torch.allclose(plain, scaled, atol=1e-5)
+
+
+def test_scale_parameter_learns_the_metre_and_checkpoints_carry_it(world: Path, tmp_path: Path) -> None:
+    from fumet.train import load_depth_model
+
+    register_oracle(world)  # perfect geometry at 1/5 of the metre
+    cfg = config(
+        world,
+        tmp_path,
+        epochs=2,
+        tau_mid=1,
+        scale_losses="global",
+        scale_parameter=True,
+        scale_lr=0.5,
+        **ORACLE,
+    )
+    result = train(cfg)
+    for height in result["camera_height_m"].values():  # H* reads the geometry, whatever s is
+        assert height == pytest.approx(TOY_CAMERA_HEIGHT_M, rel=H_STAR_REL_TOL)
+    ckpt = torch.load(tmp_path / "last.pt", map_location="cpu", weights_only=False)
+    log_s = ckpt["metric_log_scale"]
+    assert log_s > 0.8  # moved from 0 towards log 5 = 1.61 (the oracle's depth is 5x short)
+    _, loaded = load_depth_model(tmp_path / "last.pt")
+    assert loaded.min_depth_m == pytest.approx(cfg.min_depth_m * np.exp(log_s), rel=1e-6)
+    assert loaded.max_depth_m == pytest.approx(cfg.max_depth_m * np.exp(log_s), rel=1e-6)
+    with pytest.raises(ValueError, match="--scale-parameter needs --scale-losses global"):
+        config(world, tmp_path, scale_parameter=True).validate()
