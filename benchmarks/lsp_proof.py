@@ -1,0 +1,635 @@
+"""The LSP proof: does the learned size prior read a car's size from its appearance?
+
+    python -m benchmarks.lsp_proof --out DIR                 # the full proof (2 CPU cores: ~1 h)
+    python -m benchmarks.lsp_proof --out DIR --device cuda --preset gpu
+    python -m benchmarks.lsp_proof --out DIR --quick         # toy sizes, under 2 minutes (plumbing)
+
+Steps, each through the project's real CLIs as a subprocess and reused when its output is already
+in ``DIR`` (an interrupted proof continues; delete a stage's folder to redo it):
+
+1. ``lsp-synth --catalogue-part train`` renders the DVM-CAR-layout training set: each advert one
+   model of the catalogue's train part in one paint colour of its palette, photographed from 2-6
+   viewpoints (azimuth anywhere, elevation 0-30 degrees, 1.1-3 car lengths away) under the
+   renderer's fixed sun, on white as in DVM-CAR. ``lsp-synth`` has no background or lighting
+   switches; the variation of light and colour comes from ``lsp-train``'s augmentations.
+2. ``lsp-train`` trains the LSP with the paper's augmentations (colour jitter, blur, beam
+   occlusion, instance occlusion, truncation: all on, ``lsp-train``'s defaults) and the paper's
+   optimiser (AdamW, 5e-4 -> 4e-4, weight decay 0.05, L1 on standardised targets).
+3. ``lsp-export --int8`` writes ``DIR/lsp.onnx`` and ``DIR/lsp.int8.onnx`` (static int8; its
+   activations are calibrated on ``lsp-synth`` renders only: no ``--parity-kitti``, so no real
+   evaluation frame touches the model).
+4. ``fumet-synth --kitti-object N --catalogue-part test`` renders the held-out synthetic
+   KITTI-format evaluation set: street scenes whose cars are the catalogue's test models, which
+   the training set never shows (unseen models), with exact labels and instance masks.
+5. The LSP table (``lsp.bench_table``'s functions) on that set and on the 30 real KITTI frames of
+   ``tests/data/kitti_object_dev`` and ``tests/data/kitti_object`` (58 + 6 cars, 2D box masks),
+   each with the fixed prior and the best-constant oracle rows beside the LSP (fp32 and int8).
+6. The camera-height oracle of the FUMET benchmark (``benchmarks.fumet_synthetic``'s
+   ``load_training_frames`` and ``oracle_geometry``) on a small driving world this proof renders
+   with ``fumet-synth``: H* from the exact depth and the LSP's car heights, per rig.
+
+Presets (``PRESETS``):
+
+- ``cpu`` (default): ConvNeXt V2 atto at 128 px, 5000 photos, 5 epochs, batch 32. Training cost
+  grows with the square of the input side; on this machine atto trains about 4.6 images/s at
+  128 px with one busy core (twice that on two free cores), so 5 epochs of the 4000 training photos
+  take 40-70 minutes: the largest side that still gives several passes over a set of 5000 photos in
+  a 60-minute training budget. 160 px would allow 3 epochs, the paper's 300 px not even one.
+- ``gpu``: the paper's recipe (300 px, 15 epochs, batch 32, 5 warm-up epochs) on 20000 photos;
+  a first sizing, never run (no GPU was lent to the session that wrote it).
+- ``quick`` (``--quick``): toy sizes that check the plumbing in well under 2 minutes; its figures
+  mean nothing.
+
+Writes ``DIR/lsp_proof.json``, ``DIR/lsp_proof.md`` and ``DIR/lsp_height_scatter.png``;
+``--report reports/lsp_proof`` also copies them to ``reports/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from benchmarks.common import machine_description, md_table, run_cli, write_report
+from benchmarks.pipeline import WorldSpec, make_world, true_camera_heights
+from lsp.bench_table import (
+    COLUMNS,
+    DatasetTable,
+    FixedPrior,
+    SizeModel,
+    abs_rel_by_level,
+    baseline_rows,
+    predict_samples,
+    to_markdown,
+)
+from lsp.cli import HelpFormatter, configure_logging
+from lsp.data import kitti_object
+from lsp.data.kitti_object import CarSample
+from lsp.utils.state import RUN_MARKERS
+
+log = logging.getLogger("benchmarks.lsp_proof")
+
+REPO = Path(__file__).resolve().parents[1]
+#: The real KITTI frames of the repository (evaluation only), with their Car counts.
+REAL_SETS: tuple[tuple[str, int], ...] = (
+    ("tests/data/kitti_object_dev", 58),
+    ("tests/data/kitti_object", 6),
+)
+
+# Targets (issue "The LSP reads car size from appearance"), on unseen synthetic models.
+HEIGHT_OVER_FIXED_MAX = 0.5
+WIDTH_LENGTH_ABS_REL_MAX = 0.05
+HARD_OVER_EASY_MAX = 1.3
+MEDIAN_SIGNED_HEIGHT_MAX = 0.01
+H_STAR_MAX = 0.02
+MIN_CARS_PER_LEVEL = 100
+
+
+@dataclass
+class LspTrainSpec:
+    """What ``lsp-synth`` renders and how ``lsp-train`` trains on it."""
+
+    images: int = 5000
+    image_size: int = 128
+    epochs: int = 5
+    batch_size: int = 32
+    backbone: str = "convnextv2_atto"
+    lr: float = 5e-4
+    lr_end: float = 4e-4
+    warmup_epochs: float = 1.0
+    train_workers: int = 0
+    seed: int = 0
+
+
+@dataclass
+class ProofSpec:
+    """One proof configuration."""
+
+    lsp: LspTrainSpec = field(default_factory=LspTrainSpec)
+    eval_frames: int = 120
+    eval_width: int = 1242
+    eval_height: int = 375
+    eval_seed: int = 5000
+    oracle_world: WorldSpec = field(
+        default_factory=lambda: WorldSpec(
+            sequences=3, frames=100, width=320, height=96, camera_heights_m=(1.40, 1.65, 1.90), seed=7
+        )
+    )
+    int8_seconds: float = 3.0
+    min_cars_per_level: int = MIN_CARS_PER_LEVEL
+
+
+PRESETS: dict[str, ProofSpec] = {
+    "cpu": ProofSpec(),
+    "gpu": ProofSpec(
+        lsp=LspTrainSpec(
+            images=20000, image_size=300, epochs=15, batch_size=32, warmup_epochs=5.0, train_workers=8
+        ),
+        eval_frames=240,
+    ),
+    "quick": ProofSpec(
+        lsp=LspTrainSpec(images=32, image_size=32, epochs=1, batch_size=8, warmup_epochs=0.5),
+        eval_frames=2,
+        eval_width=621,
+        eval_height=188,
+        oracle_world=WorldSpec(
+            sequences=3, frames=12, width=128, height=64, camera_heights_m=(1.40, 1.65, 1.90), seed=7
+        ),
+        int8_seconds=0.3,
+        min_cars_per_level=1,
+    ),
+}
+
+
+# --- stages --------------------------------------------------------------------------------------
+
+
+def render_training_set(out: Path, spec: LspTrainSpec, workers: int, logs: Path) -> Path:
+    """``lsp-synth`` on the catalogue's train part unless ``out`` already holds a finished set."""
+    if (out / "lsp_synth_config.json").is_file():
+        log.info("reusing training set %s", out)
+        return out
+    argv = ["lsp-synth", "--out", str(out), "--images", str(spec.images), "--seed", str(spec.seed)]
+    argv += ["--catalogue-part", "train", "--workers", str(workers)]
+    run_cli(argv, logs / "lsp-synth.log")
+    return out
+
+
+def _epochs_done(run: Path) -> int:
+    metrics = run / "metrics.jsonl"
+    return len([ln for ln in metrics.read_text().splitlines() if ln.strip()]) if metrics.is_file() else 0
+
+
+def train_lsp(dvm: Path, run: Path, spec: LspTrainSpec, device: str, logs: Path) -> Path:
+    """``lsp-train`` with the paper's augmentations; a finished run is reused, a partial one resumed."""
+    ckpt = run / "last.pt"
+    if ckpt.is_file() and _epochs_done(run) >= spec.epochs:
+        log.info("reusing finished LSP run %s", run)
+        return ckpt
+    argv = ["lsp-train", "--data-root", str(dvm), "--out", str(run), "--backbone", spec.backbone]
+    argv += ["--image-size", str(spec.image_size), "--epochs", str(spec.epochs)]
+    argv += ["--batch-size", str(spec.batch_size), "--lr", str(spec.lr), "--lr-end", str(spec.lr_end)]
+    argv += ["--warmup-epochs", str(spec.warmup_epochs), "--workers", str(spec.train_workers)]
+    argv += ["--seed", str(spec.seed), "--device", device, "--no-progress", "--no-tensorboard"]
+    if ckpt.is_file():
+        argv += ["--resume", "auto"]
+    elif any((run / m).exists() for m in RUN_MARKERS):
+        argv.append("--overwrite")
+    run_cli(argv, logs / "lsp-train.log")
+    return ckpt
+
+
+def export_lsp(ckpt: Path, out: Path, int8_seconds: float, logs: Path) -> dict[str, Any]:
+    """``lsp-export --int8`` to ``out/lsp.onnx`` and ``out/lsp.int8.onnx``; returns its JSON report.
+
+    When the int8 gate refuses every variant the fp32 model is exported alone and the refusal is
+    recorded (``int8_refused``); the proof goes on with the fp32 LSP.
+    """
+    onnx, int8, report = out / "lsp.onnx", out / "lsp.int8.onnx", out / "lsp_export.json"
+    if onnx.is_file() and report.is_file():
+        log.info("reusing exported %s", onnx)
+        return json.loads(report.read_text())
+    argv = ["lsp-export", "--checkpoint", str(ckpt), "--out", str(onnx), "--name", "lsp"]
+    argv += ["--report", str(report)]
+    try:
+        run_cli([*argv, "--int8", "--int8-seconds", str(int8_seconds)], logs / "lsp-export.log")
+        data = json.loads(report.read_text())
+    except RuntimeError as exc:
+        log.warning("int8 export refused; exporting fp32 only: %s", str(exc).splitlines()[0])
+        run_cli(argv, logs / "lsp-export-fp32.log")
+        data = {**json.loads(report.read_text()), "int8_refused": str(exc).splitlines()[0]}
+        report.write_text(json.dumps(data, indent=2) + "\n")
+    data["int8_onnx"] = str(int8) if int8.is_file() else None
+    return data
+
+
+def render_eval_set(out: Path, spec: ProofSpec, workers: int, logs: Path) -> Path:
+    """``fumet-synth --kitti-object N --catalogue-part test`` (no driving sequences); returns its root."""
+    if not (out / "fumet_synth_config.json").is_file():
+        argv = ["fumet-synth", "--out", str(out), "--sequences", "0", "--frames", "1"]
+        argv += ["--kitti-object", str(spec.eval_frames), "--catalogue-part", "test"]
+        argv += ["--kitti-width", str(spec.eval_width), "--kitti-height", str(spec.eval_height)]
+        argv += ["--seed", str(spec.eval_seed), "--workers", str(workers)]
+        run_cli(argv, logs / "fumet-synth-eval.log")
+    else:
+        log.info("reusing evaluation set %s", out)
+    return out / "kitti_object"
+
+
+# --- tables --------------------------------------------------------------------------------------
+
+
+def lsp_table(
+    dataset: str, root: str, samples: list[CarSample], models: dict[str, SizeModel]
+) -> tuple[DatasetTable, dict[str, np.ndarray]]:
+    """One LSP-table block (``lsp.bench_table``: fixed prior, oracle, then each model); also returns
+    each model's predictions (N, len(dims)) metres, for the signed errors and the plot."""
+    if not samples:
+        raise ValueError(f"{dataset} at {root}: no Car samples to evaluate")
+    table = DatasetTable(
+        dataset=dataset,
+        root=root,
+        n_by_column={c: sum(c == "all" or c in s.levels for s in samples) for c in COLUMNS},
+        mask_sources={},
+    )
+    for s in samples:
+        table.mask_sources[s.mask_source.value] = table.mask_sources.get(s.mask_source.value, 0) + 1
+    table.rows.extend(baseline_rows(samples, FixedPrior()))
+    preds: dict[str, np.ndarray] = {}
+    for label, model in models.items():
+        preds[label] = predict_samples(model, samples)
+        table.rows.append(
+            {
+                "label": label,
+                "model": model.name,
+                "dims": list(model.dims),
+                "abs_rel": abs_rel_by_level(samples, preds[label], model.dims),
+            }
+        )
+    return table, preds
+
+
+def real_samples(repo: Path = REPO) -> tuple[str, list[CarSample]]:
+    """The cars of the repository's real KITTI frames (2D box masks); raises naming a missing set."""
+    samples: list[CarSample] = []
+    roots = []
+    for rel, expected in REAL_SETS:
+        root = repo / rel
+        if not (root / "training" / "label_2").is_dir():
+            raise FileNotFoundError(f"{root}: real KITTI frames missing (run from a repository checkout)")
+        got = list(kitti_object.iter_car_samples(root))
+        if len(got) != expected:
+            raise ValueError(f"{root}: expected {expected} Car labels, found {len(got)}")
+        samples += got
+        roots.append(rel)
+    return " + ".join(roots), samples
+
+
+def signed_height_errors(samples: list[CarSample], pred: np.ndarray, dims: list[str]) -> np.ndarray:
+    """(pred - gt) / gt of every car's height."""
+    gt = np.array([s.dims_hwl_m[0] for s in samples], dtype=np.float64)
+    return (pred[:, dims.index("height")] - gt) / gt
+
+
+def body_types(eval_root: Path, samples: list[CarSample]) -> list[str] | None:
+    """Each sample's catalogue body type from the set's ``meta.json``; None without one."""
+    from synth.catalogue import get_model
+
+    meta_path = eval_root / "meta.json"
+    if not meta_path.is_file():
+        return None
+    meta = json.loads(meta_path.read_text())
+    by_line = {(f["frame"], o["line"]): o["model_id"] for f in meta["frames"] for o in f["objects"]}
+    try:
+        return [get_model(by_line[(s.frame_id, s.line_index)]).body_type for s in samples]
+    except KeyError:
+        return None
+
+
+def plot_heights(
+    synth: tuple[list[CarSample], np.ndarray, list[str] | None],
+    real: tuple[list[CarSample], np.ndarray],
+    fixed_height_m: float,
+    path: Path,
+) -> Path:
+    """PNG: predicted against true height, held-out synthetic cars (by body type) and real cars."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11.0, 5.0), dpi=110)
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    panels = (
+        ("held-out synthetic (unseen models)", synth[0], synth[1], synth[2]),
+        ("real KITTI frames (box masks)", real[0], real[1], None),
+    )
+    for ax, (title, samples, pred_h, groups) in zip(axes, panels, strict=True):
+        true_h = np.array([s.dims_hwl_m[0] for s in samples])
+        if groups is None:
+            ax.scatter(
+                true_h, pred_h, s=10, alpha=0.6, color=colours[0], label="car (one colour: no body type)"
+            )
+        else:
+            for i, g in enumerate(sorted(set(groups))):
+                sel = np.array([b == g for b in groups])
+                ax.scatter(
+                    true_h[sel], pred_h[sel], s=10, alpha=0.6, color=colours[i % len(colours)], label=g
+                )
+        lo = float(min(true_h.min(), pred_h.min(), fixed_height_m)) - 0.05
+        hi = float(max(true_h.max(), pred_h.max(), fixed_height_m)) + 0.05
+        ax.plot([lo, hi], [lo, hi], "k--", lw=1.0, label="predicted = true")
+        ax.axhline(fixed_height_m, color="0.5", lw=1.0, ls=":", label=f"fixed prior {fixed_height_m} m")
+        ax.set_xlim(lo, hi)
+        ax.set_ylim(lo, hi)
+        ax.set_aspect("equal")
+        ax.set_xlabel("true height (m)")
+        ax.set_ylabel("LSP height (m)")
+        ax.set_title(f"{title}: {len(samples)} cars", fontsize=10)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="upper left")
+    fig.suptitle("LSP: predicted against true car height, one point per car")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+# --- H* oracle -----------------------------------------------------------------------------------
+
+
+def h_star_oracle(world: Path, onnx: Path, spec: WorldSpec, cache: Path) -> dict[str, Any]:
+    """H* from the exact depth of the world's training frames and the LSP's car heights, per rig
+    (``benchmarks.fumet_synthetic.oracle_geometry``, the FUMET proof's settings: cars at least 0.3
+    of the image height tall and whole in the image)."""
+    from benchmarks.fumet_synthetic import load_training_frames, oracle_geometry
+    from fumet.config import TrainConfig
+    from fumet.lsp_client import make_predictor
+
+    cfg = TrainConfig(
+        data_path=str(world),
+        split="synth",
+        out=str(cache.parent),
+        lsp=str(onnx),
+        width=spec.width,
+        height=spec.height,
+        min_car_height_px=round(0.3 * spec.height),
+        skip_border_cars=True,
+    )
+    predictor = make_predictor(str(onnx), cache_dir=cache)
+    assert predictor is not None
+    frames = load_training_frames(cfg, predictor)
+    result = oracle_geometry(frames, cfg, true_camera_heights(world))
+    return {"rows": result["rows"], "depth_divisor": result["depth_divisor"], "frames": len(frames.rig_ids)}
+
+
+# --- targets -------------------------------------------------------------------------------------
+
+
+def _row(table: dict[str, Any], label: str) -> dict[str, Any]:
+    return next(r for r in table["rows"] if r["label"] == label)
+
+
+def judge(result: dict[str, Any]) -> list[dict[str, Any]]:
+    """The issue's targets on the held-out synthetic set, each with its value, bound and verdict."""
+    synth = result["tables"]["synthetic"]
+    lsp, fixed, oracle = (
+        _row(synth, "LSP"),
+        _row(synth, "Fixed height"),
+        _row(synth, "Best constant (oracle)"),
+    )
+    h = lsp["abs_rel"]["all"]["height"]
+    targets: list[dict[str, Any]] = []
+
+    def add(name: str, value: float | int | None, bound: str, ok: bool | None) -> None:
+        targets.append({"target": name, "value": value, "bound": bound, "pass": ok})
+
+    fixed_h = fixed["abs_rel"]["all"]["height"]
+    add("height AbsRel (All) <= 0.5 x fixed prior's", h / fixed_h, f"<= {HEIGHT_OVER_FIXED_MAX}",
+        h <= HEIGHT_OVER_FIXED_MAX * fixed_h)  # fmt: skip
+    oracle_h = oracle["abs_rel"]["all"]["height"]
+    add("height AbsRel (All) below the best constant's", h / oracle_h, "< 1", h < oracle_h)
+    for dim in ("width", "length"):
+        v = lsp["abs_rel"]["all"][dim]
+        add(f"{dim} AbsRel (All)", v, f"<= {WIDTH_LENGTH_ABS_REL_MAX}", v <= WIDTH_LENGTH_ABS_REL_MAX)
+    easy, hard = lsp["abs_rel"]["easy"]["height"], lsp["abs_rel"]["hard"]["height"]
+    ratio = None if easy is None or hard is None or easy == 0 else hard / easy
+    add("height AbsRel Hard / Easy", ratio, f"<= {HARD_OVER_EASY_MAX}",
+        None if ratio is None else ratio <= HARD_OVER_EASY_MAX)  # fmt: skip
+    med = result["signed_height_error"]["synthetic"]["median"]
+    add("median signed height error", med, f"within ±{MEDIAN_SIGNED_HEIGHT_MAX:.0%}",
+        abs(med) <= MEDIAN_SIGNED_HEIGHT_MAX)  # fmt: skip
+    errs = [r["lsp_filtered_rel_error"] for r in result["h_star_oracle"]["rows"]]
+    worst = None if any(e is None for e in errs) else max(abs(e) for e in errs)
+    add("H* from LSP heights on exact geometry, largest rig error", worst, f"<= {H_STAR_MAX:.0%}",
+        None if worst is None else worst <= H_STAR_MAX)  # fmt: skip
+    n = synth["n_by_column"]
+    fewest = min(n[c] for c in ("easy", "moderate", "hard"))
+    least = result["spec"]["min_cars_per_level"]
+    add("cars per level (fewest of Easy / Moderate / Hard)", fewest, f">= {least}", fewest >= least)
+    return targets
+
+
+# --- the run -------------------------------------------------------------------------------------
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    """Every stage; returns the report's data."""
+    from lsp.runtime import SizePrior
+
+    t_start = time.perf_counter()
+    spec: ProofSpec = PRESETS["quick" if args.quick else args.preset]
+    out: Path = args.out.resolve()
+    logs = out / "logs"
+    out.mkdir(parents=True, exist_ok=True)
+    load_before = list(os.getloadavg())
+    seconds: dict[str, float] = {}
+
+    def stage(name: str, t0: float) -> None:
+        seconds[name] = round(time.perf_counter() - t0, 2)
+
+    real_root, real = real_samples()  # fail early, before any rendering, when the frames are missing
+    t0 = time.perf_counter()
+    dvm = render_training_set(out / "dvm", spec.lsp, args.workers, logs)
+    stage("lsp_synth", t0)
+    t0 = time.perf_counter()
+    ckpt = train_lsp(dvm, out / "lsp_run", spec.lsp, args.device, logs)
+    stage("lsp_train", t0)
+    t0 = time.perf_counter()
+    export = export_lsp(ckpt, out, spec.int8_seconds, logs)
+    stage("lsp_export", t0)
+    t0 = time.perf_counter()
+    eval_root = render_eval_set(out / "eval", spec, args.workers, logs)
+    stage("eval_synth", t0)
+
+    t0 = time.perf_counter()
+    models: dict[str, SizeModel] = {"LSP": SizePrior(out / "lsp.onnx")}
+    if export.get("int8_onnx"):
+        models["LSP int8"] = SizePrior(export["int8_onnx"])
+    synth = list(kitti_object.iter_car_samples(eval_root))
+    synth_table, synth_pred = lsp_table("Held-out synthetic (unseen models)", str(eval_root), synth, models)
+    real_table, real_pred = lsp_table("Real KITTI frames (box masks)", real_root, real, models)
+    dims = list(models["LSP"].dims)
+    stage("tables", t0)
+
+    t0 = time.perf_counter()
+    world = make_world(out / "oracle_world", spec.oracle_world, logs)
+    stage("oracle_world", t0)
+    t0 = time.perf_counter()
+    oracle = h_star_oracle(world, out / "lsp.onnx", spec.oracle_world, out / "oracle_cache" / "lsp_cache")
+    stage("h_star_oracle", t0)
+
+    signed: dict[str, Any] = {}
+    for name, samples, pred in (("synthetic", synth, synth_pred["LSP"]), ("real", real, real_pred["LSP"])):
+        e = signed_height_errors(samples, pred, dims)
+        signed[name] = {"median": float(np.median(e)), "mean": float(np.mean(e)), "n": len(e)}
+    groups = body_types(eval_root, synth)
+    png = plot_heights(
+        (synth, synth_pred["LSP"][:, dims.index("height")], groups),
+        (real, real_pred["LSP"][:, dims.index("height")]),
+        FixedPrior().height_m,
+        out / "lsp_height_scatter.png",
+    )
+    result: dict[str, Any] = {
+        "out": str(out),
+        "preset": "quick" if args.quick else args.preset,
+        "device": args.device,
+        "spec": asdict(spec),
+        "machine": machine_description(),
+        "load_average_before": load_before,
+        "load_average_after": list(os.getloadavg()),
+        "seconds": seconds,
+        "metric": "mean absolute relative error |pred - gt| / gt",
+        "tables": {"synthetic": synth_table.to_dict(), "real": real_table.to_dict()},
+        "signed_height_error": signed,
+        "h_star_oracle": oracle,
+        "export": export,
+        "training_metrics_last": _last_metrics(out / "lsp_run"),
+        "plot": {"png": png.name, "coloured_by": "body type" if groups else "one colour (no body types)"},
+    }
+    result["targets"] = judge(result)
+    result["wall_s"] = round(time.perf_counter() - t_start, 2)
+    return result
+
+
+def _last_metrics(run: Path) -> dict[str, Any] | None:
+    lines = (run / "metrics.jsonl").read_text().splitlines() if (run / "metrics.jsonl").is_file() else []
+    return json.loads(lines[-1]) if lines else None
+
+
+def _pct(v: float | None) -> str:
+    return "–" if v is None else f"{v * 100:+.1f} %"
+
+
+def render_markdown(r: dict[str, Any]) -> str:
+    """The Markdown report."""
+    s, lsp = r["spec"], r["spec"]["lsp"]
+    verdict = {True: "**pass**", False: "**FAIL**", None: "not measured"}
+    targets = md_table(
+        ["target", "value", "bound", "verdict"],
+        [[t["target"], t["value"], t["bound"], verdict[t["pass"]]] for t in r["targets"]],
+    )
+    oracle = md_table(
+        ["rig", "true (m)", "H* LSP, no filter", "H* LSP, filtered", "H* true heights, filtered"],
+        [
+            [
+                row["rig"],
+                row["true_m"],
+                _pct(row["lsp_no_filter_rel_error"]),
+                _pct(row["lsp_filtered_rel_error"]),
+                _pct(row["true_filtered_rel_error"]),
+            ]
+            for row in r["h_star_oracle"]["rows"]
+        ],
+    )
+    stages = md_table(["stage", "wall (s)"], [[k, v] for k, v in r["seconds"].items()], floatfmt=".1f")
+    signed = r["signed_height_error"]
+    int8 = r["export"].get("int8_onnx")
+    lines = [
+        "# LSP proof: car size from appearance",
+        "",
+        f"Preset `{r['preset']}` on {r['device']}; machine: {r['machine']}. Load average "
+        f"{r['load_average_before'][0]:.2f} before, {r['load_average_after'][0]:.2f} after. "
+        f"Wall time {r['wall_s'] / 60:.1f} min (stages reused from an earlier run count 0).",
+        "",
+        f"Training: `lsp-synth --catalogue-part train --images {lsp['images']}`, `lsp-train` "
+        f"{lsp['backbone']} at {lsp['image_size']} px, {lsp['epochs']} epoch(s), batch {lsp['batch_size']}, "
+        f"lr {lsp['lr']:g} -> {lsp['lr_end']:g} after {lsp['warmup_epochs']:g} warm-up epochs, every paper "
+        f"augmentation on, seed {lsp['seed']}; exported with `lsp-export --int8` "
+        f"({'int8 model written' if int8 else 'int8 refused: ' + str(r['export'].get('int8_refused'))}).",
+        f"Evaluation: `fumet-synth --kitti-object {s['eval_frames']} --catalogue-part test` at "
+        f"{s['eval_width']} x {s['eval_height']} (car models the training set never shows), and the real "
+        "KITTI frames of the repository.",
+        "",
+        *(
+            ["**Quick run: toy sizes that check the plumbing; these figures are not results.**", ""]
+            if r["preset"] == "quick"
+            else []
+        ),
+        "## Targets (held-out synthetic set, fp32 LSP)",
+        "",
+        targets,
+        "",
+        f"Median signed height error: synthetic {_pct(signed['synthetic']['median'])} "
+        f"({signed['synthetic']['n']} cars), real {_pct(signed['real']['median'])} "
+        f"({signed['real']['n']} cars).",
+        "",
+        "## LSP table",
+        "",
+        to_markdown(DatasetTable(**r["tables"]["synthetic"])),
+        "",
+        to_markdown(DatasetTable(**r["tables"]["real"])),
+        "",
+        f"![predicted against true height]({r['plot']['png']})",
+        "",
+        f"Points coloured by {r['plot']['coloured_by']} on the synthetic panel; "
+        "the real panel has one colour (KITTI labels carry no body type).",
+        "",
+        "## H* oracle: the LSP's heights through the FUMET scale pipeline on exact geometry",
+        "",
+        f"World: `fumet-synth` {s['oracle_world']['sequences']} sequences x {s['oracle_world']['frames']} "
+        f"frames at {s['oracle_world']['width']} x {s['oracle_world']['height']}; "
+        f"{r['h_star_oracle']['frames']} training frames; exact depth divided by "
+        f"{r['h_star_oracle']['depth_divisor']:g}; cars at least 0.3 of the image height tall, whole.",
+        "",
+        oracle,
+        "",
+        "## Wall time per stage",
+        "",
+        stages,
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="python -m benchmarks.lsp_proof",
+        description="The LSP proof: train on synthetic DVM-CAR photos, evaluate on unseen car models "
+        "and on real KITTI frames.",
+        formatter_class=HelpFormatter,
+    )
+    ap.add_argument(
+        "--out", type=Path, required=True, help="proof folder (data, run, models, report); reused"
+    )
+    ap.add_argument(
+        "--preset", choices=sorted(PRESETS), default="cpu", help="sizes and budgets (see PRESETS)"
+    )
+    ap.add_argument("--quick", action="store_true", help="toy sizes (--preset quick): the plumbing only")
+    ap.add_argument("--device", default="cpu", help="lsp-train device: cpu | cuda | cuda:N")
+    ap.add_argument(
+        "--workers", type=int, default=min(2, os.cpu_count() or 1), help="render worker processes"
+    )
+    ap.add_argument("--report", type=Path, default=None, help="also copy the report to REPORT.md/.json + PNG")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    configure_logging()
+    args = build_parser().parse_args(argv)
+    if args.preset == "gpu" and not str(args.device).startswith("cuda"):
+        raise SystemExit("--preset gpu needs --device cuda")
+    if args.workers < 1:
+        raise SystemExit(f"--workers must be >= 1, got {args.workers}")
+    result = run(args)
+    markdown = render_markdown(result)
+    md, js = write_report(args.out.resolve() / "lsp_proof", markdown, result)
+    print(markdown)
+    print(f"wrote {md} and {js}")
+    if args.report is not None:
+        png = f"{args.report.name}_height_scatter.png"
+        write_report(args.report, markdown.replace(f"]({result['plot']['png']})", f"]({png})"), result)
+        shutil.copyfile(args.out / result["plot"]["png"], args.report.parent / png)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

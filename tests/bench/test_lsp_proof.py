@@ -1,0 +1,108 @@
+"""``benchmarks.lsp_proof --quick`` end to end (toy sizes: checks the plumbing and the report's contract)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from benchmarks import lsp_proof
+
+pytestmark = pytest.mark.timeout(240)
+
+ROW_LABELS = ("Fixed height", "Best constant (oracle)", "LSP")
+TARGETS = (
+    "height AbsRel (All) <= 0.5 x fixed prior's",
+    "height AbsRel (All) below the best constant's",
+    "width AbsRel (All)",
+    "length AbsRel (All)",
+    "height AbsRel Hard / Easy",
+    "median signed height error",
+    "H* from LSP heights on exact geometry, largest rig error",
+)
+
+
+@pytest.fixture(scope="module")
+def proof(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("lsp_proof")
+    assert lsp_proof.main(["--out", str(out), "--quick", "--report", str(out / "copy" / "lsp_proof")]) == 0
+    return out
+
+
+def _data(proof: Path) -> dict[str, Any]:
+    return json.loads((proof / "lsp_proof.json").read_text())
+
+
+def test_both_tables_carry_lsp_fixed_and_oracle_rows(proof: Path) -> None:
+    data = _data(proof)
+    assert data["preset"] == "quick"
+    for name in ("synthetic", "real"):
+        table = data["tables"][name]
+        labels = [r["label"] for r in table["rows"]]
+        assert labels[:3] == list(ROW_LABELS), labels
+        for row in table["rows"]:
+            assert set(row["abs_rel"]) == {"easy", "moderate", "hard", "all"}
+            assert all(isinstance(v, float) for v in row["abs_rel"]["all"].values())
+    oracle = data["tables"]["synthetic"]["rows"][1]
+    assert set(oracle["constants_m"]) == {"height", "width", "length"}
+
+
+def test_real_table_counts_the_64_real_cars(proof: Path) -> None:
+    real = _data(proof)["tables"]["real"]
+    assert real["n_by_column"]["all"] == 58 + 6
+    assert real["mask_sources"] == {"box": 64}
+    assert "tests/data/kitti_object_dev" in real["root"] and "shared" not in real["root"]
+
+
+def test_synthetic_set_is_held_out(proof: Path) -> None:
+    config = json.loads((proof / "eval" / "fumet_synth_config.json").read_text())
+    assert config["catalogue_part"] == "test"
+    assert json.loads((proof / "dvm" / "lsp_synth_config.json").read_text())["catalogue_part"] == "train"
+    assert _data(proof)["tables"]["synthetic"]["n_by_column"]["all"] > 0
+
+
+def test_targets_are_listed_and_judged(proof: Path) -> None:
+    data = _data(proof)
+    by_name = {t["target"]: t for t in data["targets"]}
+    assert set(TARGETS) <= set(by_name)
+    for t in data["targets"]:
+        assert t["pass"] in (True, False, None) and t["bound"]
+        if t["pass"] is not None:
+            assert t["value"] is not None
+    lsp = next(r for r in data["tables"]["synthetic"]["rows"] if r["label"] == "LSP")
+    w = lsp["abs_rel"]["all"]["width"]
+    assert by_name["width AbsRel (All)"]["value"] == pytest.approx(w)
+    assert by_name["width AbsRel (All)"]["pass"] == (w <= 0.05)
+    assert len(data["h_star_oracle"]["rows"]) == 3
+    text = (proof / "lsp_proof.md").read_text()
+    assert "## Targets" in text and "not results" in text and "## H* oracle" in text
+
+
+def test_models_plot_timings_and_report_copy(proof: Path) -> None:
+    data = _data(proof)
+    assert (proof / "lsp.onnx").is_file()
+    assert data["export"]["int8_onnx"] is None or Path(data["export"]["int8_onnx"]).is_file()
+    assert (proof / "lsp_height_scatter.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert data["plot"]["coloured_by"] == "body type"
+    assert set(data["seconds"]) >= {"lsp_synth", "lsp_train", "lsp_export", "eval_synth", "h_star_oracle"}
+    assert len(data["load_average_before"]) == 3 and len(data["load_average_after"]) == 3
+    assert data["wall_s"] < 180
+    copy = proof / "copy"
+    assert (copy / "lsp_proof_height_scatter.png").is_file()
+    assert "lsp_proof_height_scatter.png" in (copy / "lsp_proof.md").read_text()
+
+
+def test_a_second_run_reuses_every_stage(proof: Path) -> None:
+    before = (proof / "lsp.onnx").stat().st_mtime_ns
+    assert lsp_proof.main(["--out", str(proof), "--quick"]) == 0
+    assert (proof / "lsp.onnx").stat().st_mtime_ns == before
+    assert _data(proof)["seconds"]["lsp_train"] < 5
+
+
+def test_bad_input_is_a_one_line_error(tmp_path: Path) -> None:
+    with pytest.raises(SystemExit, match="--workers must be >= 1"):
+        lsp_proof.main(["--out", str(tmp_path), "--quick", "--workers", "0"])
+    with pytest.raises(SystemExit, match="--preset gpu needs --device cuda"):
+        lsp_proof.main(["--out", str(tmp_path), "--preset", "gpu"])
