@@ -16,8 +16,8 @@ in ``DIR`` (an interrupted proof continues; delete a stage's folder to redo it):
    occlusion, instance occlusion, truncation: all on, ``lsp-train``'s defaults) and the paper's
    optimiser (AdamW, 5e-4 -> 4e-4, weight decay 0.05, L1 on standardised targets).
 3. ``lsp-export --int8`` writes ``DIR/lsp.onnx`` and ``DIR/lsp.int8.onnx`` (static int8; its
-   activations are calibrated on ``lsp-synth`` renders only: no ``--parity-kitti``, so no real
-   evaluation frame touches the model).
+   activations are calibrated on ``lsp-synth`` renders of train-part models only; no
+   ``--parity-kitti``, so no real evaluation frame touches the model).
 4. ``fumet-synth --kitti-object N --catalogue-part test`` renders the held-out synthetic
    KITTI-format evaluation set: street scenes whose cars are the catalogue's test models, which
    the training set never shows (unseen models), with exact labels and instance masks.
@@ -422,6 +422,16 @@ def judge(result: dict[str, Any]) -> list[dict[str, Any]]:
 # --- the run -------------------------------------------------------------------------------------
 
 
+def check_same_spec(out: Path, spec: ProofSpec) -> None:
+    """Record the proof's settings in ``out/lsp_proof_spec.json``; a folder that holds a proof with
+    other settings is refused (its reused stages would not match this preset)."""
+    path = out / "lsp_proof_spec.json"
+    wanted = json.loads(json.dumps(asdict(spec)))
+    if path.is_file() and json.loads(path.read_text()) != wanted:
+        raise SystemExit(f"{out} holds a proof with other settings ({path}); use a new --out")
+    path.write_text(json.dumps(wanted, indent=1) + "\n")
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Every stage; returns the report's data."""
     from lsp.runtime import SizePrior
@@ -437,6 +447,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     def stage(name: str, t0: float) -> None:
         seconds[name] = round(time.perf_counter() - t0, 2)
 
+    check_same_spec(out, spec)
     real_root, real = real_samples()  # fail early, before any rendering, when the frames are missing
     t0 = time.perf_counter()
     dvm = render_training_set(out / "dvm", spec.lsp, args.workers, logs)

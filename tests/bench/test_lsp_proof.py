@@ -106,3 +106,8 @@ def test_bad_input_is_a_one_line_error(tmp_path: Path) -> None:
         lsp_proof.main(["--out", str(tmp_path), "--quick", "--workers", "0"])
     with pytest.raises(SystemExit, match="--preset gpu needs --device cuda"):
         lsp_proof.main(["--out", str(tmp_path), "--preset", "gpu"])
+
+
+def test_a_folder_of_another_preset_is_refused(proof: Path) -> None:
+    with pytest.raises(SystemExit, match="holds a proof with other settings"):
+        lsp_proof.main(["--out", str(proof)])
