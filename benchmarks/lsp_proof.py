@@ -448,7 +448,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         seconds[name] = round(time.perf_counter() - t0, 2)
 
     check_same_spec(out, spec)
-    real_root, real = real_samples()  # fail early, before any rendering, when the frames are missing
+    real_root, real = real_samples(REPO)  # fail early, before any rendering, when the frames are missing
     t0 = time.perf_counter()
     dvm = render_training_set(out / "dvm", spec.lsp, args.workers, logs)
     stage("lsp_synth", t0)
@@ -630,7 +630,10 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit("--preset gpu needs --device cuda")
     if args.workers < 1:
         raise SystemExit(f"--workers must be >= 1, got {args.workers}")
-    result = run(args)
+    try:
+        result = run(args)
+    except (FileNotFoundError, ValueError) as exc:  # missing or wrong input data: one line
+        raise SystemExit(f"lsp_proof: {exc}") from None
     markdown = render_markdown(result)
     md, js = write_report(args.out.resolve() / "lsp_proof", markdown, result)
     print(markdown)

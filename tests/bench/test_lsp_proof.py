@@ -111,3 +111,9 @@ def test_bad_input_is_a_one_line_error(tmp_path: Path) -> None:
 def test_a_folder_of_another_preset_is_refused(proof: Path) -> None:
     with pytest.raises(SystemExit, match="holds a proof with other settings"):
         lsp_proof.main(["--out", str(proof)])
+
+
+def test_missing_real_frames_are_a_one_line_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(lsp_proof, "REPO", tmp_path)
+    with pytest.raises(SystemExit, match="real KITTI frames missing"):
+        lsp_proof.main(["--out", str(tmp_path / "out"), "--quick"])
