@@ -52,7 +52,7 @@ import logging
 import os
 import shutil
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -438,6 +438,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     t_start = time.perf_counter()
     spec: ProofSpec = PRESETS["quick" if args.quick else args.preset]
+    overrides = {k: v for k, v in (("images", args.images), ("epochs", args.epochs)) if v is not None}
+    if overrides:  # a smaller budget than the preset's; the report's settings say so
+        spec = replace(spec, lsp=replace(spec.lsp, **overrides))
     out: Path = args.out.resolve()
     logs = out / "logs"
     out.mkdir(parents=True, exist_ok=True)
@@ -620,6 +623,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--workers", type=int, default=min(2, os.cpu_count() or 1), help="render worker processes"
     )
     ap.add_argument("--report", type=Path, default=None, help="also copy the report to REPORT.md/.json + PNG")
+    ap.add_argument("--images", type=int, default=None, help="override the preset's training photos")
+    ap.add_argument("--epochs", type=int, default=None, help="override the preset's training epochs")
     return ap
 
 
@@ -630,6 +635,10 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit("--preset gpu needs --device cuda")
     if args.workers < 1:
         raise SystemExit(f"--workers must be >= 1, got {args.workers}")
+    for name in ("images", "epochs"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            raise SystemExit(f"--{name} must be >= 1, got {value}")
     try:
         result = run(args)
     except (FileNotFoundError, ValueError) as exc:  # missing or wrong input data: one line
