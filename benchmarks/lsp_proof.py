@@ -61,13 +61,10 @@ import numpy as np
 from benchmarks.common import machine_description, md_table, run_cli, write_report
 from benchmarks.pipeline import WorldSpec, make_world, true_camera_heights
 from lsp.bench_table import (
-    COLUMNS,
     DatasetTable,
     FixedPrior,
     SizeModel,
-    abs_rel_by_level,
-    baseline_rows,
-    predict_samples,
+    evaluate_dataset,
     to_markdown,
 )
 from lsp.cli import HelpFormatter, configure_logging
@@ -232,28 +229,10 @@ def lsp_table(
 ) -> tuple[DatasetTable, dict[str, np.ndarray]]:
     """One LSP-table block (``lsp.bench_table``: fixed prior, oracle, then each model); also returns
     each model's predictions (N, len(dims)) metres, for the signed errors and the plot."""
-    if not samples:
-        raise ValueError(f"{dataset} at {root}: no Car samples to evaluate")
-    table = DatasetTable(
-        dataset=dataset,
-        root=root,
-        n_by_column={c: sum(c == "all" or c in s.levels for s in samples) for c in COLUMNS},
-        mask_sources={},
-    )
-    for s in samples:
-        table.mask_sources[s.mask_source.value] = table.mask_sources.get(s.mask_source.value, 0) + 1
-    table.rows.extend(baseline_rows(samples, FixedPrior()))
     preds: dict[str, np.ndarray] = {}
-    for label, model in models.items():
-        preds[label] = predict_samples(model, samples)
-        table.rows.append(
-            {
-                "label": label,
-                "model": model.name,
-                "dims": list(model.dims),
-                "abs_rel": abs_rel_by_level(samples, preds[label], model.dims),
-            }
-        )
+    table = evaluate_dataset(
+        dataset, root, samples, list(models.values()), labels=list(models), predictions=preds
+    )
     return table, preds
 
 

@@ -196,8 +196,14 @@ def evaluate_dataset(
     fixed: FixedPrior | None = None,
     batch_size: int = 32,
     progress: Callable | None = None,
+    labels: Sequence[str] | None = None,
+    predictions: dict[str, np.ndarray] | None = None,
 ) -> DatasetTable:
-    """Evaluate the baselines (``baseline_rows``) and every model on one dataset's car samples."""
+    """Evaluate the baselines (``baseline_rows``) and every model on one dataset's car samples.
+
+    ``labels`` names the models' rows (default: from their dims, with the model name when several);
+    ``predictions``, when given, receives each row's (N, len(dims)) predictions in metres.
+    """
     if not samples:
         raise ValueError(f"{dataset} at {root}: no Car samples to evaluate")
     table = DatasetTable(
@@ -208,12 +214,15 @@ def evaluate_dataset(
     )
     table.rows.extend(baseline_rows(samples, fixed or FixedPrior()))
     several = len(models) > 1
-    for model in models:
+    for i, model in enumerate(models):
         pred = predict_samples(model, samples, batch_size, progress)
         label = row_label(model.dims)
+        label = labels[i] if labels is not None else f"{label} [{model.name}]" if several else label
+        if predictions is not None:
+            predictions[label] = pred
         table.rows.append(
             {
-                "label": f"{label} [{model.name}]" if several else label,
+                "label": label,
                 "model": model.name,
                 "dims": list(model.dims),
                 "abs_rel": abs_rel_by_level(samples, pred, model.dims),
