@@ -30,11 +30,10 @@ in ``DIR`` (an interrupted proof continues; delete a stage's folder to redo it):
 
 Presets (``PRESETS``):
 
-- ``cpu`` (default): ConvNeXt V2 atto at 128 px, 5000 photos, 5 epochs, batch 32. Training cost
-  grows with the square of the input side; on this machine atto trains about 4.6 images/s at
-  128 px with one busy core (twice that on two free cores), so 5 epochs of the 4000 training photos
-  take 40-70 minutes: the largest side that still gives several passes over a set of 5000 photos in
-  a 60-minute training budget. 160 px would allow 3 epochs, the paper's 300 px not even one.
+- ``cpu`` (default): ConvNeXt V2 atto at 128 px, 5000 photos, 5 epochs, batch 32. It was sized
+  from 4.6 images/s measured on a busy core; on the 2 idle cores training runs at 37-39 images/s
+  at 128 px (2026-12-16), so these 5 epochs take about 10 minutes and the 60-minute budget allows
+  about 30 (``--epochs``); 3 epochs of 3,000 photos learnt nothing (``reports/lsp_proof_3000x3.md``).
 - ``gpu``: the paper's recipe (300 px, 15 epochs, batch 32, 5 warm-up epochs) on 20000 photos;
   a first sizing, never run (no GPU was lent to the session that wrote it).
 - ``quick`` (``--quick``): toy sizes that check the plumbing in well under 2 minutes; its figures
