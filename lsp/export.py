@@ -287,6 +287,9 @@ def quantize_int8(
         )
         log.info("%s", format_report(report))
         if report.chosen is None:
+            errors = [v.error for v in report.variants if v.error]
+            if len(errors) == len(report.variants):  # nothing was measured: say why, not "out of tolerance"
+                raise Int8GateError(f"no int8 variant could be built (first error: {errors[0]})")
             raise Int8GateError(
                 f"no int8 variant kept the heights within {tolerance_m} m of fp32\n{format_report(report)}"
             )

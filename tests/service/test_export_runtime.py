@@ -14,7 +14,13 @@ from lsp import export as lsp_export
 from lsp.export import Int8GateError, ParityError, export_onnx, random_masked_crops
 from lsp.model import create_model, load_checkpoint
 from lsp.preprocess import prepare_batch
-from lsp.quantize import DEFAULT_INT8_TOLERANCE_M, DEFAULT_VARIANTS, SERVICE_MAX_BATCH, conv_coverage
+from lsp.quantize import (
+    DEFAULT_INT8_TOLERANCE_M,
+    DEFAULT_VARIANTS,
+    SERVICE_MAX_BATCH,
+    Variant,
+    conv_coverage,
+)
 from lsp.runtime import SizePrior
 from service.settings import Settings
 
@@ -109,6 +115,23 @@ def test_int8_gate_refuses_when_no_variant_passes(exported, kitti_crops, tmp_pat
             int8_seconds=0.05,
         )
     assert not out.exists() and not out.with_name("strict.int8.onnx").exists()
+
+
+def test_int8_says_why_when_no_variant_could_be_built(exported, kitti_crops, tmp_path) -> None:
+    # E.g. a full disk: every variant fails to be written. The error names the cause, not the tolerance.
+    out = tmp_path / "broken.onnx"
+    with pytest.raises(Int8GateError, match=r"could be built \(first error: AttributeError"):
+        export_onnx(
+            exported["checkpoint"],
+            out,
+            int8=True,
+            crops=kitti_crops[:2],
+            int8_calibration=kitti_crops,
+            int8_synthetic_eval=kitti_crops[2:4],
+            int8_variants=(Variant("no-such-format", quant_format="NoSuchFormat"),),
+            int8_seconds=0.05,
+        )
+    assert not out.with_name("broken.int8.onnx").exists()
 
 
 def test_parity_failure_refuses_the_export(exported, tmp_path, monkeypatch) -> None:
