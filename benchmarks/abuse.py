@@ -1,7 +1,10 @@
 """The abuse section of ``benchmarks.load_test`` (``--abuse``): cheap attacks while a normal client runs.
 
-Each attack runs in its own thread (its own event loop) for ``seconds`` while a normal closed-loop
-client measures its latency; the same client first runs alone for the baseline. The attacks:
+Each attack runs in its own process (so that its client work never holds the normal client's GIL)
+for ``seconds`` while a normal closed-loop client measures its latency; the same client first runs
+alone for the baseline. Beside the latencies the clients see, the server's own latency by status
+(its ``lsp_http_request_duration_seconds`` histogram, read from ``/metrics`` before and after each
+phase) says how much of a wait was the server's. The attacks:
 
 - decode amplification: requests of one-colour RGBA PNGs (tiny to send, large to decode), each as
   large as the service's per-item limit allows and as many per request as its pixel budget allows;
@@ -17,16 +20,17 @@ from __future__ import annotations
 import asyncio
 import io
 import math
+import multiprocessing
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Coroutine
 from dataclasses import dataclass, field
 from typing import Any
 
 import httpx
 import numpy as np
 from PIL import Image
+from prometheus_client.parser import text_string_to_metric_families
 
 from benchmarks.common import md_table
 from benchmarks.http_load import build_request, rss_mb, run_load
@@ -70,9 +74,7 @@ class AttackStats:
         }
 
 
-async def _post_loop(
-    url: str, body: bytes, ctype: str, stop: threading.Event, clients: int, stats: AttackStats
-) -> None:
+async def _post_loop(url: str, body: bytes, ctype: str, stop: Any, clients: int, stats: AttackStats) -> None:
     limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
 
     async def one(c: httpx.AsyncClient) -> None:
@@ -91,10 +93,32 @@ async def _post_loop(
 
 @dataclass(frozen=True)
 class Attack:
-    """An attack: what it does (for the report) and the coroutine that does it until ``stop`` is set."""
+    """An attack: what it does (for the report), and how (picklable: it runs in a child process).
+
+    ``kind`` "post": ``args`` = (body, content type, clients) sent in closed loops; "hold": ``args`` =
+    (stalled, idle) connections of ``slow_clients``.
+    """
 
     detail: str
-    run: Callable[[str, threading.Event, AttackStats], Coroutine[Any, Any, None]]
+    kind: str
+    args: tuple[Any, ...]
+
+
+async def _run_attack(attack: Attack, url: str, stop: Any, stats: AttackStats) -> None:
+    if attack.kind == "post":
+        body, ctype, clients = attack.args
+        await _post_loop(url, body, ctype, stop, clients, stats)
+    elif attack.kind == "hold":
+        await _hold_connections(url, stop, stats, *attack.args)
+    else:
+        raise ValueError(f"unknown attack kind {attack.kind!r}")
+
+
+def _attack_process(attack: Attack, url: str, stop: Any, out: Any) -> None:
+    """Child process: run ``attack`` until ``stop`` is set, then put its summary on ``out``."""
+    stats = AttackStats()
+    asyncio.run(_run_attack(attack, url, stop, stats))
+    out.put(stats.summary())
 
 
 def decode_amplification(model: dict[str, Any], clients: int = 4) -> Attack:
@@ -106,21 +130,31 @@ def decode_amplification(model: dict[str, Any], clients: int = 4) -> Attack:
         "POST", "http://x/", files=[("image", (f"{i}.png", png, "image/png")) for i in range(per_request)]
     )
     body, ctype = req.read(), req.headers["content-type"]
-
-    async def attack(url: str, stop: threading.Event, stats: AttackStats) -> None:
-        await _post_loop(url, body, ctype, stop, clients, stats)
-
     return Attack(
         f"{clients} clients, {per_request} x {side}x{side} one-colour PNGs ({len(body)} B) per request",
-        attack,
+        "post",
+        (body, ctype, clients),
     )
 
 
 def slow_clients(stalled: int = 20, idle: int = 50) -> Attack:
     """``stalled`` connections send a header and half a 1 MB body then stop; ``idle`` send nothing.
     Each reconnects when the server closes it (as an attacker would)."""
+    return Attack(
+        f"{stalled} half-body uploads that stall, {idle} silent connections (status 0: closed)",
+        "hold",
+        (stalled, idle),
+    )
 
-    async def hold(url: str, stop: threading.Event, stats: AttackStats, send: bytes) -> None:
+
+_HALF_BODY = (
+    b"POST /predict_dims HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+    b"Content-Length: 1048576\r\n\r\n" + b'{"instances": [' + b" " * 524_288
+)
+
+
+async def _hold_connections(url: str, stop: Any, stats: AttackStats, stalled: int, idle: int) -> None:
+    async def hold(send: bytes) -> None:
         host, port = url.removeprefix("http://").split(":")
         while not stop.is_set():
             t0 = time.perf_counter()
@@ -145,35 +179,44 @@ def slow_clients(stalled: int = 20, idle: int = 50) -> Attack:
             finally:
                 writer.close()
 
-    half_body = (
-        b"POST /predict_dims HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
-        b"Content-Length: 1048576\r\n\r\n" + b'{"instances": [' + b" " * 524_288
-    )
-
-    async def attack(url: str, stop: threading.Event, stats: AttackStats) -> None:
-        tasks = [hold(url, stop, stats, half_body) for _ in range(stalled)]
-        tasks += [hold(url, stop, stats, b"") for _ in range(idle)]
-        await asyncio.gather(*tasks)
-
-    return Attack(
-        f"{stalled} half-body uploads that stall, {idle} silent connections (status 0: closed)", attack
-    )
+    await asyncio.gather(*[hold(_HALF_BODY) for _ in range(stalled)], *[hold(b"") for _ in range(idle)])
 
 
 def overload(crops: list[Crop], clients: int = 200) -> Attack:
     """``clients`` closed-loop clients sending valid requests, far beyond what the service can serve."""
     body, ctype = build_request(crops)
-
-    async def attack(url: str, stop: threading.Event, stats: AttackStats) -> None:
-        await _post_loop(url, body, ctype, stop, clients, stats)
-
-    return Attack(f"{clients} concurrent clients, {len(crops)} crop(s) per request", attack)
+    return Attack(
+        f"{clients} concurrent clients, {len(crops)} crop(s) per request", "post", (body, ctype, clients)
+    )
 
 
-def _in_thread(attack: Attack, url: str, stop: threading.Event, stats: AttackStats) -> threading.Thread:
-    thread = threading.Thread(target=lambda: asyncio.run(attack.run(url, stop, stats)), daemon=True)
-    thread.start()
-    return thread
+def server_latency(before: str, after: str, route: str = "/predict_dims") -> dict[str, dict[str, float]]:
+    """The server's latency by status between two ``/metrics`` texts, from its histogram's buckets:
+    per status the request count and the upper bounds (ms) of the buckets holding p50 and p99."""
+
+    def buckets(text: str) -> dict[str, dict[float, float]]:
+        out: dict[str, dict[float, float]] = {}
+        for family in text_string_to_metric_families(text):
+            if family.name != "lsp_http_request_duration_seconds":
+                continue
+            for sample in family.samples:
+                if sample.name.endswith("_bucket") and sample.labels.get("route") == route:
+                    le = float(sample.labels["le"])
+                    status = out.setdefault(sample.labels["status"], {})
+                    status[le] = status.get(le, 0.0) + sample.value
+        return out
+
+    start, end = buckets(before), buckets(after)
+    result: dict[str, dict[str, float]] = {}
+    for status, counts in end.items():
+        cumulative = sorted((le, n - start.get(status, {}).get(le, 0.0)) for le, n in counts.items())
+        total = cumulative[-1][1]
+        if total <= 0:
+            continue
+
+        p50, p99 = (next(le for le, n in cumulative if n >= q * total) * 1000 for q in (0.5, 0.99))
+        result[status] = {"count": int(total), "p50_le_ms": p50, "p99_le_ms": p99}
+    return result
 
 
 def _sample_rss(pid: int, stop: threading.Event, samples: list[float]) -> threading.Thread:
@@ -200,18 +243,27 @@ def run_abuse(
         "overload": overload(crops),
     }
     phases: dict[str, Any] = {}
+    ctx = multiprocessing.get_context("spawn")  # a fresh interpreter: no threads of ours forked
     for name, attack in attacks.items():
-        stop, stats, samples = threading.Event(), AttackStats(), [rss_mb(pid)]
-        threads = [_in_thread(attack, url, stop, stats), _sample_rss(pid, stop, samples)]
-        time.sleep(0.5)  # let the attack reach its steady state
+        stop, results, samples = ctx.Event(), ctx.Queue(), [rss_mb(pid)]
+        before = httpx.get(url + "/metrics", timeout=30).text
+        child = ctx.Process(target=_attack_process, args=(attack, url, stop, results), daemon=True)
+        child.start()
+        sampler_stop = threading.Event()
+        sampler = _sample_rss(pid, sampler_stop, samples)
+        time.sleep(1.5)  # let the attack (and its interpreter) reach its steady state
         normal = run_load(url, crops, concurrency=concurrency, duration_s=seconds).summary()
         stop.set()
-        for t in threads:
-            t.join(30)
+        sampler_stop.set()
+        attacker = results.get(timeout=60)
+        child.join(30)
+        sampler.join(30)
+        after = httpx.get(url + "/metrics", timeout=30).text
         phases[name] = {
             "attack": attack.detail,
             "normal_client": normal,
-            "attacker": stats.summary(),
+            "attacker": attacker,
+            "server_latency": server_latency(before, after),
             "rss_peak_mb": round(max(samples), 1),
         }
         time.sleep(1.0)  # let the service settle before the next attack
@@ -238,13 +290,20 @@ def _checks(baseline: dict[str, Any], phases: dict[str, Any], idle_rss: float) -
     checks[f"overload: 503 p99 < {OVERLOAD_503_S:g} s"] = (
         bool(refused) and refused["p99"] < OVERLOAD_503_S * 1000
     )
+    # The same figure inside the server (its histogram's bucket bound): the rest of the client's wait
+    # is the kernel's accept queue and the clients' own event loops on the shared cores.
+    server = phases.get("overload", {}).get("server_latency", {}).get("503")
+    checks[f"overload: server-side 503 p99 <= {OVERLOAD_503_S:g} s"] = (
+        bool(server) and server["p99_le_ms"] <= OVERLOAD_503_S * 1000
+    )
     return checks
 
 
 def abuse_markdown(data: dict[str, Any], machine: str) -> str:
     """The abuse report as markdown."""
     base = data["baseline"]
-    rows = [["no attack", "–", base["p50_ms"], base["p99_ms"], base["statuses"], "–", data["idle_rss_mb"]]]
+    idle = data["idle_rss_mb"]
+    rows = [["no attack", "–", base["p50_ms"], base["p99_ms"], base["statuses"], "–", "–", idle]]
     for name, phase in data["attacks"].items():
         n = phase["normal_client"]
         rows.append(
@@ -260,6 +319,11 @@ def abuse_markdown(data: dict[str, Any], machine: str) -> str:
         )
         refused = phase["attacker"]["latency_ms_by_status"].get("503")
         rows[-1][5] = f"{refused['p50']:.0f} / {refused['p99']:.0f}" if refused else "–"
+        server = phase.get("server_latency", {})
+        rows[-1].insert(
+            6,
+            " ".join(f"{k}: {v['p50_le_ms']:g}/{v['p99_le_ms']:g}" for k, v in sorted(server.items())) or "–",
+        )
     details = [f"- {name}: {phase['attack']}" for name, phase in data["attacks"].items()]
     checks = [f"- {'PASS' if ok else 'FAIL'}: {name}" for name, ok in data["checks"].items()]
     m = data["model"]
@@ -271,7 +335,9 @@ def abuse_markdown(data: dict[str, Any], machine: str) -> str:
             f"default limits (max_pixels {m['max_pixels']}, max_request_pixels {m['max_request_pixels']}). "
             f"A normal client ({data['normal_concurrency']} closed-loop connection(s)) runs "
             f"{data['seconds_per_phase']:g} s alone, then the same beside each attack. Attacker, client and "
-            "server share the machine's cores: on a loaded machine these timings say little.",
+            "server share the machine's cores: on a loaded machine these timings say little. The attacker "
+            "runs in its own process; the server-side column is the service's own latency histogram for "
+            "every /predict_dims request of the phase (attacker's and normal client's), as bucket bounds.",
             "",
             *details,
             "",
@@ -283,6 +349,7 @@ def abuse_markdown(data: dict[str, Any], machine: str) -> str:
                     "normal p99 ms",
                     "normal statuses",
                     "attacker 503 p50 / p99 ms",
+                    "server-side p50/p99 ms by status (≤ bucket)",
                     "server RSS MiB (peak)",
                 ],
                 rows,

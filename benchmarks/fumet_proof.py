@@ -614,6 +614,16 @@ ABLATIONS: dict[str, tuple[str, list[str]]] = {
 }
 
 
+def selected_ablations(only: list[str] | None) -> dict[str, tuple[str, list[str]]]:
+    """The rows of ``ABLATIONS`` to run: all, or the reference and ``only`` (unknown names: ValueError)."""
+    if only is None:
+        return dict(ABLATIONS)
+    unknown = sorted(set(only) - set(ABLATIONS))
+    if unknown:
+        raise ValueError(f"--ablation-only: unknown rows {', '.join(unknown)}; known: {', '.join(ABLATIONS)}")
+    return {name: row for name, row in ABLATIONS.items() if name == "proof" or name in only}
+
+
 def run_ablations(args: argparse.Namespace, spec: ProofSpec, out: Path) -> dict[str, Any]:
     """FUMET once per option of ``ABLATIONS``, same init, seed and budget; returns the table's data.
 
@@ -622,6 +632,7 @@ def run_ablations(args: argparse.Namespace, spec: ProofSpec, out: Path) -> dict[
     """
     logs, world, pretrained = out / "logs", out / "world", out / "pretrain"
     spec = replace(spec, train=replace(spec.train, max_steps_per_epoch=args.ablation_steps))
+    ablations = selected_ablations(getattr(args, "ablation_only", None))
     lsp_model = args.lsp_model.resolve() if args.lsp_model is not None else out / "lsp" / "lsp.onnx"
     cache = out / "runs" / "fumet" / "lsp_cache"
     runs = out / "ablation"
@@ -636,11 +647,11 @@ def run_ablations(args: argparse.Namespace, spec: ProofSpec, out: Path) -> dict[
                 str(cache),
                 *extra,
             ]
-            for name, (_, extra) in ABLATIONS.items()
+            for name, (_, extra) in ablations.items()
         }
         train_runs(jobs, runs, logs, spec.train.epochs, parallel=args.device == "cpu")
     rows = []
-    for name, (label, extra) in ABLATIONS.items():
+    for name, (label, extra) in ablations.items():
         ev = evaluate_depth(world, runs / name / "last.pt", runs / f"eval_{name}", logs)
         learned = fumet_history(runs / name)[-1]["camera_height_m"]
         heights = camera_height_rows(learned, truth)
@@ -894,6 +905,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument(
         "--ablation-steps", type=int, default=None, help="cap steps per epoch of the ablation runs"
+    )
+    ap.add_argument(
+        "--ablation-only",
+        type=lambda text: [name.strip() for name in text.split(",") if name.strip()],
+        default=None,
+        metavar="NAME,...",
+        help="run only these ablation rows (the reference 'proof' row always runs); of: "
+        + ", ".join(ABLATIONS),
     )
     return ap
 

@@ -10,7 +10,10 @@ server a parse of the body, not a decode.
 ``PriorityPool`` runs decode work cheapest request first: every item of a request is one job whose
 priority is the request's pixel count (from its headers), so a client sending one small crop is not
 queued behind an attacker's requests of the largest images the limits allow; equal costs run in
-arrival order. ``decode_request`` puts a request's items into the pool and gathers them.
+arrival order. Jobs of heavy requests (priority at or above ``heavy_priority``) hold at most all but
+one of the threads at once: a decode of a large image cannot be interrupted, so without the spare
+thread a small request arriving just after two large ones would wait for one of them to finish.
+``decode_request`` puts a request's items into the pool and gathers them.
 
 ``until_disconnect`` runs a step of a request while watching its connection: when the client goes
 away the step is abandoned (its queued decode jobs are cancelled, its queued batch dropped) instead
@@ -88,16 +91,21 @@ class ByteBudget:
 class PriorityPool:
     """``workers`` threads running submitted jobs lowest ``priority`` first (ties: arrival order).
 
+    Jobs with ``priority >= heavy_priority`` (None: no job is heavy) run on at most ``workers - 1``
+    threads at once (all of them when ``workers`` is 1), so one thread is always free for lighter jobs.
     ``submit`` returns a ``concurrent.futures.Future``; cancelling it before it runs skips the job.
     """
 
-    def __init__(self, workers: int, name: str = "lsp-decode") -> None:
+    def __init__(self, workers: int, name: str = "lsp-decode", heavy_priority: float | None = None) -> None:
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
         self._heap: list[tuple[float, int, concurrent.futures.Future[Any], Callable[[], Any]]] = []
         self._order = itertools.count()
         self._cv = threading.Condition()
         self._closed = False
+        self._heavy_priority = heavy_priority
+        self._max_heavy = max(1, workers - 1)
+        self.heavy_running = 0
         self._threads = [
             threading.Thread(target=self._work, name=f"{name}-{i}", daemon=True) for i in range(workers)
         ]
@@ -113,20 +121,37 @@ class PriorityPool:
             self._cv.notify()
         return future
 
+    def _is_heavy(self, priority: float) -> bool:
+        return self._heavy_priority is not None and priority >= self._heavy_priority
+
+    def _runnable(self) -> bool:
+        """A job may start now (lock held): the cheapest one is light, or a heavy slot is free. The
+        heap's top is its cheapest job, so when the top is heavy every queued job is."""
+        return bool(self._heap) and (
+            not self._is_heavy(self._heap[0][0]) or self.heavy_running < self._max_heavy
+        )
+
     def _work(self) -> None:
         while True:
             with self._cv:
-                while not self._heap and not self._closed:
+                while not self._runnable() and not self._closed:
                     self._cv.wait()
-                if not self._heap:
+                if not self._runnable():  # closed: shutdown cancelled and cleared the queue
                     return
-                _, _, future, job = heapq.heappop(self._heap)
-            if not future.set_running_or_notify_cancel():
-                continue
+                priority, _, future, job = heapq.heappop(self._heap)
+                if not future.set_running_or_notify_cancel():
+                    continue
+                heavy = self._is_heavy(priority)
+                self.heavy_running += heavy
             try:
                 future.set_result(job())
             except BaseException as exc:  # handed to whoever awaits the future
                 future.set_exception(exc)
+            finally:
+                if heavy:
+                    with self._cv:
+                        self.heavy_running -= 1
+                        self._cv.notify_all()  # a worker may be waiting for this heavy slot
 
     def shutdown(self, wait: bool = True) -> None:
         """Cancel every job not yet running, then stop the threads (after their current job)."""

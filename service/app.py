@@ -33,7 +33,7 @@ from service.metrics import MetricsMiddleware, ServiceMetrics
 from service.predictor import Predictor
 from service.routers import health, metrics, model, predict, v2
 from service.schemas import PredictRequest
-from service.settings import PIXELS_PER_INPUT_SIDE, Settings
+from service.settings import HEAVY_INPUTS_PER_REQUEST, PIXELS_PER_INPUT_SIDE, Settings
 from service.v2_schemas import V2InferRequest
 
 log = logging.getLogger("service")
@@ -60,6 +60,13 @@ def decode_limits(settings: Settings, predictor: Predictor) -> DecodeLimits:
         max_request_pixels=settings.max_request_pixels,
         min_crop_px=settings.min_crop_px,
     )
+
+
+def heavy_request_pixels(settings: Settings, predictor: Predictor) -> int:
+    """Pixels per request beyond which its decoding leaves one decode thread to lighter requests."""
+    if settings.heavy_request_pixels is not None:
+        return settings.heavy_request_pixels
+    return HEAVY_INPUTS_PER_REQUEST * predictor.spec.input_size**2
 
 
 def warm_up(predictor: Predictor, settings: Settings) -> None:
@@ -118,7 +125,9 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     )
     batcher.start()
     app.state.batcher = batcher
-    app.state.decoder = PriorityPool(settings.decode_threads, name="lsp-decode")
+    app.state.decoder = PriorityPool(
+        settings.decode_threads, name="lsp-decode", heavy_priority=heavy_request_pixels(settings, predictor)
+    )
     app.state.decode_limits = decode_limits(settings, predictor)
     m.model_info.labels(predictor.name, predictor.version).set(1)
     app.state.ready = True

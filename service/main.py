@@ -45,6 +45,7 @@ FLAGS: dict[str, str] = {  # flag -> Settings field
     "--max-request-pixels": "max_request_pixels",
     "--min-crop-px": "min_crop_px",
     "--decode-queue": "decode_queue",
+    "--heavy-request-pixels": "heavy_request_pixels",
     "--token": "token",
     "--retry-after-s": "retry_after_s",
     "--log-level": "log_level",

@@ -21,6 +21,7 @@ ENV_PREFIX = "LSP_"
 EMPTY_IS_A_VALUE: frozenset[str] = frozenset({"token"})
 # The default per-item pixel limit is (PIXELS_PER_INPUT_SIDE x the model's input side) squared.
 PIXELS_PER_INPUT_SIDE = 8
+HEAVY_INPUTS_PER_REQUEST = 16  # default heavy request: as many pixels as 16 network inputs
 LogLevel = Literal["critical", "error", "warning", "info", "debug", "trace"]
 
 
@@ -69,6 +70,13 @@ class Settings(BaseModel):
     )
     min_crop_px: int = Field(
         MIN_CROP_PX, ge=1, description="shortest image side accepted, pixels; below: 422"
+    )
+    heavy_request_pixels: int | None = Field(
+        None,
+        ge=1,
+        description="a request with more pixels than this (from headers) decodes on all but one of the "
+        f"decode threads, so lighter requests never wait behind it. None: {HEAVY_INPUTS_PER_REQUEST} x "
+        "the model's input side squared",
     )
     decode_queue: int = Field(
         8, ge=1, description="most requests decoding or waiting for a decode thread; beyond: 503"

@@ -225,6 +225,60 @@ def test_priority_pool_runs_the_cheapest_first() -> None:
     assert order == [1, 1, 3, 5]
 
 
+def test_priority_pool_keeps_a_thread_free_of_heavy_jobs() -> None:
+    from service.admission import PriorityPool
+
+    pool = PriorityPool(2, heavy_priority=10)
+    gate = threading.Event()
+    heavy = [pool.submit(10 + i, gate.wait, 10) for i in range(3)]
+    time.sleep(0.2)
+    assert pool.heavy_running == 1  # the second thread stays free of heavy jobs
+    light = pool.submit(1, lambda: "light")
+    assert light.result(timeout=2) == "light"  # answered while every heavy job is still blocked
+    assert not any(h.done() for h in heavy)
+    gate.set()
+    assert all(h.result(timeout=10) for h in heavy)
+    pool.shutdown()
+    assert pool.heavy_running == 0
+
+
+def test_a_one_thread_pool_still_runs_heavy_jobs() -> None:
+    from service.admission import PriorityPool
+
+    pool = PriorityPool(1, heavy_priority=0)
+    assert pool.submit(5, lambda: 5).result(timeout=5) == 5
+    pool.shutdown()
+
+
+def test_heavy_requests_leave_a_decode_thread_to_light_ones(serve, exported, monkeypatch) -> None:
+    real = decoding.decode_opened
+
+    def slow_when_large(opened: object, *args: object) -> object:
+        if opened.pixels >= 200 * 200:  # type: ignore[attr-defined]
+            time.sleep(1.5)
+        return real(opened, *args)
+
+    monkeypatch.setattr(decoding, "decode_opened", slow_when_large)
+    live = serve(settings(exported, decode_threads=2, heavy_request_pixels=150 * 150))
+    big = json_body(rgba_png(200, 200))
+    times: dict[str, float] = {}
+
+    def ask(name: str, body: dict) -> None:
+        t0 = time.perf_counter()
+        assert httpx.post(live.url + "/predict_dims", json=body, timeout=30).status_code == 200
+        times[name] = time.perf_counter() - t0
+
+    threads = [threading.Thread(target=ask, args=(f"big{i}", big)) for i in range(2)]
+    for t in threads:
+        t.start()
+    time.sleep(0.3)  # one large request decoding, the other waiting for the heavy slot
+    ask("small", json_body(rgba_png()))
+    for t in threads:
+        t.join(30)
+    # Without the spare thread both large decodes would hold both threads for 1.5 s.
+    assert times["small"] < 1.0 and max(times["big0"], times["big1"]) > 2.5, times
+
+
 def test_a_small_request_is_not_queued_behind_large_ones(serve, exported, monkeypatch) -> None:
     real = decoding.decode_opened
 

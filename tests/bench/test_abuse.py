@@ -1,0 +1,39 @@
+"""The abuse benchmark's reading of the server's own latency histogram (``benchmarks.abuse``)."""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+from prometheus_client import generate_latest
+
+from benchmarks.abuse import decode_amplification, overload, server_latency, slow_clients
+from service.metrics import ServiceMetrics
+
+
+def _observe(metrics: ServiceMetrics, status: str, seconds: float, n: int = 1) -> None:
+    for _ in range(n):
+        metrics.latency.labels("/predict_dims", "POST", status).observe(seconds)
+
+
+def test_server_latency_is_the_difference_between_two_scrapes() -> None:
+    metrics = ServiceMetrics()
+    _observe(metrics, "200", 2.0, 50)  # before the phase: must not count
+    before = generate_latest(metrics.registry).decode()
+    _observe(metrics, "503", 0.003, 98)
+    _observe(metrics, "503", 0.7, 2)  # p99 lands in the (0.5, 1.0] bucket
+    _observe(metrics, "200", 0.04, 10)
+    metrics.latency.labels("/healthz", "GET", "200").observe(9.0)  # another route: ignored
+    after = generate_latest(metrics.registry).decode()
+    got = server_latency(before, after)
+    assert got["503"] == {"count": 100, "p50_le_ms": 5.0, "p99_le_ms": 1000.0}
+    assert got["200"] == {"count": 10, "p50_le_ms": 50.0, "p99_le_ms": 50.0}
+
+
+def test_attacks_can_be_sent_to_a_child_process() -> None:
+    crop = (np.zeros((20, 30, 3), np.uint8), np.ones((20, 30), bool))
+    model = {"max_pixels": 64 * 64, "max_items": 4, "max_request_pixels": 3 * 64 * 64}
+    attacks = [decode_amplification(model, clients=2), slow_clients(2, 3), overload([crop], clients=3)]
+    for attack in attacks:
+        assert pickle.loads(pickle.dumps(attack)) == attack
+    assert attacks[0].args[2] == 2 and "3 x 64x64" in attacks[0].detail
