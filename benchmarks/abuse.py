@@ -114,9 +114,10 @@ async def _run_attack(attack: Attack, url: str, stop: Any, stats: AttackStats) -
         raise ValueError(f"unknown attack kind {attack.kind!r}")
 
 
-def _attack_process(attack: Attack, url: str, stop: Any, out: Any) -> None:
-    """Child process: run ``attack`` until ``stop`` is set, then put its summary on ``out``."""
+def _attack_process(attack: Attack, url: str, ready: Any, stop: Any, out: Any) -> None:
+    """Child process: set ``ready``, run ``attack`` until ``stop`` is set, put its summary on ``out``."""
     stats = AttackStats()
+    ready.set()
     asyncio.run(_run_attack(attack, url, stop, stats))
     out.put(stats.summary())
 
@@ -245,13 +246,15 @@ def run_abuse(
     phases: dict[str, Any] = {}
     ctx = multiprocessing.get_context("spawn")  # a fresh interpreter: no threads of ours forked
     for name, attack in attacks.items():
-        stop, results, samples = ctx.Event(), ctx.Queue(), [rss_mb(pid)]
+        ready, stop, results, samples = ctx.Event(), ctx.Event(), ctx.Queue(), [rss_mb(pid)]
         before = httpx.get(url + "/metrics", timeout=30).text
-        child = ctx.Process(target=_attack_process, args=(attack, url, stop, results), daemon=True)
+        child = ctx.Process(target=_attack_process, args=(attack, url, ready, stop, results), daemon=True)
         child.start()
+        if not ready.wait(120):
+            raise RuntimeError(f"the {name} attacker process did not start")
         sampler_stop = threading.Event()
         sampler = _sample_rss(pid, sampler_stop, samples)
-        time.sleep(1.5)  # let the attack (and its interpreter) reach its steady state
+        time.sleep(0.5)  # let the attack reach its steady state
         normal = run_load(url, crops, concurrency=concurrency, duration_s=seconds).summary()
         stop.set()
         sampler_stop.set()

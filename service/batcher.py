@@ -108,24 +108,30 @@ class DynamicBatcher:
         if self._worker is None:
             self._worker = asyncio.get_running_loop().create_task(self._loop(), name="lsp-batcher")
 
-    async def submit(self, batch: np.ndarray) -> np.ndarray:
-        """Queue prepared crops (n, 3, S, S) and await their (n, D) metres, rows in the same order."""
+    def refusal(self, n: int) -> str | None:
+        """Why ``n`` more crops would be refused now (None: they would be queued). With ``n = 1`` it
+        is the check a request can be given at the door, before its body is read or decoded."""
         if self._closing or not self.running:
-            raise QueueFullError("the service is shutting down")
-        n = int(batch.shape[0])
-        if n == 0:
-            raise ValueError("submit needs at least one crop")
+            return "the service is shutting down"
         if self._pending + n > self.queue_size:
-            raise QueueFullError(
-                f"{self._pending} crops queued; {n} more exceed the queue size {self.queue_size}"
-            )
+            return f"{self._pending} crops queued; {n} more exceed the queue size {self.queue_size}"
         wait = self.expected_wait_s(n)
         limit = self.max_queue_delay_s
         if limit is not None and self._pending and wait is not None and wait > limit:
-            raise QueueFullError(
+            return (
                 f"{self._pending} crops queued: about {wait:.1f} s of work, more than the "
                 f"{limit:g} s a request may wait"
             )
+        return None
+
+    async def submit(self, batch: np.ndarray) -> np.ndarray:
+        """Queue prepared crops (n, 3, S, S) and await their (n, D) metres, rows in the same order."""
+        n = int(batch.shape[0])
+        if n == 0 and not self._closing and self.running:
+            raise ValueError("submit needs at least one crop")
+        reason = self.refusal(n)
+        if reason is not None:
+            raise QueueFullError(reason)
         job = _Job(batch, asyncio.get_running_loop().create_future())
         self._jobs.append(job)
         self._set_pending(self._pending + n)

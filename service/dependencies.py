@@ -1,4 +1,8 @@
-"""FastAPI dependencies: settings, the app's parts (from ``app.state``) and bearer-token auth."""
+"""FastAPI dependencies: settings, the app's parts (from ``app.state``) and bearer-token auth.
+
+All are ``async def``: FastAPI runs a plain ``def`` dependency in its thread pool, and five thread
+hops per request for attribute reads made refusals under overload wait seconds for a thread.
+"""
 
 from __future__ import annotations
 
@@ -16,29 +20,34 @@ from service.settings import Settings
 _bearer = HTTPBearer(auto_error=False, description="required when the service runs with a token")
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_metrics(request: Request) -> ServiceMetrics:
+async def get_metrics(request: Request) -> ServiceMetrics:
     return request.app.state.metrics
 
 
-def get_predictor(request: Request) -> Predictor:
+def ready_predictor(request: Request) -> Predictor:
+    """The served predictor; 503 ``not-ready`` before the model is loaded and warmed up."""
     predictor = request.app.state.predictor
     if predictor is None or not request.app.state.ready:
         raise ProblemError(503, "not-ready", "the model is not loaded yet", headers={"Retry-After": "1"})
     return predictor
 
 
-def get_batcher(request: Request) -> DynamicBatcher:
+async def get_predictor(request: Request) -> Predictor:
+    return ready_predictor(request)
+
+
+async def get_batcher(request: Request) -> DynamicBatcher:
     batcher = request.app.state.batcher
     if batcher is None or not request.app.state.ready:
         raise ProblemError(503, "not-ready", "the model is not loaded yet", headers={"Retry-After": "1"})
     return batcher
 
 
-def require_token(
+async def require_token(
     credentials: HTTPAuthorizationCredentials | None = Depends(_bearer),
     settings: Settings = Depends(get_settings),
 ) -> None:

@@ -107,6 +107,29 @@ def refusals_counted(metrics: ServiceMetrics, settings: Settings) -> Iterator[No
         raise busy(settings, str(exc)) from exc
 
 
+def refuse_at_the_door(
+    request: Request,
+    settings: Settings,
+    batcher: DynamicBatcher,
+    metrics: ServiceMetrics,
+    *,
+    check_decode_gate: bool = True,
+) -> None:
+    """503 before the body is read when the decode gate is full (``check_decode_gate``: a request
+    that is sure to need decoding) or even one more crop would wait longer than
+    ``max_queue_delay_s`` for the network: under overload a refusal costs next to nothing instead of
+    a parse and a decode whose result the batcher would refuse anyway."""
+    gate: DecodeGate = request.app.state.decode_gate
+    reason = (
+        f"{gate.admitted} requests are decoding or waiting to; try again later"
+        if check_decode_gate and gate.full
+        else batcher.refusal(1)
+    )
+    if reason is not None:
+        metrics.queue_full.inc()
+        raise busy(settings, reason)
+
+
 async def decode_items(
     request: Request, items: list[RawItem], predictor: Predictor
 ) -> tuple[np.ndarray, list[str]]:
@@ -136,10 +159,7 @@ async def predict_dims(
     metrics: ServiceMetrics = Depends(get_metrics),
 ) -> Response:
     """Dimensions (height, width, length, metres) of each car crop, in request order."""
-    gate: DecodeGate = request.app.state.decode_gate
-    if gate.full:  # refuse before reading the body: overload costs next to nothing
-        metrics.queue_full.inc()
-        raise busy(settings, f"{gate.admitted} requests are decoding or waiting to; try again later")
+    refuse_at_the_door(request, settings, batcher, metrics)
     try:
         return await _answer(request, settings, predictor, batcher, metrics)
     finally:  # the body's bytes leave memory with the request

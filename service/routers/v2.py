@@ -40,12 +40,18 @@ from lsp.runtime import INPUT_NAME, OUTPUT_NAME
 from service.admission import ClientDisconnectedError, until_disconnect
 from service.batcher import DynamicBatcher
 from service.decoding import RawItem
-from service.dependencies import get_batcher, get_metrics, get_predictor, get_settings, require_token
+from service.dependencies import (
+    get_batcher,
+    get_metrics,
+    get_settings,
+    ready_predictor,
+    require_token,
+)
 from service.errors import ProblemError
 from service.metrics import ServiceMetrics
 from service.parsing import JSON_IN_THREAD_BYTES, read_body
 from service.predictor import Predictor
-from service.routers.predict import decode_items, refusals_counted
+from service.routers.predict import decode_items, refusals_counted, refuse_at_the_door
 from service.settings import Settings
 from service.v2_schemas import (
     V2Error,
@@ -99,7 +105,7 @@ def check_model(request: Request, name: str, version: str | None) -> Predictor:
         raise ProblemError(
             404, "unknown-model", f"unknown model {name!r}; this server serves {settings.model_name!r}"
         )
-    predictor = get_predictor(request)
+    predictor = ready_predictor(request)
     if version is not None and version != predictor.version:
         raise ProblemError(
             404,
@@ -394,6 +400,8 @@ async def _infer(
     metrics: ServiceMetrics,
 ) -> Response:
     predictor = check_model(request, name, version)
+    # FP32 crops need no decoding: the decode gate is checked once the request's inputs are known.
+    refuse_at_the_door(request, settings, batcher, metrics, check_decode_gate=False)
     try:
         with refusals_counted(metrics, settings):
             body = await read_body(

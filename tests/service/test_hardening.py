@@ -225,6 +225,53 @@ def test_priority_pool_runs_the_cheapest_first() -> None:
     assert order == [1, 1, 3, 5]
 
 
+class SlowPrior:
+    """The real predictor, slowed down, so that requests wait for it (in the queue, or at shutdown)."""
+
+    def __init__(self, inner: object, delay_s: float) -> None:
+        self.inner, self.delay_s = inner, delay_s
+        self.name, self.version, self.dims = inner.name, inner.version, inner.dims
+        self.spec, self.providers = inner.spec, inner.providers
+
+    def describe(self) -> dict:
+        return self.inner.describe()
+
+    def predict_prepared(self, batch: np.ndarray) -> np.ndarray:
+        time.sleep(self.delay_s)
+        return self.inner.predict_prepared(batch)
+
+
+def test_a_request_that_would_wait_too_long_is_refused_before_its_body(serve, exported, prior) -> None:
+    live = serve(settings(exported, max_queue_delay_s=0.2, retry_after_s=3), SlowPrior(prior, 0.8))
+    body = json_body(rgba_png())
+    assert httpx.post(live.url + "/predict_dims", json=body, timeout=30).status_code == 200  # speed known
+    threads = [
+        threading.Thread(target=httpx.post, args=(live.url + "/predict_dims",), kwargs={"json": body})
+        for _ in range(2)
+    ]
+    for t in threads:  # the first runs on the network, the second waits in the queue
+        t.start()
+        time.sleep(0.2)
+    sock = raw_connect(live.url)
+    t0 = time.perf_counter()
+    sock.sendall(
+        b"POST /predict_dims HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+        b"Content-Length: 100000\r\n\r\n"
+    )  # and no body: the answer must not wait for one
+    sock.settimeout(3.0)
+    answer = sock.recv(65536)
+    elapsed = time.perf_counter() - t0
+    while b"}" not in answer:  # the rest of the problem+json, if it came in a second segment
+        answer += sock.recv(65536)
+    sock.close()
+    for t in threads:
+        t.join(30)
+    head, _, problem = answer.partition(b"\r\n\r\n")
+    assert head.startswith(b"HTTP/1.1 503") and b"retry-after: 3" in head.lower(), answer[:300]
+    assert json.loads(problem)["title"] and b"s a request may wait" in problem
+    assert elapsed < 1.0, elapsed
+
+
 def test_priority_pool_keeps_a_thread_free_of_heavy_jobs() -> None:
     from service.admission import PriorityPool
 
@@ -660,22 +707,6 @@ def test_tiny_crops_are_refused(server) -> None:
 
 
 # -- 6. graceful shutdown and startup errors --------------------------------------------------------
-
-
-class SlowPrior:
-    """The real predictor, slowed down, so that a request is still running when shutdown begins."""
-
-    def __init__(self, inner: object, delay_s: float) -> None:
-        self.inner, self.delay_s = inner, delay_s
-        self.name, self.version, self.dims = inner.name, inner.version, inner.dims
-        self.spec, self.providers = inner.spec, inner.providers
-
-    def describe(self) -> dict:
-        return self.inner.describe()
-
-    def predict_prepared(self, batch: np.ndarray) -> np.ndarray:
-        time.sleep(self.delay_s)
-        return self.inner.predict_prepared(batch)
 
 
 def test_shutdown_cuts_off_with_503_after_a_fractional_grace_applied_once(prior) -> None:
