@@ -610,6 +610,7 @@ ABLATIONS: dict[str, tuple[str, list[str]]] = {
     "aux_cars": ("L_aux averaged over cars only (ours)", ["--aux-normalisation", "cars"]),
     "first_update_0": ("first epoch's samples kept in H* (ours)", ["--first-update-epoch", "0"]),
     "official_road": ("road pixels never auto-masked (official)", ["--no-road-masking"]),
+    "cpu_bf16": ("bf16 autocast of the forward pass on the CPU (ours)", ["--cpu-bf16"]),
     "top_silhouette": ("Silhouette Projector from the road plane (ours; diverged)", ["--silhouette", "top"]),
 }
 

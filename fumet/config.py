@@ -88,6 +88,7 @@ class TrainConfig:
     freeze_depth_epochs: int = 0
     seed: int = 0
     amp: bool = True
+    cpu_bf16: bool = False
     device: str = "auto"
     max_steps_per_epoch: int | None = None
     # losses

@@ -177,7 +177,8 @@ class MonodepthDepthNet(DepthNet):
                 x = torch.cat([x, feats[i - 1]], dim=1)
             x = self.upconv1[j](x)
             if i in self.scales:
-                out[("disp", i)] = torch.sigmoid(self.dispconv[str(i)](x))
+                # fp32 sigmoid under autocast: a bf16 disparity would quantise depth in 0.4 % steps
+                out[("disp", i)] = torch.sigmoid(self.dispconv[str(i)](x).float())
         return out
 
 

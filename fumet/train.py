@@ -488,7 +488,24 @@ class TrainState:
 
 
 def use_amp(cfg: TrainConfig, info: DistInfo) -> bool:
+    """fp16 autocast with a gradient scaler: CUDA with ``amp``."""
     return cfg.amp and info.device.type == "cuda"
+
+
+def autocast_dtype(cfg: TrainConfig, info: DistInfo) -> torch.dtype | None:
+    """The forward pass's autocast dtype: fp16 on CUDA (``amp``), bf16 on a CPU (``cpu_bf16``) when
+    it has bf16 matrix instructions (AMX or AVX-512 BF16; elsewhere bf16 is emulated and slower),
+    else None (fp32). bf16 needs no gradient scaler: its range is fp32's."""
+    if use_amp(cfg, info):
+        return torch.float16
+    if cfg.cpu_bf16 and info.device.type == "cpu" and cpu_has_native_bf16():
+        return torch.bfloat16
+    return None
+
+
+def cpu_has_native_bf16() -> bool:
+    """Whether oneDNN can run bf16 convolutions and matmuls natively on this CPU (AMX or AVX-512 BF16)."""
+    return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
 
 def to_device(batch: dict[str, Tensor], device: torch.device) -> dict[str, Tensor]:
@@ -505,6 +522,7 @@ def train_one_epoch(state: TrainState, loader: DataLoader, sampler: DistributedS
     epoch_index = state.epoch  # 0-based index of the epoch being run
     lam_cam, lam_aux = lambda_schedule(epoch_index, cfg.tau_mid, cfg.aux_eps)
     frozen = epoch_index < cfg.freeze_depth_epochs  # pose warm-up: the depth network is not updated
+    amp_dtype = autocast_dtype(cfg, info)
     sampler.set_epoch(epoch_index)
     state.dataset.set_epoch(epoch_index)
     state.models.train()
@@ -526,7 +544,7 @@ def train_one_epoch(state: TrainState, loader: DataLoader, sampler: DistributedS
         batch = to_device(batch, info.device)
         frame_rigs = [rig_ids[int(r)] for r in batch["rig_index"].cpu()]
         h_star, has = state.bank.lookup(frame_rigs, device=info.device)
-        with torch.autocast(info.device.type, dtype=torch.float16, enabled=use_amp(cfg, info)):
+        with torch.autocast(info.device.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None):
             outputs = forward_batch(batch, state.models, cfg, frozen_depth=frozen)
         out = compute_losses(batch, outputs, h_star, has, lam_cam, lam_aux, cfg, noise)
         state.optimizer.zero_grad(set_to_none=True)
@@ -1011,7 +1029,9 @@ HELP = {
     "pose_lr_scale": "pose network learning rate = --lr times this (1 in Monodepth2)",
     "freeze_depth_epochs": "first N epochs train the pose network only (warm-up from a pretrained depth net)",
     "seed": "seed of init, shuffling and augmentation",
-    "amp": "mixed precision on CUDA",
+    "amp": "mixed precision on CUDA (fp16 autocast, gradient scaler)",
+    "cpu_bf16": "bf16 autocast of the forward pass on a CPU with AMX or AVX-512 BF16 (ours; losses and "
+    "geometry stay fp32); ignored elsewhere",
     "device": "auto | cpu | cuda | cuda:N",
     "max_steps_per_epoch": "cap on steps per epoch (smoke runs, benchmarks)",
     "ssim_weight": "SSIM weight in the photometric error",

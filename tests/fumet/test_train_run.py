@@ -411,3 +411,25 @@ def test_scale_parameter_learns_the_metre_and_checkpoints_carry_it(world: Path, 
     assert loaded.max_depth_m == pytest.approx(cfg.max_depth_m * np.exp(log_s), rel=1e-6)
     with pytest.raises(ValueError, match="--scale-parameter needs --scale-losses global"):
         config(world, tmp_path, scale_parameter=True).validate()
+
+
+@pytest.mark.skipif(not torch.ops.mkldnn._is_mkldnn_bf16_supported(), reason="needs a CPU with native bf16")
+def test_cpu_bf16_autocasts_the_forward_pass_only(world: Path, tmp_path: Path, monkeypatch) -> None:
+    import fumet.train as fumet_train
+
+    seen: list[tuple[bool, torch.dtype, torch.dtype]] = []
+    real = fumet_train.forward_batch
+
+    def recording(*args, **kwargs):
+        out = real(*args, **kwargs)
+        seen.append((torch.is_autocast_enabled("cpu"), torch.get_autocast_dtype("cpu"), out["disp"][0].dtype))
+        return out
+
+    monkeypatch.setattr(fumet_train, "forward_batch", recording)
+    result = train(config(world, tmp_path, epochs=1, cpu_bf16=True))
+    assert seen and all(on and dtype == torch.bfloat16 for on, dtype, _ in seen)
+    assert {disp for *_, disp in seen} == {torch.float32}  # the sigmoid runs in fp32
+    assert all(np.isfinite(h) for h in result["camera_height_m"].values())
+    seen.clear()
+    train(config(world, tmp_path / "fp32", epochs=1))  # the default: no autocast on a CPU
+    assert seen and not any(on for on, *_ in seen)
