@@ -544,7 +544,8 @@ def train_one_epoch(state: TrainState, loader: DataLoader, sampler: DistributedS
         batch = to_device(batch, info.device)
         frame_rigs = [rig_ids[int(r)] for r in batch["rig_index"].cpu()]
         h_star, has = state.bank.lookup(frame_rigs, device=info.device)
-        with torch.autocast(info.device.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None):
+        autocast_on = amp_dtype is not None
+        with torch.autocast(info.device.type, dtype=amp_dtype or torch.float32, enabled=autocast_on):
             outputs = forward_batch(batch, state.models, cfg, frozen_depth=frozen)
         out = compute_losses(batch, outputs, h_star, has, lam_cam, lam_aux, cfg, noise)
         state.optimizer.zero_grad(set_to_none=True)
