@@ -118,7 +118,11 @@ def _attack_process(attack: Attack, url: str, ready: Any, stop: Any, out: Any) -
     """Child process: set ``ready``, run ``attack`` until ``stop`` is set, put its summary on ``out``."""
     stats = AttackStats()
     ready.set()
-    asyncio.run(_run_attack(attack, url, stop, stats))
+    try:
+        asyncio.run(_run_attack(attack, url, stop, stats))
+    except Exception as exc:  # reported to the parent, which fails the phase with it
+        out.put({"error": f"{type(exc).__name__}: {exc}"})
+        raise
     out.put(stats.summary())
 
 
@@ -172,6 +176,8 @@ async def _hold_connections(url: str, stop: Any, stats: AttackStats, stalled: in
                         data = await asyncio.wait_for(reader.read(65536), 0.2)
                     except asyncio.TimeoutError:
                         continue
+                    except OSError:  # reset by the server (e.g. beyond its connection limit)
+                        data = b""
                     if not data:  # the server closed the connection
                         stats.record(0, time.perf_counter() - t0)
                         break
@@ -259,6 +265,8 @@ def run_abuse(
         stop.set()
         sampler_stop.set()
         attacker = results.get(timeout=60)
+        if "error" in attacker:
+            raise RuntimeError(f"the {name} attacker failed: {attacker['error']}")
         child.join(30)
         sampler.join(30)
         after = httpx.get(url + "/metrics", timeout=30).text

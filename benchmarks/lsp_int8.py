@@ -54,6 +54,7 @@ CPU_FLAGS = (
     "avx512_fp16",
     "amx_tile",
     "amx_int8",
+    "amx_bf16",
 )
 
 

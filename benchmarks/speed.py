@@ -25,6 +25,7 @@ import functools
 import importlib
 import json
 import logging
+import os
 import tempfile
 import time
 from collections.abc import Callable, Iterator
@@ -34,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.common import LspService, machine_description, md_table, write_report
+from benchmarks.lsp_int8 import cpu_description
 from benchmarks.pipeline import WorldSpec, make_world
 from lsp.cli import HelpFormatter, configure_logging
 
@@ -49,6 +51,7 @@ SUB_BENCHMARKS: dict[str, tuple[list[str], list[str]]] = {
         [],
     ),
     "render_speed": (["--crops", "4", "--frames", "2"], []),
+    "train_speed": (["--quick"], []),
 }  # fmt: skip
 
 
@@ -238,7 +241,16 @@ def _isnan(v: Any) -> Any:
 
 
 def render(result: dict[str, Any]) -> str:
-    lines = ["# Speed and cost", "", f"Machine: {result['machine']}.", ""]
+    cpu = result.get("cpu", {})
+    lines = ["# Speed and cost", "", f"Machine: {result['machine']}."]
+    if cpu:
+        lines[-1] += f" CPU: {cpu['name']}; flags: {', '.join(cpu['flags']) or 'none of interest'}."
+    if "load_after" in result:
+        lines[-1] += (
+            f" 1-minute load average {result['load_before'][0]:.2f} at the start, "
+            f"{result['load_after'][0]:.2f} at the end of the run (its own work included)."
+        )
+    lines.append("")
     for name, sub in result["sub_benchmarks"].items():
         lines.append(f"## benchmarks.{name}: {sub['status']}")
         lines.append("")
@@ -318,7 +330,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=12, help="frames per sequence of the rendered world")
     p.add_argument("--steps", type=int, default=4, help="timed FUMET steps per epoch")
     p.add_argument("--batch-size", type=int, default=4, help="FUMET batch size")
-    p.add_argument("--skip", nargs="*", default=[], help="parts to skip: lsp_speed render_speed fumet client")
+    p.add_argument(
+        "--skip", nargs="*", default=[], help="parts to skip: lsp_speed render_speed train_speed fumet client"
+    )
     return p
 
 
@@ -331,7 +345,13 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="bench-speed-") as tmp:
         work = args.workdir or Path(tmp)
         work.mkdir(parents=True, exist_ok=True)
-        result: dict[str, Any] = {"machine": machine_description(), "quick": args.quick, "sub_benchmarks": {}}
+        result: dict[str, Any] = {
+            "machine": machine_description(),
+            "cpu": cpu_description(),
+            "load_before": list(os.getloadavg()),
+            "quick": args.quick,
+            "sub_benchmarks": {},
+        }
         for name, (quick_argv, full_argv) in SUB_BENCHMARKS.items():
             if name in args.skip:
                 continue
@@ -359,6 +379,7 @@ def main(argv: list[str] | None = None) -> int:
                     result["lsp_client"] = lsp_client_passes(
                         world, svc.url, args.width, args.height, work / "client_cache"
                     )
+        result["load_after"] = list(os.getloadavg())
         text = render(result)
     print(text)
     md, js = write_report(args.out, text, result)

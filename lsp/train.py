@@ -140,9 +140,13 @@ class TrainResult:
 
 
 def resolve_amp(amp: str, device: torch.device) -> torch.dtype | None:
-    """Autocast dtype: None (full precision) on CPU or with ``amp='none'``; bf16 where supported."""
-    if device.type != "cuda" or amp == "none":
+    """Autocast dtype. CUDA: bf16 where supported, else fp16 (``auto``), or as asked. A CPU: bf16 only
+    when asked (``amp='bf16'``): ``auto`` stays fp32 there, since ConvNeXt V2 atto trained slower in
+    bf16 than in fp32 even with AMX (``benchmarks.train_speed``). None: full precision."""
+    if amp == "none":
         return None
+    if device.type != "cuda":
+        return torch.bfloat16 if amp == "bf16" else None
     if amp == "auto":
         return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
     return {"bf16": torch.bfloat16, "fp16": torch.float16}[amp]
@@ -629,7 +633,13 @@ def build_parser(defaults: TrainConfig | None = None) -> argparse.ArgumentParser
     )
     p.add_argument("--max-images", type=int, default=d.max_images, help="use a subset of N images (0 = all)")
     p.add_argument("--device", default=d.device, help="auto, cpu, cuda")
-    p.add_argument("--amp", default=d.amp, choices=["auto", "none", "bf16", "fp16"], help="autocast on CUDA")
+    p.add_argument(
+        "--amp",
+        default=d.amp,
+        choices=["auto", "none", "bf16", "fp16"],
+        help="autocast: auto = bf16 (fp16 where bf16 is missing) on CUDA, fp32 on a CPU; bf16 is honoured "
+        "on a CPU too (measured slower there for ConvNeXt V2 atto: reports/train_speed.md)",
+    )
     add_run_folder_args(p)
     p.add_argument(
         "--keep-every",

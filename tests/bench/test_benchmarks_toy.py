@@ -91,6 +91,7 @@ def test_speed_client_passes_toy(demo_run: Path, tmp_path: Path) -> None:
         "--skip",
         "lsp_speed",
         "render_speed",
+        "train_speed",
         "fumet",
         "--out",
         str(out),

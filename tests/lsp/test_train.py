@@ -150,3 +150,12 @@ def test_tensorboard_curves(two_epoch_run) -> None:
     assert {"train/train_loss", "val/val_l1", "lr/lr"} <= tags
     assert {f"val/val_abs_rel_{d}" for d in config.dims} <= tags
     assert [e.step for e in events.Scalars("val/val_l1")] == [0, 1, 2]  # epoch 0: before training
+
+
+def test_resolve_amp_keeps_cpus_in_fp32_unless_bf16_is_asked_for() -> None:
+    from lsp.train import resolve_amp
+
+    cpu, gpu = torch.device("cpu"), torch.device("cuda")
+    assert resolve_amp("auto", cpu) is None and resolve_amp("fp16", cpu) is None
+    assert resolve_amp("bf16", cpu) == torch.bfloat16
+    assert resolve_amp("none", gpu) is None and resolve_amp("fp16", gpu) == torch.float16
