@@ -116,6 +116,9 @@ def main(argv: list[str] | None = None) -> int:
         "warning",
     ]
     extra += ["--queue-size", str(max(512, 2 * args.concurrency * args.crops_per_request))]
+    # A throughput run, not an overload test: every request is queued however long it waits (the
+    # default 1 s bound would refuse part of a closed loop of this many crops; benchmarks.abuse tests it).
+    extra += ["--max-queue-delay-s", "600"]
     with tempfile.TemporaryDirectory(prefix="lsp-load-") as tmp:
         work = Path(tmp)
         model = args.model or prepare_models(work, None, args.backbone, args.input_size)[1]

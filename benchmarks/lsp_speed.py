@@ -144,6 +144,9 @@ def service_speed(
         "warning",
     ]
     extra += ["--queue-size", str(max(512, args.clients * args.crops_per_request * 2))]
+    # A throughput run, not an overload test: every request is queued however long it waits (the
+    # default 1 s bound would refuse part of a closed loop of this many crops; benchmarks.abuse tests it).
+    extra += ["--max-queue-delay-s", "600"]
     if args.service_threads:
         extra += ["--threads", str(args.service_threads)]
     request_crops = crops[: args.crops_per_request]

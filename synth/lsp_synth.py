@@ -9,7 +9,8 @@ Written under ``--out DIR``::
                                   Length (millimetres), Average_mpg, Top_speed
     DIR/Image_table.csv           Genmodel_ID, Image_ID, Image_name, Predicted_viewpoint, Quality_check
     DIR/resized_DVM/<Maker>/<Genmodel>/<Year>/<Color>/<Maker$$Genmodel$$Year$$Color$$Genmodel_ID$$AdvIndex$$image_K.jpg>
-    DIR/synth_views.csv           ground truth per image: model_id, azimuth, elevation, distance
+    DIR/synth_views.csv           ground truth per image: model_id, azimuth, elevation, distance, and
+                                  its light (sun direction, sky share, exposure)
     DIR/lsp_synth_config.json     the arguments (``catalogue_part`` included)
 
 As in the real release: ``Genmodel_ID`` is ``"<Automaker_ID>_<k>"``, ``Adv_ID`` is
@@ -24,8 +25,9 @@ the catalogue's, exact, in every advert.
 Adverts (and so photos) show only the models of ``--catalogue-part`` (default ``train``: the test
 part of ``synth.catalogue.catalogue_part`` is held out for evaluation on unseen car models; ``all``
 uses every model). Each advert shows one model in one colour from several viewpoints (azimuth
-anywhere, elevation 0-30 degrees, distance 1.1-3 car lengths). Same ``--images`` and ``--seed`` give
-byte-identical files whatever ``--workers``.
+anywhere, elevation 0-30 degrees, distance 1.1-3 car lengths), each photo under its own daylight
+(``--lighting varied``: sun direction and height, sky share, exposure). Same ``--images`` and
+``--seed`` give byte-identical files whatever ``--workers``.
 """
 
 from __future__ import annotations
@@ -45,7 +47,7 @@ from lsp.cli import HelpFormatter, configure_logging
 from lsp.preprocess import whiten_and_letterbox
 from synth.catalogue import DVM_BODYTYPE, PARTS, CarModel, catalogue, catalogue_part, get_model
 from synth.io import save_jpeg
-from synth.render import CarView, render_car_crop
+from synth.render import FIXED_LIGHTING, CarView, Lighting, random_lighting, render_car_crop
 
 LOG = logging.getLogger("lsp-synth")
 
@@ -62,6 +64,11 @@ AD_EXTRA_HEADER = [
 IMAGE_HEADER = ["Genmodel_ID", " Image_ID", " Image_name", " Predicted_viewpoint", " Quality_check"]
 IMAGE_DIR = "resized_DVM"
 FRONTISH = frozenset({0, 45, 315})
+LIGHTING_MODES = ("varied", "fixed")
+VIEWS_HEADER = [
+    "Image_name", "model_id", "azimuth_deg", "elevation_deg", "distance_m",
+    "sun_x", "sun_y", "sun_z", "ambient", "exposure",
+]  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -73,6 +80,7 @@ class ImageSpec:
     view: CarView
     relpath: str  # under DIR/resized_DVM
     name: str
+    lighting: Lighting = FIXED_LIGHTING
 
 
 @dataclass(frozen=True)
@@ -102,15 +110,25 @@ def image_name(m: CarModel, year: int, colour: str, adv_index: int, k: int) -> s
 
 
 def plan_adverts(
-    n_images: int, seed: int, min_per_ad: int = 2, max_per_ad: int = 6, part: str = "train"
+    n_images: int,
+    seed: int,
+    min_per_ad: int = 2,
+    max_per_ad: int = 6,
+    part: str = "train",
+    lighting: str = "varied",
 ) -> list[Advert]:
     """Plan adverts until ``n_images`` photos (models in shuffled rounds, so all appear evenly).
 
     Only models of the catalogue part ``part`` (``train``, ``test`` or ``all``) are advertised.
+    ``lighting``: ``varied`` draws each photo's sun, sky and exposure (``synth.render.random_lighting``)
+    from a stream of its own, so the adverts and views are the same as with ``fixed`` (one sun).
     """
     if not 1 <= min_per_ad <= max_per_ad:
         raise ValueError(f"need 1 <= min_per_ad <= max_per_ad, got {min_per_ad}, {max_per_ad}")
+    if lighting not in LIGHTING_MODES:
+        raise ValueError(f"lighting must be one of {LIGHTING_MODES}, got {lighting!r}")
     rng = np.random.default_rng([seed, 7])
+    light_rng = np.random.default_rng([seed, 11])
     models = catalogue_part(part)
     adverts: list[Advert] = []
     counters: dict[int, int] = {}
@@ -136,7 +154,8 @@ def plan_adverts(
             )
             name = image_name(m, reg_year, colour, adv_index, k)
             rel = f"{m.maker}/{m.model}/{reg_year}/{colour}/{name}"
-            images.append(ImageSpec(m.model_id, colour, view, rel, name))
+            light = random_lighting(light_rng) if lighting == "varied" else FIXED_LIGHTING
+            images.append(ImageSpec(m.model_id, colour, view, rel, name, light))
         adverts.append(
             Advert(
                 model_id=m.model_id,
@@ -159,7 +178,7 @@ def plan_adverts(
 def _render_job(job: tuple[ImageSpec, str, int]) -> str:
     spec, root, size = job
     model = get_model(spec.model_id)
-    image, mask, _ = render_car_crop(model, spec.colour, spec.view, size_px=size)
+    image, mask, _ = render_car_crop(model, spec.colour, spec.view, size_px=size, lighting=spec.lighting)
     out = Path(root) / IMAGE_DIR / spec.relpath
     out.parent.mkdir(parents=True, exist_ok=True)
     save_jpeg(out, whiten_and_letterbox(image, mask, size))
@@ -216,15 +235,17 @@ def write_tables(out: Path, adverts: list[Advert]) -> None:
             image_rows.append(
                 [m.genmodel_id, f"{a.adv_id}$${k}", spec.name, vp, "P" if vp in FRONTISH else ""]
             )
+            light = spec.lighting
             view_rows.append(
-                [spec.name, m.model_id, spec.view.azimuth_deg, spec.view.elevation_deg, spec.view.distance_m]
-            )
+                [spec.name, m.model_id, spec.view.azimuth_deg, spec.view.elevation_deg, spec.view.distance_m,
+                 *light.sun_dir_world, light.ambient, light.exposure]
+            )  # fmt: skip
     _write_csv(out / "Ad_table.csv", AD_HEADER, ad_rows)
     _write_csv(out / "Ad_table (extra).csv", AD_EXTRA_HEADER, extra_rows)
     _write_csv(out / "Image_table.csv", IMAGE_HEADER, image_rows)
     _write_csv(
         out / "synth_views.csv",
-        ["Image_name", "model_id", "azimuth_deg", "elevation_deg", "distance_m"],
+        VIEWS_HEADER,
         view_rows,
     )
 
@@ -247,6 +268,13 @@ def build_parser() -> argparse.ArgumentParser:
         default="train",
         help="car models the adverts show (test is held out for evaluation on unseen models)",
     )
+    ap.add_argument(
+        "--lighting",
+        choices=LIGHTING_MODES,
+        default="varied",
+        help="varied: each photo its own sun direction, sky share and exposure; "
+        "fixed: the street scenes' sun",
+    )
     ap.add_argument("--workers", type=int, default=1, help="worker processes (output does not depend on it)")
     return ap
 
@@ -259,7 +287,7 @@ def main(argv: list[str] | None = None) -> int:
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     adverts = plan_adverts(
-        args.images, args.seed, args.min_per_advert, args.max_per_advert, args.catalogue_part
+        args.images, args.seed, args.min_per_advert, args.max_per_advert, args.catalogue_part, args.lighting
     )
     specs = [s for a in adverts for s in a.images]
     LOG.info("rendering %d photos of %d adverts into %s", len(specs), len(adverts), out)

@@ -295,14 +295,45 @@ def car_albedo(
     return out, glass
 
 
-def shade(albedo: np.ndarray, normals_world: np.ndarray, glass: np.ndarray | None = None) -> np.ndarray:
-    """Lambert + ambient lighting under the fixed sun; glass adds a sky reflection. Returns (M, 3)."""
-    lam = np.clip(normals_world @ SUN_DIR_WORLD, 0.0, None)
-    out = albedo * (AMBIENT + (1 - AMBIENT) * lam)[:, None]
+@dataclass(frozen=True)
+class Lighting:
+    """A sun and sky: ``sun_dir_world`` points towards the sun (unit; world y points down),
+    ``ambient`` is the sky's share of the light, ``exposure`` a gain on the whole image."""
+
+    sun_dir_world: tuple[float, float, float] = tuple(float(v) for v in SUN_DIR_WORLD)  # type: ignore[assignment]
+    ambient: float = AMBIENT
+    exposure: float = 1.0
+
+
+FIXED_LIGHTING = Lighting()  # the street scenes' sun (fumet-synth): one light for every frame
+
+
+def random_lighting(rng: np.random.Generator) -> Lighting:
+    """A sun anywhere around, 15-75 degrees high, a sky share of 0.2-0.6 and an exposure of 0.75-1.25:
+    the spread of daylight photos (overcast to low sun), drawn from ``rng``."""
+    azimuth = rng.uniform(0.0, 2 * np.pi)
+    elevation = np.deg2rad(rng.uniform(15.0, 75.0))
+    direction = (np.cos(elevation) * np.sin(azimuth), -np.sin(elevation), np.cos(elevation) * np.cos(azimuth))
+    return Lighting(
+        sun_dir_world=tuple(round(float(v), 6) for v in direction),  # type: ignore[arg-type]
+        ambient=round(float(rng.uniform(0.2, 0.6)), 4),
+        exposure=round(float(rng.uniform(0.75, 1.25)), 4),
+    )
+
+
+def shade(
+    albedo: np.ndarray,
+    normals_world: np.ndarray,
+    glass: np.ndarray | None = None,
+    lighting: Lighting = FIXED_LIGHTING,
+) -> np.ndarray:
+    """Lambert + ambient lighting under ``lighting``'s sun; glass adds a sky reflection. Returns (M, 3)."""
+    lam = np.clip(normals_world @ np.asarray(lighting.sun_dir_world), 0.0, None)
+    out = albedo * (lighting.ambient + (1 - lighting.ambient) * lam)[:, None]
     if glass is not None and glass.any():
         up = np.clip(-normals_world[glass, 1], 0.0, 1.0)
         out[glass] += (0.20 + 0.25 * up)[:, None] * np.array([0.55, 0.65, 0.80])
-    return out
+    return out * lighting.exposure
 
 
 def shade_car(
@@ -313,6 +344,7 @@ def shade_car(
     origin_car: np.ndarray,
     dirs_car: np.ndarray,
     R_world_car: np.ndarray,
+    lighting: Lighting = FIXED_LIGHTING,
 ) -> np.ndarray:
     """Linear RGB (M, 3) in [0, ~1.2] of the hit rays (``hits.hit``), given a car's pose."""
     sel = hits.hit
@@ -322,7 +354,7 @@ def shade_car(
     albedo, glass = car_albedo(
         model, paint_rgb, p, solids.kinds[s], solids.faces[s, pl], solids.wheel_centres[s]
     )
-    return shade(albedo, normal @ R_world_car.T, glass)
+    return shade(albedo, normal @ R_world_car.T, glass, lighting)
 
 
 def to_uint8(rgb: np.ndarray) -> np.ndarray:
@@ -393,8 +425,9 @@ def render_car_crop(
     view: CarView,
     size_px: int = 300,
     background_rgb: tuple[int, int, int] = (255, 255, 255),
+    lighting: Lighting = FIXED_LIGHTING,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Render one car alone, tightly framed.
+    """Render one car alone, tightly framed, under ``lighting``.
 
     Returns:
         image uint8 (h, w, 3) with ``background_rgb`` off the car, bool mask (h, w) of the car, and
@@ -411,8 +444,9 @@ def render_car_crop(
     v0, v1, u0, u1 = ras.window
     hit = ras.hits.hit
     rgb = shade_car(
-        model, paint_colour(colour), solids_for(model), ras.hits, ras.origin_car, ras.dirs_car, np.eye(3)
-    )
+        model, paint_colour(colour), solids_for(model), ras.hits, ras.origin_car, ras.dirs_car, np.eye(3),
+        lighting,
+    )  # fmt: skip
     image[v0:v1, u0:u1][hit] = to_uint8(rgb)
     mask[v0:v1, u0:u1] = hit
     depth[v0:v1, u0:u1][hit] = ras.hits.t[hit]
