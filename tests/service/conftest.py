@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import io
 import os
+import sys
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -16,6 +17,10 @@ import pytest
 from PIL import Image
 
 from service.testing import LiveServer
+
+_HERE = str(Path(__file__).resolve().parent)
+if _HERE not in sys.path:  # makes ``service_doubles`` importable
+    sys.path.insert(0, _HERE)
 
 REPO = Path(__file__).resolve().parents[2]
 KITTI_CANDIDATES = (REPO / "tests" / "data" / "kitti_object",)

@@ -100,9 +100,24 @@ def test_int8_passes_the_gate_on_the_kitti_crops(exported, kitti_crops) -> None:
     assert chosen.ratio_vs_fp32 == max(v.ratio_vs_fp32 for v in passing)
 
 
-def test_int8_gate_refuses_when_no_variant_passes(exported, kitti_crops, tmp_path) -> None:
+@pytest.mark.parametrize(
+    ("variants", "tolerance_m", "match"),
+    [
+        (DEFAULT_VARIANTS[:1], 1e-9, "no int8 variant kept the heights"),
+        # E.g. a full disk: every variant fails to be built. The error names the cause, not the gate.
+        (
+            (Variant("no-such-format", quant_format="NoSuchFormat"),),
+            0.005,
+            r"could be built \(first error: Attr",
+        ),
+    ],
+    ids=["out-of-tolerance", "none-built"],
+)
+def test_int8_gate_refuses_when_no_variant_passes(
+    exported, kitti_crops, tmp_path, variants, tolerance_m, match
+) -> None:
     out = tmp_path / "strict.onnx"
-    with pytest.raises(Int8GateError, match="no int8 variant"):
+    with pytest.raises(Int8GateError, match=match):
         export_onnx(
             exported["checkpoint"],
             out,
@@ -110,28 +125,11 @@ def test_int8_gate_refuses_when_no_variant_passes(exported, kitti_crops, tmp_pat
             crops=kitti_crops[:2],
             int8_calibration=kitti_crops,
             int8_synthetic_eval=kitti_crops[2:4],
-            int8_variants=DEFAULT_VARIANTS[:1],
-            int8_tolerance_m=1e-9,
+            int8_variants=variants,
+            int8_tolerance_m=tolerance_m,
             int8_seconds=0.05,
         )
     assert not out.exists() and not out.with_name("strict.int8.onnx").exists()
-
-
-def test_int8_says_why_when_no_variant_could_be_built(exported, kitti_crops, tmp_path) -> None:
-    # E.g. a full disk: every variant fails to be written. The error names the cause, not the tolerance.
-    out = tmp_path / "broken.onnx"
-    with pytest.raises(Int8GateError, match=r"could be built \(first error: AttributeError"):
-        export_onnx(
-            exported["checkpoint"],
-            out,
-            int8=True,
-            crops=kitti_crops[:2],
-            int8_calibration=kitti_crops,
-            int8_synthetic_eval=kitti_crops[2:4],
-            int8_variants=(Variant("no-such-format", quant_format="NoSuchFormat"),),
-            int8_seconds=0.05,
-        )
-    assert not out.with_name("broken.int8.onnx").exists()
 
 
 def test_parity_failure_refuses_the_export(exported, tmp_path, monkeypatch) -> None:

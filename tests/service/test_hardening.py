@@ -23,6 +23,7 @@ import httpx
 import numpy as np
 import pytest
 from PIL import Image
+from service_doubles import SlowPrior
 
 import service.decoding as decoding
 from lsp.preprocess import CropSpec
@@ -223,22 +224,6 @@ def test_priority_pool_runs_the_cheapest_first() -> None:
         job.result(timeout=10)
     pool.shutdown()
     assert order == [1, 1, 3, 5]
-
-
-class SlowPrior:
-    """The real predictor, slowed down, so that requests wait for it (in the queue, or at shutdown)."""
-
-    def __init__(self, inner: object, delay_s: float) -> None:
-        self.inner, self.delay_s = inner, delay_s
-        self.name, self.version, self.dims = inner.name, inner.version, inner.dims
-        self.spec, self.providers = inner.spec, inner.providers
-
-    def describe(self) -> dict:
-        return self.inner.describe()
-
-    def predict_prepared(self, batch: np.ndarray) -> np.ndarray:
-        time.sleep(self.delay_s)
-        return self.inner.predict_prepared(batch)
 
 
 def test_a_request_that_would_wait_too_long_is_refused_before_its_body(serve, exported, prior) -> None:

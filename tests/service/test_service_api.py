@@ -15,6 +15,7 @@ import httpx
 import numpy as np
 import pytest
 from PIL import Image
+from service_doubles import SlowPrior
 
 from service.settings import Settings
 
@@ -273,22 +274,6 @@ def test_metrics_move_with_traffic(server) -> None:
     assert _sample(after, "lsp_inference_seconds_count") > _sample(before, "lsp_inference_seconds_count")
     assert _sample(after, "lsp_http_request_duration_seconds_count", **ok_200) >= 3
     assert "lsp_queue_depth" in after
-
-
-class SlowPrior:
-    """The real predictor, slowed down: makes the queue fill and requests stay in flight."""
-
-    def __init__(self, inner: object, delay_s: float) -> None:
-        self.inner, self.delay_s = inner, delay_s
-        self.name, self.version, self.dims = inner.name, inner.version, inner.dims
-        self.spec, self.providers = inner.spec, inner.providers
-
-    def describe(self) -> dict:
-        return self.inner.describe()
-
-    def predict_prepared(self, batch: np.ndarray) -> np.ndarray:
-        time.sleep(self.delay_s)
-        return self.inner.predict_prepared(batch)
 
 
 def test_full_queue_answers_503_with_retry_after(serve, prior) -> None:
