@@ -133,22 +133,28 @@ def refuse_at_the_door(
 async def decode_items(
     request: Request, items: list[RawItem], predictor: Predictor
 ) -> tuple[np.ndarray, list[str]]:
-    """Headers checked in a worker thread (413/415/422 without decoding a pixel), then the pixels
-    decoded in the app's pool if the decode gate admits the request (else 503); the gate slot is
-    freed once the pool holds no job of this request any more."""
+    """If the decode gate admits the request (else 503): headers checked in a worker thread
+    (413/415/422 without decoding a pixel), then the pixels decoded in the app's pool. The gate slot
+    is taken before the headers are opened, so at most ``decode_queue`` requests open or decode at
+    once, and freed once the pool holds no job of this request any more."""
     settings: Settings = request.app.state.settings
     limits: DecodeLimits = request.app.state.decode_limits
-    opened, errors = await asyncio.to_thread(open_all, items, limits)
     gate: DecodeGate = request.app.state.decode_gate
     if not gate.try_acquire():
         raise busy(settings, f"{gate.admitted} requests are decoding or waiting to; try again later")
+    handed_over = False  # after this, decode_request frees the slot (once its jobs are done)
     try:
+        opened, errors = await asyncio.to_thread(open_all, items, limits)
+        handed_over = True
         batch = await decode_request(
             opened, errors, predictor.spec, request.app.state.decoder, request.receive, gate.release
         )
         return batch, [o.mask_source for o in opened if o is not None]
     except PoolClosedError:
         raise busy(settings, "the service is shutting down") from None
+    finally:
+        if not handed_over:
+            gate.release()
 
 
 async def predict_dims(

@@ -107,6 +107,14 @@ def read_all(sock: socket.socket, timeout_s: float) -> bytes:
 # -- 1. admission control and the cost model ---------------------------------------------------------
 
 
+def test_refused_items_give_their_decode_slot_back(serve, exported) -> None:
+    live = serve(settings(exported, decode_queue=1, max_pixels=50 * 50))
+    for _ in range(3):  # a slot kept by a refused request would make every later one a 503
+        resp = httpx.post(live.url + "/predict_dims", json=json_body(rgba_png(80, 80)), timeout=30)
+        assert_problem(resp, 413)
+    assert httpx.post(live.url + "/predict_dims", json=json_body(rgba_png()), timeout=30).status_code == 200
+
+
 def test_full_decode_queue_answers_503_at_once(serve, exported, monkeypatch) -> None:
     real = decoding.decode_opened
 
