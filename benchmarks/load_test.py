@@ -68,7 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--warmup-requests", type=int, default=200, help="requests before the first RSS sample")
     p.add_argument("--concurrency", type=int, default=32, help="concurrent clients")
     p.add_argument("--crops-per-request", type=int, default=1, help="crops per request")
-    p.add_argument("--max-batch", type=int, default=32, help="service --max-batch")
+    p.add_argument("--max-batch", type=int, default=8, help="service --max-batch")
     p.add_argument("--max-wait-ms", type=float, default=5.0, help="service --max-wait-ms")
     p.add_argument("--rss-tolerance-mb", type=float, default=20.0, help="allowed RSS growth, MiB")
     p.add_argument("--out", type=Path, default=REPO / "reports" / "load_test", help="report path stem")

@@ -266,7 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--crops-per-request", type=int, default=8, help="crops per request")
     p.add_argument("--service-seconds", type=float, default=20.0, help="measured service load duration")
     p.add_argument("--warmup-seconds", type=float, default=3.0, help="service load before measuring")
-    p.add_argument("--max-batch", type=int, default=32, help="service --max-batch")
+    p.add_argument("--max-batch", type=int, default=8, help="service --max-batch")
     p.add_argument("--max-wait-ms", type=float, default=5.0, help="service --max-wait-ms")
     p.add_argument("--service-threads", type=int, default=None, help="service --threads (default: cores)")
     p.add_argument("--out", type=Path, default=REPO / "reports" / "lsp_speed", help="report path stem")

@@ -82,8 +82,9 @@ def measure(n_crops: int, n_frames: int) -> dict[str, object]:
     plan = fumet_synth.plan_sequences(1, n_frames + 1, seed=0, heights=[1.65])[0]
     for sub in ("image_02/data", "heights_segms_with_road_640x192_02", "depth_gt_02"):
         (tmp / plan.date / plan.drive / sub).mkdir(parents=True, exist_ok=True)
-    rate = _rate(lambda i: fumet_synth._render_frame((plan, i, str(tmp), 640, 192)), n_frames)
-    rows.append(("fumet-synth frame 640x192 (render + write)", *rate))
+    ss = fumet_synth.DEFAULT_SUPERSAMPLE
+    rate = _rate(lambda i: fumet_synth._render_frame((plan, i, str(tmp), 640, 192, ss)), n_frames)
+    rows.append((f"fumet-synth frame 640x192 (render + write, {ss}x{ss} rays per pixel)", *rate))
 
     results["rows"] = [
         {"what": w, "per_wall_second": round(p, 3), "per_cpu_second": round(c, 3)} for w, p, c in rows

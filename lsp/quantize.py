@@ -38,7 +38,7 @@ from lsp.runtime import INPUT_NAME
 log = logging.getLogger("lsp.quantize")
 
 #: The service's default batch (``service.settings.Settings.max_batch``; a test keeps them equal).
-SERVICE_MAX_BATCH = 32
+SERVICE_MAX_BATCH = 8  # the service default max_batch: faster than 32 on 2 cores (reports/lsp_speed.md)
 #: The int8 gate: largest height change against fp32 accepted, metres.
 DEFAULT_INT8_TOLERANCE_M = 0.005
 DEFAULT_CALIBRATION_SYNTHETIC = 32

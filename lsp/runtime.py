@@ -92,7 +92,7 @@ class SizePrior:
         onnx_path: str | Path,
         threads: int | None = None,
         providers: Sequence[str] | None = None,
-        max_batch: int = 32,
+        max_batch: int = 8,
         spin_wait: bool = True,
     ) -> None:
         path = Path(onnx_path)

@@ -43,7 +43,7 @@ class Settings(BaseModel):
     spin_wait: bool = Field(
         False, description="let idle ONNX Runtime threads spin (they compete with decoding)"
     )
-    max_batch: int = Field(32, ge=1, description="most crops in one ONNX Runtime run")
+    max_batch: int = Field(8, ge=1, description="most crops in one ONNX Runtime run")
     max_wait_ms: float = Field(5.0, ge=0, description="longest a crop waits for others to fill a batch")
     queue_size: int = Field(512, ge=1, description="most crops waiting for the network; beyond: 503")
     max_queue_delay_s: float = Field(
@@ -79,7 +79,7 @@ class Settings(BaseModel):
         "the model's input side squared",
     )
     decode_queue: int = Field(
-        8, ge=1, description="most requests decoding or waiting for a decode thread; beyond: 503"
+        32, ge=1, description="most requests opening or decoding images, or waiting to; beyond: 503"
     )
     token: str | None = Field(None, description="bearer token required on every route but /healthz, /readyz")
     retry_after_s: int = Field(1, ge=1, description="Retry-After seconds sent with a 503")

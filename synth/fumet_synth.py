@@ -76,6 +76,7 @@ from synth.scene import (
 )
 
 LOG = logging.getLogger("fumet-synth")
+DEFAULT_SUPERSAMPLE = 2  # rays per pixel side of a colour frame (--supersample)
 ROAD_ID = 100
 MAX_CARS = 99
 STEREO_BASELINE_M = 0.54
@@ -451,7 +452,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "--supersample",
         type=int,
-        default=2,
+        default=DEFAULT_SUPERSAMPLE,
         help="anti-aliasing: S x S rays per pixel, box-filtered (1: one ray per pixel, aliased)",
     )
     ap.add_argument(
