@@ -40,6 +40,7 @@ from lsp.preprocess import Crop, prepare_batch
 from lsp.runtime import SizePrior
 
 log = logging.getLogger("benchmarks.lsp_speed")
+SERVICE_RATIO_TARGET = 0.9  # service images/s over in-process fp32 at its best batch
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_KITTI = REPO / "tests" / "data" / "kitti_object"
 
@@ -210,7 +211,8 @@ def render(data: dict[str, Any]) -> str:
         f"{data['load_average_1min']['before_service']:.1f} before, "
         f"{data['load_average_1min']['after_service']:.1f} after the service run ({os.cpu_count()} cores).",
         "",
-        f"Target ratio >= 0.8: {'reached' if data['ratio'] >= 0.8 else 'not reached'} ({data['ratio']:.3f}).",
+        f"Target ratio >= {SERVICE_RATIO_TARGET:g} (issue 14): "
+        f"{'reached' if data['ratio'] >= SERVICE_RATIO_TARGET else 'not reached'} ({data['ratio']:.3f}).",
         "",
     ]
     v2 = data.get("service_v2")
