@@ -265,6 +265,25 @@ def test_a_request_that_would_wait_too_long_is_refused_before_its_body(serve, ex
     assert elapsed < 1.0, elapsed
 
 
+def small_beside_two_large(url: str, big: dict, settle_s: float) -> dict[str, float]:
+    """Seconds to answer two copies of ``big`` sent together and, ``settle_s`` later, one small request."""
+    times: dict[str, float] = {}
+
+    def ask(name: str, body: dict) -> None:
+        t0 = time.perf_counter()
+        assert httpx.post(url + "/predict_dims", json=body, timeout=30).status_code == 200
+        times[name] = time.perf_counter() - t0
+
+    threads = [threading.Thread(target=ask, args=(f"big{i}", big)) for i in range(2)]
+    for t in threads:
+        t.start()
+    time.sleep(settle_s)
+    ask("small", json_body(rgba_png()))
+    for t in threads:
+        t.join(30)
+    return times
+
+
 def test_priority_pool_keeps_a_thread_free_of_heavy_jobs() -> None:
     from service.admission import PriorityPool
 
@@ -300,21 +319,8 @@ def test_heavy_requests_leave_a_decode_thread_to_light_ones(serve, exported, mon
 
     monkeypatch.setattr(decoding, "decode_opened", slow_when_large)
     live = serve(settings(exported, decode_threads=2, heavy_request_pixels=150 * 150))
-    big = json_body(rgba_png(200, 200))
-    times: dict[str, float] = {}
-
-    def ask(name: str, body: dict) -> None:
-        t0 = time.perf_counter()
-        assert httpx.post(live.url + "/predict_dims", json=body, timeout=30).status_code == 200
-        times[name] = time.perf_counter() - t0
-
-    threads = [threading.Thread(target=ask, args=(f"big{i}", big)) for i in range(2)]
-    for t in threads:
-        t.start()
-    time.sleep(0.3)  # one large request decoding, the other waiting for the heavy slot
-    ask("small", json_body(rgba_png()))
-    for t in threads:
-        t.join(30)
+    # one large request decoding, the other waiting for the heavy slot, when the small one comes
+    times = small_beside_two_large(live.url, json_body(rgba_png(200, 200)), settle_s=0.3)
     # Without the spare thread both large decodes would hold both threads for 1.5 s.
     assert times["small"] < 1.0 and max(times["big0"], times["big1"]) > 2.5, times
 
@@ -329,20 +335,7 @@ def test_a_small_request_is_not_queued_behind_large_ones(serve, exported, monkey
     monkeypatch.setattr(decoding, "decode_opened", slow)
     live = serve(settings(exported, decode_threads=1, max_items=16))
     big = json_body(*[rgba_png(200, 200, seed=i) for i in range(12)])  # 12 x 0.15 s of decoding
-    times: dict[str, float] = {}
-
-    def ask(name: str, body: dict) -> None:
-        t0 = time.perf_counter()
-        assert httpx.post(live.url + "/predict_dims", json=body, timeout=30).status_code == 200
-        times[name] = time.perf_counter() - t0
-
-    threads = [threading.Thread(target=ask, args=(f"big{i}", big)) for i in range(2)]
-    for t in threads:
-        t.start()
-    time.sleep(0.4)  # both large requests are queued or decoding
-    ask("small", json_body(rgba_png()))
-    for t in threads:
-        t.join(30)
+    times = small_beside_two_large(live.url, big, settle_s=0.4)  # both large ones queued or decoding
     assert times["small"] < 1.0 < min(times["big0"], times["big1"]), times
 
 
