@@ -9,7 +9,13 @@ phase) says how much of a wait was the server's. The attacks:
 - decode amplification: requests of one-colour RGBA PNGs (tiny to send, large to decode), each as
   large as the service's per-item limit allows and as many per request as its pixel budget allows;
 - slow clients: connections that send half a body and stall, and connections that send nothing;
-- overload: far more concurrent clients than the service can serve (its answer should be a fast 503).
+- overload: far more concurrent clients than the service can serve (its answer should be a fast
+  refusal: 429 once one address holds ``max_client_requests``, 503 once the queue holds a second of
+  work), from one address and spread over eight.
+
+The attackers connect from other loopback addresses (127.0.0.2 and up; the normal client is
+127.0.0.1), as attackers on a network would: the service's per-client limit and round-robin batches
+work per address, so an attack from the normal client's own address would share its share.
 
 Targets (issue 11): the normal client's p99 under any attack at most 3x its p99 alone; overload
 answered 503 in under 1 s; RSS under any attack below 2x the idle RSS after warm-up.
@@ -39,6 +45,8 @@ from lsp.preprocess import Crop
 P99_FACTOR = 3.0
 RSS_FACTOR = 2.0
 OVERLOAD_503_S = 1.0
+ATTACKER_ADDRESSES = tuple(f"127.0.0.{i}" for i in range(2, 10))  # the normal client is 127.0.0.1
+REFUSED = (429, 503)
 
 
 def one_colour_png(side: int) -> bytes:
@@ -64,6 +72,7 @@ class AttackStats:
         def q(values: list[float], p: float) -> float:
             return round(float(np.percentile(values, p)) * 1000, 1)
 
+        refused = [t for k in REFUSED for t in self.latencies_s.get(k, [])]
         return {
             "statuses": {str(k): v for k, v in sorted(self.statuses.items())},
             "errors": dict(self.errors),
@@ -71,11 +80,24 @@ class AttackStats:
                 str(k): {"p50": q(v, 50), "p99": q(v, 99), "max": q(v, 100)}
                 for k, v in sorted(self.latencies_s.items())
             },
+            "refused_latency_ms": (
+                {"p50": q(refused, 50), "p99": q(refused, 99), "max": q(refused, 100)} if refused else None
+            ),
         }
 
 
-async def _post_loop(url: str, body: bytes, ctype: str, stop: Any, clients: int, stats: AttackStats) -> None:
-    limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
+async def _post_loop(
+    url: str,
+    body: bytes,
+    ctype: str,
+    stop: Any,
+    clients: int,
+    stats: AttackStats,
+    addresses: tuple[str, ...] = ATTACKER_ADDRESSES[:1],
+) -> None:
+    """``clients`` closed loops, spread evenly over one ``httpx.AsyncClient`` per source address."""
+    per = math.ceil(clients / len(addresses))
+    limits = httpx.Limits(max_connections=per, max_keepalive_connections=per)
 
     async def one(c: httpx.AsyncClient) -> None:
         while not stop.is_set():
@@ -87,16 +109,23 @@ async def _post_loop(url: str, body: bytes, ctype: str, stop: Any, clients: int,
                 stats.errors[type(exc).__name__] += 1
                 await asyncio.sleep(0.05)
 
-    async with httpx.AsyncClient(timeout=60, limits=limits) as c:
-        await asyncio.gather(*(one(c) for _ in range(clients)))
+    pools = [
+        httpx.AsyncClient(timeout=60, transport=httpx.AsyncHTTPTransport(local_address=a, limits=limits))
+        for a in addresses
+    ]
+    try:
+        await asyncio.gather(*(one(pools[i % len(pools)]) for i in range(clients)))
+    finally:
+        for c in pools:
+            await c.aclose()
 
 
 @dataclass(frozen=True)
 class Attack:
     """An attack: what it does (for the report), and how (picklable: it runs in a child process).
 
-    ``kind`` "post": ``args`` = (body, content type, clients) sent in closed loops; "hold": ``args`` =
-    (stalled, idle) connections of ``slow_clients``.
+    ``kind`` "post": ``args`` = (body, content type, clients, source addresses) sent in closed loops;
+    "hold": ``args`` = (stalled, idle) connections of ``slow_clients``.
     """
 
     detail: str
@@ -106,8 +135,8 @@ class Attack:
 
 async def _run_attack(attack: Attack, url: str, stop: Any, stats: AttackStats) -> None:
     if attack.kind == "post":
-        body, ctype, clients = attack.args
-        await _post_loop(url, body, ctype, stop, clients, stats)
+        body, ctype, clients, addresses = attack.args
+        await _post_loop(url, body, ctype, stop, clients, stats, addresses)
     elif attack.kind == "hold":
         await _hold_connections(url, stop, stats, *attack.args)
     else:
@@ -138,7 +167,7 @@ def decode_amplification(model: dict[str, Any], clients: int = 4) -> Attack:
     return Attack(
         f"{clients} clients, {per_request} x {side}x{side} one-colour PNGs ({len(body)} B) per request",
         "post",
-        (body, ctype, clients),
+        (body, ctype, clients, ATTACKER_ADDRESSES[:1]),
     )
 
 
@@ -189,11 +218,16 @@ async def _hold_connections(url: str, stop: Any, stats: AttackStats, stalled: in
     await asyncio.gather(*[hold(_HALF_BODY) for _ in range(stalled)], *[hold(b"") for _ in range(idle)])
 
 
-def overload(crops: list[Crop], clients: int = 200) -> Attack:
-    """``clients`` closed-loop clients sending valid requests, far beyond what the service can serve."""
+def overload(crops: list[Crop], clients: int = 200, addresses: int = 1) -> Attack:
+    """``clients`` closed-loop clients sending valid requests from ``addresses`` source addresses, far
+    beyond what the service can serve; they retry at once, ignoring Retry-After, as a flood does."""
     body, ctype = build_request(crops)
+    source = ATTACKER_ADDRESSES[:addresses]
+    where = source[0] if addresses == 1 else f"{source[0]}-{source[-1].rsplit('.', 1)[1]}"
     return Attack(
-        f"{clients} concurrent clients, {len(crops)} crop(s) per request", "post", (body, ctype, clients)
+        f"{clients} concurrent clients from {where}, {len(crops)} crop(s) per request",
+        "post",
+        (body, ctype, clients, source),
     )
 
 
@@ -248,6 +282,7 @@ def run_abuse(
         "decode amplification": decode_amplification(model),
         "slow clients": slow_clients(),
         "overload": overload(crops),
+        "overload, 8 addresses": overload(crops, addresses=8),
     }
     phases: dict[str, Any] = {}
     ctx = multiprocessing.get_context("spawn")  # a fresh interpreter: no threads of ours forked
@@ -297,16 +332,19 @@ def _checks(baseline: dict[str, Any], phases: dict[str, Any], idle_rss: float) -
         p99 = phase["normal_client"]["p99_ms"]
         checks[f"{name}: normal p99 <= {P99_FACTOR:g}x baseline"] = p99 <= P99_FACTOR * baseline["p99_ms"]
         checks[f"{name}: RSS < {RSS_FACTOR:g}x idle"] = phase["rss_peak_mb"] < RSS_FACTOR * idle_rss
-    refused = phases.get("overload", {}).get("attacker", {}).get("latency_ms_by_status", {}).get("503")
-    checks[f"overload: 503 p99 < {OVERLOAD_503_S:g} s"] = (
-        bool(refused) and refused["p99"] < OVERLOAD_503_S * 1000
-    )
-    # The same figure inside the server (its histogram's bucket bound): the rest of the client's wait
-    # is the kernel's accept queue and the clients' own event loops on the shared cores.
-    server = phases.get("overload", {}).get("server_latency", {}).get("503")
-    checks[f"overload: server-side 503 p99 <= {OVERLOAD_503_S:g} s"] = (
-        bool(server) and server["p99_le_ms"] <= OVERLOAD_503_S * 1000
-    )
+    for name, phase in phases.items():
+        if not name.startswith("overload"):
+            continue
+        refused = phase["attacker"].get("refused_latency_ms")
+        checks[f"{name}: refusal (429/503) p99 < {OVERLOAD_503_S:g} s"] = (
+            bool(refused) and refused["p99"] < OVERLOAD_503_S * 1000
+        )
+        # The same inside the server (its histogram's bucket bound): the rest of the client's wait is
+        # the kernel's queues and the attackers' own event loops on the shared cores.
+        server = [v["p99_le_ms"] for k, v in phase.get("server_latency", {}).items() if int(k) in REFUSED]
+        checks[f"{name}: server-side refusal p99 <= {OVERLOAD_503_S:g} s"] = (
+            bool(server) and max(server) <= OVERLOAD_503_S * 1000
+        )
     return checks
 
 
@@ -328,7 +366,7 @@ def abuse_markdown(data: dict[str, Any], machine: str) -> str:
                 phase["rss_peak_mb"],
             ]
         )
-        refused = phase["attacker"]["latency_ms_by_status"].get("503")
+        refused = phase["attacker"].get("refused_latency_ms")
         rows[-1][5] = f"{refused['p50']:.0f} / {refused['p99']:.0f}" if refused else "–"
         server = phase.get("server_latency", {})
         rows[-1].insert(
@@ -359,7 +397,7 @@ def abuse_markdown(data: dict[str, Any], machine: str) -> str:
                     "normal p50 ms",
                     "normal p99 ms",
                     "normal statuses",
-                    "attacker 503 p50 / p99 ms",
+                    "attacker 429/503 p50 / p99 ms",
                     "server-side p50/p99 ms by status (≤ bucket)",
                     "server RSS MiB (peak)",
                 ],

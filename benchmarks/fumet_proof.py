@@ -92,6 +92,7 @@ class TrainSpec:
     encoder: str = "resnet18"
     seed: int = 0
     max_steps_per_epoch: int | None = None
+    cpu_bf16: bool = False  # bf16 autocast of the forward pass on the CPU, both runs (ours)
     # FUMET only, our options (official: per-pixel, 0, False; measured in the ablation):
     scale_losses: str = "global"
     scale_parameter: bool = True
@@ -223,6 +224,8 @@ def train_argv(
     argv += ["--pose-lr-scale", str(t.pose_lr_scale), "--freeze-depth-epochs", str(t.freeze_depth_epochs)]
     if t.max_steps_per_epoch is not None:
         argv += ["--max-steps-per-epoch", str(t.max_steps_per_epoch)]
+    if t.cpu_bf16:
+        argv.append("--cpu-bf16")
     # Road pixels are auto-masked in both runs (Monodepth2's rule): with the official
     # --disable_road_masking the pose warm-up of this route diverged (see the README), and this
     # way the two runs differ in the FUMET terms alone.
@@ -539,7 +542,9 @@ def render_markdown(r: dict[str, Any]) -> str:
         f"{tr['epochs']} epochs, batch {tr['batch_size']}, lr {tr['lr']:g} (x{tr['lr_gamma']:g} after "
         f"epoch {tr['lr_step_epochs']}), pose lr x{tr['pose_lr_scale']:g}, the first "
         f"{tr['freeze_depth_epochs']} epoch(s) training the pose only, tau_mid {tr['tau_mid']}, twice from "
-        f"the same initialisation and seed. LSP `{r['lsp_model']}` over HTTP.",
+        f"the same initialisation and seed"
+        + (", forward pass in bf16 autocast (`--cpu-bf16`)" if tr.get("cpu_bf16") else ", fp32")
+        + f". LSP `{r['lsp_model']}` over HTTP.",
         "",
         "## Learned camera heights (FUMET)",
         "",
@@ -734,6 +739,8 @@ def build_spec(args: argparse.Namespace) -> ProofSpec:
         train = replace(train, epochs=args.epochs, lr_step_epochs=max(1, args.epochs - 1))
     if args.max_steps_per_epoch is not None:
         train = replace(train, max_steps_per_epoch=args.max_steps_per_epoch)
+    if getattr(args, "cpu_bf16", False):
+        train = replace(train, cpu_bf16=True)
     return replace(spec, train=train)
 
 
@@ -896,6 +903,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--epochs", type=int, default=None, help="override the preset's training epochs")
     ap.add_argument("--max-steps-per-epoch", type=int, default=None, help="cap steps per epoch (smoke runs)")
+    ap.add_argument(
+        "--cpu-bf16",
+        action="store_true",
+        help="train both runs with bf16 autocast of the forward pass (CPUs with AMX / AVX-512 BF16)",
+    )
     ap.add_argument(
         "--report", type=Path, default=None, help="also copy the report to REPORT.md/.json and its PNG"
     )

@@ -6,8 +6,8 @@ Both predictors have one interface::
     predictor.model_version  -> str                  # changes whenever the model does
 
 ``LSPClient`` sends batches of crops asynchronously (``httpx.AsyncClient``) with bounded concurrency,
-retries with exponential backoff (tenacity) on 5xx answers and connection errors (honouring
-``Retry-After``), never on 4xx (``LSPRequestError`` carries the RFC 9457 problem detail), checks that
+retries with exponential backoff (tenacity) on 5xx and 429 answers and connection errors (honouring
+``Retry-After``), never on other 4xx (``LSPRequestError`` carries the RFC 9457 problem detail), checks that
 every answer comes from the model version it started with (``LSPModelChangedError`` otherwise), and
 caches answers on disk keyed by (sha256 of the crop's pixels and mask, model version) as they
 arrive, so a second run, or a retry after a failure, asks only for what is missing. Cache rows carry
@@ -91,7 +91,7 @@ class LSPRequestError(RuntimeError):
 
 
 class LSPUnavailableError(RuntimeError):
-    """The service kept failing (5xx or connection errors) after every retry."""
+    """The service kept failing (5xx, 429 or connection errors) after every retry."""
 
 
 class LSPModelChangedError(RuntimeError):
@@ -467,7 +467,7 @@ def _retry_after_s(value: str | None) -> float | None:
 
 
 class _RetryableHTTPError(Exception):
-    """A 5xx answer: worth another try (after ``retry_after_s`` if the service said so)."""
+    """A 5xx or 429 answer: worth another try (after ``retry_after_s`` if the service said so)."""
 
     def __init__(self, message: str, retry_after_s: float | None) -> None:
         super().__init__(message)
@@ -503,7 +503,7 @@ class LSPClient(_CachedPredictor):
         token: bearer token, if the service requires one.
         batch_size: crops per request.
         max_concurrency: requests in flight at once.
-        retries: extra attempts after a 5xx answer or a connection error (tenacity).
+        retries: extra attempts after a 5xx or 429 answer or a connection error (tenacity).
         backoff_s: first retry delay, seconds; doubled each attempt up to 30 s (a ``Retry-After``
             header, capped at 30 s, wins when longer).
         timeout_s: per-request timeout, seconds.
@@ -600,7 +600,7 @@ class LSPClient(_CachedPredictor):
         self.stats.status_counts[code] = self.stats.status_counts.get(code, 0) + 1
         if code < 400:
             return response
-        if code < 500:
+        if code < 500 and code != 429:  # 429: this client has too many requests in flight; retry
             try:
                 problem: dict[str, Any] | str = response.json()
             except ValueError:
@@ -619,7 +619,7 @@ class LSPClient(_CachedPredictor):
         return delay
 
     async def _send(self, client: httpx.AsyncClient, method: str, url: str, **kwargs: Any) -> httpx.Response:
-        """One request with retries on 5xx and connection errors; raises on 4xx at once."""
+        """One request with retries on 5xx, 429 and connection errors; raises on other 4xx at once."""
 
         def before_sleep(state: tenacity.RetryCallState) -> None:
             self.stats.retries += 1
@@ -712,7 +712,7 @@ class LSPClient(_CachedPredictor):
         Raises:
             LSPModelChangedError: an answer came from another model version than ``model_version``.
             LSPRequestError: the service refused a request (4xx).
-            LSPUnavailableError: a request kept failing (5xx, connection errors) after every retry.
+            LSPUnavailableError: a request kept failing (5xx, 429, connection errors) after every retry.
         """
         if len(crops) == 0:
             return np.zeros((0, 3), np.float64)
@@ -845,8 +845,8 @@ class V2Client(LSPClient):
 
     Crops are prepared here, by ``lsp.preprocess`` (whitened, letterboxed, resized, normalised: the one
     crop preparation), and sent as the FP32 tensor [n, 3, S, S] in binary form; the answer is ``dims_m``
-    FP32 [n, D] metres. Batching, the concurrency bound, retries (5xx, connection errors, ``Retry-After``),
-    the per-answer version check and the on-disk cache are ``LSPClient``'s, unchanged.
+    FP32 [n, D] metres. Batching, the concurrency bound, retries (5xx, 429, connection errors,
+    ``Retry-After``), the per-answer version check and the on-disk cache are ``LSPClient``'s, unchanged.
 
     What the client needs to prepare crops (input size, mean, std, dims, version) is read once from
     ``GET /v2/models/<name>`` (``lsp-serve`` lists it in ``parameters``) or, where that has no

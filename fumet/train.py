@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import logging
 import math
@@ -498,9 +499,16 @@ def autocast_dtype(cfg: TrainConfig, info: DistInfo) -> torch.dtype | None:
     else None (fp32). bf16 needs no gradient scaler: its range is fp32's."""
     if use_amp(cfg, info):
         return torch.float16
-    if cfg.cpu_bf16 and info.device.type == "cpu" and cpu_has_native_bf16():
-        return torch.bfloat16
+    if cfg.cpu_bf16 and info.device.type == "cpu":
+        if cpu_has_native_bf16():
+            return torch.bfloat16
+        _warn_no_native_bf16()
     return None
+
+
+@functools.cache
+def _warn_no_native_bf16() -> None:  # once per process, not once per epoch
+    log.warning("--cpu-bf16: this CPU has no AMX or AVX-512 BF16 (bf16 would be emulated): training in fp32")
 
 
 def cpu_has_native_bf16() -> bool:

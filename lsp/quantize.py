@@ -61,11 +61,16 @@ class Variant:
     quant_format: str = "QDQ"
     op_types: tuple[str, ...] = ("Conv", "MatMul")
     activation_type: str = "QUInt8"
+    weight_type: str = "QInt8"
+    reduce_range: bool = False  # 7-bit weights: no VPMADDUBSW saturation on AVX2 CPUs without VNNI
     saved_optimisation: str | None = None
     skip_depthwise: bool = False
 
     def describe(self) -> str:
-        text = f"static {self.quant_format}, per-channel s8 weights, {self.activation_type[1:].lower()} "
+        weights = f"{'7-bit ' if self.reduce_range else ''}{self.weight_type[1:].lower()}"
+        text = (
+            f"static {self.quant_format}, per-channel {weights} weights, {self.activation_type[1:].lower()} "
+        )
         text += f"activations, ops {'+'.join(self.op_types)}"
         if self.skip_depthwise:
             text += " (depthwise convs left fp32)"
@@ -81,6 +86,9 @@ DEFAULT_VARIANTS: tuple[Variant, ...] = (
     Variant("qdq-conv-s8s8", activation_type="QInt8"),
     Variant("qdq-conv-saved-extended", saved_optimisation="extended"),
     Variant("qdq-pointwise", skip_depthwise=True),
+    # For x86 CPUs without VNNI (AVX2 only), where u8 x s8 products saturate (ONNX Runtime's docs):
+    Variant("qdq-conv-reduce-range", reduce_range=True),
+    Variant("qdq-conv-u8u8", weight_type="QUInt8"),
 )
 
 
@@ -205,7 +213,8 @@ def quantize_variant(fp32_path: Path, out_path: Path, variant: Variant, calibrat
                 nodes_to_exclude=exclude,
                 per_channel=True,
                 activation_type=getattr(QuantType, variant.activation_type),
-                weight_type=QuantType.QInt8,
+                weight_type=getattr(QuantType, variant.weight_type),
+                reduce_range=variant.reduce_range,
             )
         finally:
             quiet.setLevel(level)

@@ -3,6 +3,12 @@
 ``ByteBudget`` bounds the request bodies held in memory at once (slow uploads included): beyond it a
 request is answered 503 and its connection closed.
 
+``ClientLimiter`` bounds the requests one client address has in flight (past the door, not yet
+answered): a client beyond its share is answered 429 at once, so one greedy or hostile client cannot
+fill the decode gate and the batch queue that every other client needs. The batcher serves the
+clients' queued crops round-robin (``service.batcher``), so a client's place in the queue does not
+depend on how many requests another one keeps queued.
+
 ``DecodeGate`` counts the requests inside the decode pool (running or waiting for a thread). A request
 that finds it full is answered 503 at once, before its images are decoded, so overload costs the
 server a parse of the body, not a decode.
@@ -46,6 +52,41 @@ class ClientDisconnectedError(Exception):
 
 class PoolClosedError(RuntimeError):
     """The decode pool is shut down (the service is stopping)."""
+
+
+class ClientLimiter:
+    """At most ``per_client`` requests in flight per client key (event-loop thread only); 0: no limit.
+
+    Keys with nothing in flight are forgotten, so the table holds at most one entry per open request.
+    """
+
+    def __init__(self, per_client: int) -> None:
+        if per_client < 0:
+            raise ValueError(f"per_client must be >= 0 (0: no limit), got {per_client}")
+        self.per_client = per_client
+        self._in_flight: dict[str, int] = {}
+
+    def in_flight(self, key: str) -> int:
+        return self._in_flight.get(key, 0)
+
+    @property
+    def clients(self) -> int:
+        """Client keys with at least one request in flight."""
+        return len(self._in_flight)
+
+    def try_enter(self, key: str) -> bool:
+        n = self._in_flight.get(key, 0)
+        if self.per_client and n >= self.per_client:
+            return False
+        self._in_flight[key] = n + 1
+        return True
+
+    def leave(self, key: str) -> None:
+        n = self._in_flight.get(key, 0) - 1
+        if n > 0:
+            self._in_flight[key] = n
+        else:
+            self._in_flight.pop(key, None)
 
 
 class DecodeGate:

@@ -25,7 +25,7 @@ from fastapi_offline import FastAPIOffline
 
 from lsp.preprocess import prepare_crop
 from lsp.runtime import SizePrior
-from service.admission import ByteBudget, DecodeGate, PriorityPool
+from service.admission import ByteBudget, ClientLimiter, DecodeGate, PriorityPool
 from service.batcher import DynamicBatcher
 from service.decoding import DecodeLimits, limit_png_text
 from service.errors import CutoffMiddleware, install_handlers
@@ -192,6 +192,7 @@ def create_app(settings: Settings, predictor: Predictor | None = None, warmed: b
     app.state.batcher = None
     app.state.decoder = None
     app.state.decode_gate = DecodeGate(settings.decode_queue)
+    app.state.client_limiter = ClientLimiter(settings.max_client_requests)
     app.state.body_budget = ByteBudget(settings.max_inflight_bytes)
     app.state.decode_limits = None
     app.state.body_readers = set()

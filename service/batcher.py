@@ -9,6 +9,11 @@ It is also bounded in time: once the network's speed is known (crops per second 
 batches), a request whose crops would wait longer than ``max_queue_delay_s`` behind the queue is
 refused the same way, so under overload the requests that are admitted are served within about that
 delay instead of queueing for the whole ``queue_size`` (512 crops at 50 crops/s: ten seconds).
+
+Each request names its client (the service passes the client's address). A batch is filled
+round-robin over the clients with queued crops, in the order of each client's oldest request, each
+client's own requests in arrival order: a client's request waits for about one request of every
+other client, not for every request another client has queued. With one client it is plain FIFO.
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ class QueueFullError(Exception):
 class _Job:
     batch: np.ndarray
     future: asyncio.Future[np.ndarray]
+    client: str = ""
     enqueued: float = field(default_factory=time.perf_counter)
 
     @property
@@ -124,15 +130,18 @@ class DynamicBatcher:
             )
         return None
 
-    async def submit(self, batch: np.ndarray) -> np.ndarray:
-        """Queue prepared crops (n, 3, S, S) and await their (n, D) metres, rows in the same order."""
+    async def submit(self, batch: np.ndarray, client: str = "") -> np.ndarray:
+        """Queue prepared crops (n, 3, S, S) and await their (n, D) metres, rows in the same order.
+
+        ``client``: who sent them; clients share the batches round-robin (see the module's docstring).
+        """
         n = int(batch.shape[0])
         if n == 0 and not self._closing and self.running:
             raise ValueError("submit needs at least one crop")
         reason = self.refusal(n)
         if reason is not None:
             raise QueueFullError(reason)
-        job = _Job(batch, asyncio.get_running_loop().create_future())
+        job = _Job(batch, asyncio.get_running_loop().create_future(), client)
         self._jobs.append(job)
         self._set_pending(self._pending + n)
         self._wakeup.set()
@@ -172,25 +181,47 @@ class DynamicBatcher:
         if self._metrics is not None:
             self._metrics.queue_depth.set(value)
 
-    def _take(self) -> list[_Job]:
-        """Jobs from the front of the queue that fit in one batch (at least one)."""
+    def _fair_order(self) -> list[_Job]:
+        """The queued jobs in serving order: round-robin over clients (first the client whose oldest
+        job is oldest), each client's jobs in arrival order."""
+        per_client: dict[str, list[_Job]] = {}
+        for job in self._jobs:  # arrival order, so clients come out ordered by their oldest job
+            per_client.setdefault(job.client, []).append(job)
+        if len(per_client) == 1:
+            return list(self._jobs)
+        queues = list(per_client.values())
+        return [q[i] for i in range(max(map(len, queues))) for q in queues if i < len(q)]
+
+    def _next_batch(self) -> list[_Job]:
+        """Jobs, in serving order, that the next batch would hold: while they fit in ``max_batch``
+        (at least one; a job that does not fit waits for the next batch, and so does every later one
+        of its client, to keep each client's answers in order)."""
         taken: list[_Job] = []
         total = 0
-        while self._jobs and (not taken or total + self._jobs[0].n <= self.max_batch):
-            job = self._jobs.popleft()
+        blocked: set[str] = set()
+        for job in self._fair_order():
+            if job.client in blocked:
+                continue
+            if taken and total + job.n > self.max_batch:
+                blocked.add(job.client)
+                continue
             taken.append(job)
             total += job.n
-        self._set_pending(self._pending - total)
+            if total >= self.max_batch:
+                break
+        return taken
+
+    def _take(self) -> list[_Job]:
+        """Remove and return the next batch's jobs (at least one)."""
+        taken = self._next_batch()
+        chosen = {id(job) for job in taken}
+        self._jobs = collections.deque(job for job in self._jobs if id(job) not in chosen)
+        self._set_pending(self._pending - sum(job.n for job in taken))
         return taken
 
     def _queued_fill(self) -> int:
         """Crops that the next batch would hold if it ran now."""
-        total = 0
-        for job in self._jobs:
-            if total and total + job.n > self.max_batch:
-                break
-            total += job.n
-        return total
+        return sum(job.n for job in self._next_batch())
 
     async def _loop(self) -> None:
         loop = asyncio.get_running_loop()

@@ -38,6 +38,8 @@ FLAGS: dict[str, str] = {  # flag -> Settings field
     "--max-wait-ms": "max_wait_ms",
     "--queue-size": "queue_size",
     "--max-queue-delay-s": "max_queue_delay_s",
+    "--max-client-requests": "max_client_requests",
+    "--forwarded-allow-ips": "forwarded_allow_ips",
     "--max-items": "max_items",
     "--max-bytes": "max_bytes",
     "--max-inflight-bytes": "max_inflight_bytes",
@@ -57,7 +59,14 @@ FLAGS: dict[str, str] = {  # flag -> Settings field
     "--graceful-timeout-s": "graceful_timeout_s",
 }
 BOOL_FLAGS: dict[str, str] = {"--spin-wait": "spin_wait", "--warmup": "warmup", "--access-log": "access_log"}
-_TYPES: dict[str, type] = {"model_path": Path, "model_name": str, "host": str, "token": str, "log_level": str}
+_TYPES: dict[str, type] = {
+    "model_path": Path,
+    "model_name": str,
+    "host": str,
+    "forwarded_allow_ips": str,
+    "token": str,
+    "log_level": str,
+}
 
 
 def build_parser() -> argparse.ArgumentParser:

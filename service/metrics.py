@@ -57,6 +57,11 @@ class ServiceMetrics:
         self.queue_full = Counter(
             "lsp_queue_full", "requests answered 503 because the queue was full", registry=r
         )
+        self.client_limited = Counter(
+            "lsp_client_limited",
+            "requests answered 429 because their client had max_client_requests in flight",
+            registry=r,
+        )
         self.disconnected = Counter(
             "lsp_client_disconnects", "requests abandoned because their client disconnected", registry=r
         )

@@ -73,6 +73,8 @@ def uvicorn_options(settings: Settings) -> dict[str, Any]:
     return {
         "http": header_timeout_protocol(settings.header_timeout_s),
         "limit_concurrency": settings.limit_concurrency,
+        "proxy_headers": True,
+        "forwarded_allow_ips": settings.forwarded_allow_ips,
         "timeout_keep_alive": settings.keep_alive_s,
         "h11_max_incomplete_event_size": settings.max_header_bytes,
         "timeout_graceful_shutdown": settings.graceful_timeout_s,

@@ -52,6 +52,17 @@ class Settings(BaseModel):
         description="refuse a request whose crops would wait longer than this for the network "
         "(queued crops / measured crops per s); 503",
     )
+    max_client_requests: int = Field(
+        16,
+        ge=0,
+        description="most requests one client address has in flight at once; beyond: 429 + Retry-After "
+        "(0: no limit)",
+    )
+    forwarded_allow_ips: str = Field(
+        "127.0.0.1",
+        description="addresses whose X-Forwarded-For names the client (uvicorn's; '*': any; a proxy "
+        "in front of the service must be listed, or every request counts as the proxy's)",
+    )
     max_items: int = Field(64, ge=1, description="most crops in one request; beyond: 413")
     max_bytes: int = Field(
         16 * 1024 * 1024, ge=1024, description="largest request body in bytes; beyond: 413"

@@ -18,6 +18,7 @@ from fastapi.responses import JSONResponse, Response
 
 from service.admission import (
     ClientDisconnectedError,
+    ClientLimiter,
     DecodeGate,
     PoolClosedError,
     decode_request,
@@ -66,6 +67,10 @@ RESPONSES = {
     413: {**_PROBLEM, "description": "too many items, bytes or pixels"},
     415: {**_PROBLEM, "description": "unsupported content type or image format"},
     422: {**_PROBLEM, "description": "bad items (each named by index and reason) or no items"},
+    429: {
+        **_PROBLEM,
+        "description": "this client already has max_client_requests in flight; see Retry-After",
+    },
     408: {**_PROBLEM, "description": "the body did not arrive in time (body_timeout_s of silence)"},
     503: {
         **_PROBLEM,
@@ -105,6 +110,32 @@ def refusals_counted(metrics: ServiceMetrics, settings: Settings) -> Iterator[No
     except QueueFullError as exc:
         metrics.queue_full.inc()
         raise busy(settings, str(exc)) from exc
+
+
+def client_key(request: Request) -> str:
+    """Who a request counts against: its peer address (X-Forwarded-For's from a trusted proxy)."""
+    return request.client.host if request.client is not None else "unknown"
+
+
+@contextmanager
+def client_slot(request: Request, settings: Settings, metrics: ServiceMetrics) -> Iterator[str]:
+    """Hold one of the client's ``max_client_requests`` slots while the request is served (else 429,
+    before its body is read); yields the client's key, under which the batcher queues its crops."""
+    limiter: ClientLimiter = request.app.state.client_limiter
+    key = client_key(request)
+    if not limiter.try_enter(key):
+        metrics.client_limited.inc()
+        raise ProblemError(
+            429,
+            "too-many-requests",
+            f"this client ({key}) already has {limiter.in_flight(key)} requests in flight, the most "
+            "max_client_requests allows; wait for an answer or try again later",
+            headers={"Retry-After": str(settings.retry_after_s)},
+        )
+    try:
+        yield key
+    finally:
+        limiter.leave(key)
 
 
 def refuse_at_the_door(
@@ -165,11 +196,12 @@ async def predict_dims(
     metrics: ServiceMetrics = Depends(get_metrics),
 ) -> Response:
     """Dimensions (height, width, length, metres) of each car crop, in request order."""
-    refuse_at_the_door(request, settings, batcher, metrics)
-    try:
-        return await _answer(request, settings, predictor, batcher, metrics)
-    finally:  # the body's bytes leave memory with the request
-        request.app.state.body_budget.give(getattr(request.state, "body_bytes", 0))
+    with client_slot(request, settings, metrics) as client:
+        refuse_at_the_door(request, settings, batcher, metrics)
+        try:
+            return await _answer(request, settings, predictor, batcher, metrics, client)
+        finally:  # the body's bytes leave memory with the request
+            request.app.state.body_budget.give(getattr(request.state, "body_bytes", 0))
 
 
 async def _answer(
@@ -178,6 +210,7 @@ async def _answer(
     predictor: Predictor,
     batcher: DynamicBatcher,
     metrics: ServiceMetrics,
+    client: str,
 ) -> Response:
     try:
         with refusals_counted(metrics, settings):
@@ -185,7 +218,7 @@ async def _answer(
                 request, settings.max_items, settings.max_bytes, settings.body_timeout_s
             )
             batch, mask_sources = await decode_items(request, items, predictor)
-            dims_m = await until_disconnect(request.receive, batcher.submit(batch))
+            dims_m = await until_disconnect(request.receive, batcher.submit(batch, client))
     except ClientDisconnectedError:
         metrics.disconnected.inc()
         return Response(status_code=499)  # nginx's "client closed request": nobody reads it

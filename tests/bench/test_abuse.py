@@ -33,7 +33,15 @@ def test_server_latency_is_the_difference_between_two_scrapes() -> None:
 def test_attacks_can_be_sent_to_a_child_process() -> None:
     crop = (np.zeros((20, 30, 3), np.uint8), np.ones((20, 30), bool))
     model = {"max_pixels": 64 * 64, "max_items": 4, "max_request_pixels": 3 * 64 * 64}
-    attacks = [decode_amplification(model, clients=2), slow_clients(2, 3), overload([crop], clients=3)]
+    attacks = [
+        decode_amplification(model, clients=2),
+        slow_clients(2, 3),
+        overload([crop], clients=3),
+        overload([crop], clients=3, addresses=8),
+    ]
     for attack in attacks:
         assert pickle.loads(pickle.dumps(attack)) == attack
     assert attacks[0].args[2] == 2 and "3 x 64x64" in attacks[0].detail
+    assert attacks[2].args[3] == ("127.0.0.2",) and "from 127.0.0.2," in attacks[2].detail
+    assert len(attacks[3].args[3]) == 8 and "from 127.0.0.2-9," in attacks[3].detail
+    assert "127.0.0.1" not in attacks[3].args[3]  # the normal client's address

@@ -433,3 +433,20 @@ def test_cpu_bf16_autocasts_the_forward_pass_only(world: Path, tmp_path: Path, m
     seen.clear()
     train(config(world, tmp_path / "fp32", epochs=1))  # the default: no autocast on a CPU
     assert seen and not any(on for on, *_ in seen)
+
+
+def test_cpu_bf16_without_native_bf16_trains_in_fp32_and_says_so(
+    world: Path, tmp_path: Path, monkeypatch, caplog
+) -> None:
+    import types
+
+    import fumet.train as fumet_train
+
+    monkeypatch.setattr(fumet_train, "cpu_has_native_bf16", lambda: False)
+    fumet_train._warn_no_native_bf16.cache_clear()
+    cpu = types.SimpleNamespace(device=torch.device("cpu"))
+    with caplog.at_level("WARNING", logger="fumet.train"):
+        assert fumet_train.autocast_dtype(config(world, tmp_path, cpu_bf16=True), cpu) is None
+        assert fumet_train.autocast_dtype(config(world, tmp_path, cpu_bf16=True), cpu) is None
+    assert caplog.text.count("no AMX or AVX-512 BF16") == 1  # said once, not every epoch
+    fumet_train._warn_no_native_bf16.cache_clear()

@@ -88,3 +88,52 @@ def test_an_empty_queue_admits_even_a_huge_request_and_the_size_bound_still_hold
 def test_bad_delay_bound_is_refused() -> None:
     with pytest.raises(ValueError, match="max_queue_delay_s"):
         DynamicBatcher(lambda b: b, max_batch=1, max_wait_s=0, queue_size=1, max_queue_delay_s=0)
+
+
+def _recording_network(calls: list[list[float]]):
+    def run(batch: np.ndarray) -> np.ndarray:
+        calls.append(batch[:, 0, 0, 0].tolist())
+        time.sleep(0.01)
+        return batch.reshape(batch.shape[0], -1)[:, :3].copy()
+
+    return run
+
+
+def test_clients_share_batches_round_robin_and_each_keeps_its_order() -> None:
+    """A client with one request is served in the next batch, not behind a greedy client's queue."""
+    calls: list[list[float]] = []
+
+    async def main() -> list[np.ndarray]:
+        b = DynamicBatcher(_recording_network(calls), max_batch=4, max_wait_s=0.05, queue_size=64)
+        b.start()
+        # All queued before the worker looks: the greedy client's twelve first, then the polite one.
+        greedy = [asyncio.ensure_future(b.submit(_crops(1, i), "greedy")) for i in range(12)]
+        polite = asyncio.ensure_future(b.submit(_crops(1, 100), "polite"))
+        outs = await asyncio.gather(*greedy, polite)
+        await b.stop()
+        return list(outs)
+
+    outs = asyncio.run(main())
+    assert calls[0] == [0, 100, 1, 2]  # the polite client's crop rides in the first batch
+    assert [c for batch in calls for c in batch if c < 100] == list(range(12))  # greedy: FIFO
+    assert [float(o[0, 0]) for o in outs] == [*range(12), 100]  # every answer is its own crops'
+
+
+def test_a_job_too_large_for_the_batch_waits_without_reordering_its_client() -> None:
+    calls: list[list[float]] = []
+
+    async def main() -> None:
+        b = DynamicBatcher(_recording_network(calls), max_batch=4, max_wait_s=0.05, queue_size=64)
+        b.start()
+        jobs = [
+            b.submit(_crops(3, 0), "a"),
+            b.submit(_crops(3, 10), "b"),  # does not fit beside a's 3: next batch
+            b.submit(_crops(1, 20), "b"),  # fits, but must not overtake b's earlier job
+            b.submit(_crops(1, 30), "c"),  # fits: fills the batch
+        ]
+        await asyncio.gather(*jobs)
+        await b.stop()
+
+    asyncio.run(main())
+    assert calls[0] == [0, 1, 2, 30]
+    assert calls[1] == [10, 11, 12, 20]

@@ -265,6 +265,65 @@ def test_a_request_that_would_wait_too_long_is_refused_before_its_body(serve, ex
     assert elapsed < 1.0, elapsed
 
 
+def test_one_client_cannot_hold_every_slot(serve, exported, prior) -> None:
+    """Beyond max_client_requests in flight a client gets 429 + Retry-After at once; another client
+    address is still served, and a refused or failed request gives its slot back."""
+    live = serve(
+        settings(exported, max_client_requests=2, retry_after_s=2, max_queue_delay_s=30),
+        SlowPrior(prior, 0.6),
+    )
+    url, body = live.url + "/predict_dims", json_body(rgba_png())
+    for _ in range(3):  # each bad request leaves its slot: never 429
+        assert_problem(httpx.post(url, json={"instances": []}, timeout=30), 422)
+    answers: list[int] = []
+    threads = [
+        threading.Thread(target=lambda: answers.append(httpx.post(url, json=body, timeout=30).status_code))
+        for _ in range(2)
+    ]
+    for t in threads:  # 127.0.0.1 holds both its slots
+        t.start()
+    time.sleep(0.3)
+    t0 = time.perf_counter()
+    third = httpx.post(url, json=body, timeout=30)
+    refused_s = time.perf_counter() - t0
+    problem = assert_problem(third, 429)
+    assert third.headers["retry-after"] == "2" and "max_client_requests" in problem["detail"]
+    assert refused_s < 0.5, refused_s
+    with httpx.Client(transport=httpx.HTTPTransport(local_address="127.0.0.2"), timeout=30) as other:
+        assert other.post(url, json=body).status_code == 200  # another address: served
+    for t in threads:
+        t.join(30)
+    assert answers == [200, 200]
+    assert metric(httpx.get(live.url + "/metrics").text, "lsp_client_limited_total") == 1
+
+
+def test_a_flood_from_one_address_is_refused_429_while_another_is_served(serve, exported, prior) -> None:
+    """The abuse benchmark's attacker (closed loops from 127.0.0.2, no back-off) against a small
+    per-client limit: it gets its share and fast 429s; the normal client at 127.0.0.1 is never refused."""
+    import asyncio
+
+    from benchmarks.abuse import AttackStats, _post_loop
+    from benchmarks.http_load import build_request
+
+    live = serve(settings(exported, max_client_requests=2, max_queue_delay_s=30), SlowPrior(prior, 0.05))
+    body, ctype = build_request([(np.zeros((40, 60, 3), np.uint8), np.ones((40, 60), bool))])
+    stats, stop = AttackStats(), threading.Event()
+    attacker = threading.Thread(
+        target=asyncio.run, args=(_post_loop(live.url, body, ctype, stop, 6, stats, ("127.0.0.2",)),)
+    )
+    attacker.start()
+    time.sleep(0.5)
+    normal = [
+        httpx.post(live.url + "/predict_dims", json=json_body(rgba_png()), timeout=30) for _ in range(5)
+    ]
+    stop.set()
+    attacker.join(30)
+    summary = stats.summary()
+    assert [r.status_code for r in normal] == [200] * 5
+    assert set(summary["statuses"]) == {"200", "429"} and summary["refused_latency_ms"]["p99"] < 1000
+    assert not summary["errors"]
+
+
 def small_beside_two_large(url: str, big: dict, settle_s: float) -> dict[str, float]:
     """Seconds to answer two copies of ``big`` sent together and, ``settle_s`` later, one small request."""
     times: dict[str, float] = {}
