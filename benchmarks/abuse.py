@@ -86,6 +86,17 @@ class AttackStats:
         }
 
 
+async def _read_response(reader: asyncio.StreamReader) -> tuple[int, bool]:
+    """One HTTP/1.1 response off ``reader``: (status, whether the server keeps the connection)."""
+    head = await reader.readuntil(b"\r\n\r\n")
+    lines = head.decode("latin-1").split("\r\n")
+    status = int(lines[0].split(" ", 2)[1])
+    headers = dict(line.split(":", 1) for line in lines[1:] if ":" in line)
+    fields = {k.strip().lower(): v.strip().lower() for k, v in headers.items()}
+    await reader.readexactly(int(fields.get("content-length", "0")))
+    return status, fields.get("connection") != "close"
+
+
 async def _post_loop(
     url: str,
     body: bytes,
@@ -95,29 +106,40 @@ async def _post_loop(
     stats: AttackStats,
     addresses: tuple[str, ...] = ATTACKER_ADDRESSES[:1],
 ) -> None:
-    """``clients`` closed loops, spread evenly over one ``httpx.AsyncClient`` per source address."""
-    per = math.ceil(clients / len(addresses))
-    limits = httpx.Limits(max_connections=per, max_keepalive_connections=per)
+    """``clients`` closed loops over keep-alive connections, spread evenly over the source addresses.
 
-    async def one(c: httpx.AsyncClient) -> None:
+    Plain HTTP/1.1 on asyncio streams with the request written once, as a flood tool (wrk, h2load)
+    sends it: the attacker's own cost per request stays far below the server's, so its latencies are
+    the server's. (One ``httpx.AsyncClient`` for 200 connections spent seconds per request in its own
+    pool on these cores: its "503 in 11 s" was the client's.)
+    """
+    host, port = url.removeprefix("http://").split(":")
+    request = (
+        f"POST /predict_dims HTTP/1.1\r\nHost: {host}:{port}\r\nContent-Type: {ctype}\r\n"
+        f"Content-Length: {len(body)}\r\n\r\n"
+    ).encode("latin-1") + body
+
+    async def one(address: str) -> None:
+        writer = None
         while not stop.is_set():
-            t0 = time.perf_counter()
             try:
-                resp = await c.post(url + "/predict_dims", content=body, headers={"content-type": ctype})
-                stats.record(resp.status_code, time.perf_counter() - t0)
-            except httpx.HTTPError as exc:
+                if writer is None:
+                    reader, writer = await asyncio.open_connection(host, int(port), local_addr=(address, 0))
+                t0 = time.perf_counter()
+                writer.write(request)
+                status, keep = await _read_response(reader)
+                stats.record(status, time.perf_counter() - t0)
+            except (OSError, asyncio.IncompleteReadError, ValueError) as exc:
                 stats.errors[type(exc).__name__] += 1
+                keep = False
                 await asyncio.sleep(0.05)
+            if not keep and writer is not None:
+                writer.close()
+                writer = None
+        if writer is not None:
+            writer.close()
 
-    pools = [
-        httpx.AsyncClient(timeout=60, transport=httpx.AsyncHTTPTransport(local_address=a, limits=limits))
-        for a in addresses
-    ]
-    try:
-        await asyncio.gather(*(one(pools[i % len(pools)]) for i in range(clients)))
-    finally:
-        for c in pools:
-            await c.aclose()
+    await asyncio.gather(*(one(addresses[i % len(addresses)]) for i in range(clients)))
 
 
 @dataclass(frozen=True)
@@ -175,7 +197,8 @@ def slow_clients(stalled: int = 20, idle: int = 50) -> Attack:
     """``stalled`` connections send a header and half a 1 MB body then stop; ``idle`` send nothing.
     Each reconnects when the server closes it (as an attacker would)."""
     return Attack(
-        f"{stalled} half-body uploads that stall, {idle} silent connections (status 0: closed)",
+        f"{stalled} half-body uploads that stall, {idle} silent connections from {ATTACKER_ADDRESSES[0]} "
+        "(status 0: closed)",
         "hold",
         (stalled, idle),
     )
@@ -187,13 +210,15 @@ _HALF_BODY = (
 )
 
 
-async def _hold_connections(url: str, stop: Any, stats: AttackStats, stalled: int, idle: int) -> None:
+async def _hold_connections(
+    url: str, stop: Any, stats: AttackStats, stalled: int, idle: int, address: str = ATTACKER_ADDRESSES[0]
+) -> None:
     async def hold(send: bytes) -> None:
         host, port = url.removeprefix("http://").split(":")
         while not stop.is_set():
             t0 = time.perf_counter()
             try:
-                reader, writer = await asyncio.open_connection(host, int(port))
+                reader, writer = await asyncio.open_connection(host, int(port), local_addr=(address, 0))
             except OSError as exc:
                 stats.errors[type(exc).__name__] += 1
                 await asyncio.sleep(0.1)

@@ -16,7 +16,8 @@ server a parse of the body, not a decode.
 ``PriorityPool`` runs decode work cheapest request first: every item of a request is one job whose
 priority is the request's pixel count (from its headers), so a client sending one small crop is not
 queued behind an attacker's requests of the largest images the limits allow; equal costs run in
-arrival order. Jobs of heavy requests (priority at or above ``heavy_priority``) hold at most all but
+arrival order; a request's cost is multiplied by the number of requests its client has in flight.
+Jobs of heavy requests (priority at or above ``heavy_priority``) hold at most all but
 one of the threads at once: a decode of a large image cannot be interrupted, so without the spare
 thread a small request arriving just after two large ones would wait for one of them to finish.
 ``decode_request`` puts a request's items into the pool and gathers them.
@@ -37,11 +38,12 @@ from collections.abc import Awaitable, Callable, Sequence
 from typing import Any, TypeVar
 
 import numpy as np
-from starlette.types import Receive
+from starlette.routing import BaseRoute, Match
+from starlette.types import ASGIApp, Receive, Scope, Send
 
 from lsp.preprocess import CropError, CropSpec
 from service.decoding import ItemRefusedError, Opened, item_error, prepare_opened
-from service.errors import ItemError, ProblemError
+from service.errors import ItemError, ProblemError, problem_for_path
 
 T = TypeVar("T")
 
@@ -52,6 +54,62 @@ class ClientDisconnectedError(Exception):
 
 class PoolClosedError(RuntimeError):
     """The decode pool is shut down (the service is stopping)."""
+
+
+class ClientLimitMiddleware:
+    """Pure ASGI: ``limiter``'s per-client bound on the ``guarded`` routes (the prediction routes),
+    checked before routing, dependencies and the body, since under a flood the refusal is most of
+    the server's work: the refused request never reaches FastAPI, and its answer is held
+    ``refusal_delay_s`` (a client that retries at once sends that much less). The client is the ASGI scope's
+    (uvicorn's proxy-headers rewrite applied). Inside the metrics middleware, so 429s are counted
+    under their route."""
+
+    def __init__(
+        self,
+        app: ASGIApp,
+        limiter: ClientLimiter,
+        guarded: Sequence[BaseRoute],
+        on_refused: Callable[[], None],
+        retry_after_s: int,
+        refusal_delay_s: float = 0.0,
+    ) -> None:
+        self.app, self.limiter, self.guarded = app, limiter, guarded
+        self.on_refused, self.retry_after_s = on_refused, retry_after_s
+        self.refusal_delay_s = refusal_delay_s
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        route = None
+        if scope["type"] == "http" and scope.get("method") == "POST":
+            route = next((r for r in self.guarded if r.matches(scope)[0] == Match.FULL), None)
+        if route is None:
+            await self.app(scope, receive, send)
+            return
+        key = client_address(scope)
+        if not self.limiter.try_enter(key):
+            scope["route"] = route  # the metrics label
+            self.on_refused()
+            if self.refusal_delay_s:  # the tarpit: a client retrying at once waits here, for free
+                await asyncio.sleep(self.refusal_delay_s)
+            answer = problem_for_path(
+                scope["path"],
+                429,
+                "too-many-requests",
+                f"this client ({key}) already has {self.limiter.in_flight(key)} requests in flight, the "
+                "most max_client_requests allows; wait for an answer or try again later",
+                headers={"Retry-After": str(self.retry_after_s)},
+            )
+            await answer(scope, receive, send)
+            return
+        try:
+            await self.app(scope, receive, send)
+        finally:
+            self.limiter.leave(key)
+
+
+def client_address(scope: Scope) -> str:
+    """Who a request counts against: its peer address (X-Forwarded-For's, from a trusted proxy)."""
+    client = scope.get("client")
+    return str(client[0]) if client else "unknown"
 
 
 class ClientLimiter:
@@ -214,16 +272,21 @@ async def decode_request(
     pool: PriorityPool,
     receive: Receive,
     on_done: Callable[[], None],
+    weight: int = 1,
 ) -> np.ndarray:
-    """Decode and prepare a request's checked items in ``pool`` (priority: the request's pixels):
-    float32 (N, 3, S, S) in request order. ``on_done`` runs on the event loop once no job of this
-    request is queued or running any more (however it ended).
+    """Decode and prepare a request's checked items in ``pool`` (priority: the request's pixels times
+    ``weight``): float32 (N, 3, S, S) in request order. ``on_done`` runs on the event loop once no job
+    of this request is queued or running any more (however it ended).
+
+    The service passes as ``weight`` the requests its client has in flight, so a client's k-th
+    concurrent request decodes after other clients' first ones, and a client keeping many requests
+    in flight reaches the heavy lane (all threads but one) like a client sending large images.
 
     Raises ``ProblemError`` naming every bad item, ``ClientDisconnectedError`` if the client leaves
     first (the request's queued jobs are cancelled).
     """
     loop = asyncio.get_running_loop()
-    cost = float(sum(o.pixels for o in opened if o is not None))
+    cost = float(sum(o.pixels for o in opened if o is not None)) * max(1, weight)
     try:
         jobs = {i: pool.submit(cost, prepare_opened, o, spec) for i, o in enumerate(opened) if o is not None}
     except PoolClosedError:

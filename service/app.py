@@ -22,10 +22,11 @@ import numpy as np
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 from fastapi_offline import FastAPIOffline
+from starlette.routing import BaseRoute
 
 from lsp.preprocess import prepare_crop
 from lsp.runtime import SizePrior
-from service.admission import ByteBudget, ClientLimiter, DecodeGate, PriorityPool
+from service.admission import ByteBudget, ClientLimiter, ClientLimitMiddleware, DecodeGate, PriorityPool
 from service.batcher import DynamicBatcher
 from service.decoding import DecodeLimits, limit_png_text
 from service.errors import CutoffMiddleware, install_handlers
@@ -158,6 +159,10 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
     return schema
 
 
+# The routes that do work for a client (and count against its max_client_requests).
+LIMITED_ROUTES = frozenset({"predict_dims", "predict_dims_v1", "v2_infer", "v2_infer_version"})
+
+
 def create_app(settings: Settings, predictor: Predictor | None = None, warmed: bool = False) -> FastAPI:
     """Build the LSP service.
 
@@ -201,9 +206,28 @@ def create_app(settings: Settings, predictor: Predictor | None = None, warmed: b
     app.state.drain_deadline = None
     app.state.metrics = ServiceMetrics()
     install_handlers(app)
+    guarded: list[BaseRoute] = []  # filled below, once the routers are in
+    app.add_middleware(
+        ClientLimitMiddleware,
+        limiter=app.state.client_limiter,
+        guarded=guarded,
+        on_refused=app.state.metrics.client_limited.inc,
+        retry_after_s=settings.retry_after_s,
+        refusal_delay_s=settings.refusal_delay_s,
+    )
     app.add_middleware(CutoffMiddleware, retry_after_s=settings.retry_after_s)
     app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
     for r in (predict.router, health.router, model.router, metrics.router, v2.router):
         app.include_router(r)
+    # From the routers themselves (included without a prefix: the same paths), since FastAPI may
+    # wrap included routers in app.routes.
+    guarded.extend(
+        r
+        for router in (predict.router, v2.router)
+        for r in router.routes
+        if getattr(r, "name", "") in LIMITED_ROUTES
+    )
+    if len(guarded) != len(LIMITED_ROUTES):
+        raise RuntimeError(f"client-limited routes missing: {sorted(LIMITED_ROUTES)} vs {guarded}")
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
     return app

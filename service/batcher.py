@@ -33,6 +33,9 @@ from service.metrics import ServiceMetrics
 log = logging.getLogger("service.batcher")
 
 
+SHUTTING_DOWN = "the service is shutting down"
+
+
 class QueueFullError(Exception):
     """The batcher's queue cannot take the crops now (or it is shutting down)."""
 
@@ -101,10 +104,23 @@ class DynamicBatcher:
         """The network's measured speed (moving average over batches); None before the first batch."""
         return self._crops_per_s
 
-    def expected_wait_s(self, n: int) -> float | None:
-        """Seconds ``n`` more crops would wait behind the queue (None while the speed is unknown)."""
+    def expected_wait_s(self, n: int, client: str | None = None) -> float | None:
+        """Seconds ``n`` more crops would wait behind the queue (None while the speed is unknown).
+
+        With ``client``, under the round-robin service: every other client's queued crops count up
+        to this client's own queued crops plus ``n`` (beyond that the new crops are served first),
+        so a client with little queued waits little behind a client with much.
+        """
         rate = self._crops_per_s
-        return None if rate is None or rate <= 0 else (self._pending + n) / rate
+        if rate is None or rate <= 0:
+            return None
+        if client is None:
+            return (self._pending + n) / rate
+        per_client: dict[str, int] = {}
+        for job in self._jobs:
+            per_client[job.client] = per_client.get(job.client, 0) + job.n
+        own = per_client.pop(client, 0) + n
+        return (own + sum(min(q, own) for q in per_client.values())) / rate
 
     @property
     def running(self) -> bool:
@@ -114,19 +130,22 @@ class DynamicBatcher:
         if self._worker is None:
             self._worker = asyncio.get_running_loop().create_task(self._loop(), name="lsp-batcher")
 
-    def refusal(self, n: int) -> str | None:
-        """Why ``n`` more crops would be refused now (None: they would be queued). With ``n = 1`` it
-        is the check a request can be given at the door, before its body is read or decoded."""
+    def refusal(self, n: int, client: str = "") -> str | None:
+        """Why ``n`` more crops of ``client`` would be refused now (None: they would be queued).
+        With ``n = 1`` it is the check a request can be given at the door, before its body is read or
+        decoded. The wait is ``client``'s own under the round-robin service (``expected_wait_s``)."""
         if self._closing or not self.running:
-            return "the service is shutting down"
+            return SHUTTING_DOWN
         if self._pending + n > self.queue_size:
             return f"{self._pending} crops queued; {n} more exceed the queue size {self.queue_size}"
-        wait = self.expected_wait_s(n)
         limit = self.max_queue_delay_s
-        if limit is not None and self._pending and wait is not None and wait > limit:
+        if limit is None or not self._pending:
+            return None
+        wait = self.expected_wait_s(n, client)
+        if wait is not None and wait > limit:
             return (
-                f"{self._pending} crops queued: about {wait:.1f} s of work, more than the "
-                f"{limit:g} s a request may wait"
+                f"{self._pending} crops queued: this request would wait about {wait:.1f} s, more than "
+                f"the {limit:g} s a request may wait"
             )
         return None
 
@@ -138,7 +157,7 @@ class DynamicBatcher:
         n = int(batch.shape[0])
         if n == 0 and not self._closing and self.running:
             raise ValueError("submit needs at least one crop")
-        reason = self.refusal(n)
+        reason = self.refusal(n, client)
         if reason is not None:
             raise QueueFullError(reason)
         job = _Job(batch, asyncio.get_running_loop().create_future(), client)

@@ -88,6 +88,30 @@ def v2_error_text(detail: str, errors: list[dict[str, Any]] | None = None) -> st
     return " ".join(text.split())
 
 
+def problem_for_path(
+    path: str,
+    status: int,
+    kind: str,
+    detail: str,
+    errors: list[dict[str, Any]] | None = None,
+    headers: dict[str, str] | None = None,
+) -> JSONResponse:
+    """The error answer for a request to ``path``: problem+json, or the Open Inference Protocol's
+    ``{"error": ...}`` on the ``/v2`` routes."""
+    if is_v2_path(path):
+        return JSONResponse({"error": v2_error_text(detail, errors)}, status_code=status, headers=headers)
+    body: dict[str, Any] = {
+        "type": PROBLEM_BASE + kind,
+        "title": HTTPStatus(status).phrase,
+        "status": status,
+        "detail": detail,
+        "instance": path,
+    }
+    if errors:
+        body["errors"] = errors
+    return JSONResponse(body, status_code=status, media_type=PROBLEM_JSON, headers=headers)
+
+
 def problem_response(
     request: Request,
     status: int,
@@ -96,18 +120,7 @@ def problem_response(
     errors: list[dict[str, Any]] | None = None,
     headers: dict[str, str] | None = None,
 ) -> JSONResponse:
-    if is_v2_path(request.url.path):
-        return JSONResponse({"error": v2_error_text(detail, errors)}, status_code=status, headers=headers)
-    body: dict[str, Any] = {
-        "type": PROBLEM_BASE + kind,
-        "title": HTTPStatus(status).phrase,
-        "status": status,
-        "detail": detail,
-        "instance": request.url.path,
-    }
-    if errors:
-        body["errors"] = errors
-    return JSONResponse(body, status_code=status, media_type=PROBLEM_JSON, headers=headers)
+    return problem_for_path(request.url.path, status, kind, detail, errors, headers)
 
 
 def install_handlers(app: FastAPI) -> None:

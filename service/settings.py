@@ -58,6 +58,13 @@ class Settings(BaseModel):
         description="most requests one client address has in flight at once; beyond: 429 + Retry-After "
         "(0: no limit)",
     )
+    refusal_delay_s: float = Field(
+        0.5,
+        ge=0,
+        le=5,
+        description="hold a 429 or an overload 503 this long before answering (a tarpit: a client "
+        "that retries at once cannot flood the event loop; other requests go on meanwhile)",
+    )
     forwarded_allow_ips: str = Field(
         "127.0.0.1",
         description="addresses whose X-Forwarded-For names the client (uvicorn's; '*': any; a proxy "

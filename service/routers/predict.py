@@ -21,10 +21,11 @@ from service.admission import (
     ClientLimiter,
     DecodeGate,
     PoolClosedError,
+    client_address,
     decode_request,
     until_disconnect,
 )
-from service.batcher import DynamicBatcher, QueueFullError
+from service.batcher import SHUTTING_DOWN, DynamicBatcher, QueueFullError
 from service.decoding import DecodeLimits, RawItem, open_all
 from service.dependencies import get_batcher, get_metrics, get_predictor, get_settings, require_token
 from service.errors import ProblemError
@@ -113,32 +114,11 @@ def refusals_counted(metrics: ServiceMetrics, settings: Settings) -> Iterator[No
 
 
 def client_key(request: Request) -> str:
-    """Who a request counts against: its peer address (X-Forwarded-For's from a trusted proxy)."""
-    return request.client.host if request.client is not None else "unknown"
+    """Who a request counts against (``ClientLimitMiddleware`` holds its slot while it runs)."""
+    return client_address(request.scope)
 
 
-@contextmanager
-def client_slot(request: Request, settings: Settings, metrics: ServiceMetrics) -> Iterator[str]:
-    """Hold one of the client's ``max_client_requests`` slots while the request is served (else 429,
-    before its body is read); yields the client's key, under which the batcher queues its crops."""
-    limiter: ClientLimiter = request.app.state.client_limiter
-    key = client_key(request)
-    if not limiter.try_enter(key):
-        metrics.client_limited.inc()
-        raise ProblemError(
-            429,
-            "too-many-requests",
-            f"this client ({key}) already has {limiter.in_flight(key)} requests in flight, the most "
-            "max_client_requests allows; wait for an answer or try again later",
-            headers={"Retry-After": str(settings.retry_after_s)},
-        )
-    try:
-        yield key
-    finally:
-        limiter.leave(key)
-
-
-def refuse_at_the_door(
+async def refuse_at_the_door(
     request: Request,
     settings: Settings,
     batcher: DynamicBatcher,
@@ -149,15 +129,18 @@ def refuse_at_the_door(
     """503 before the body is read when the decode gate is full (``check_decode_gate``: a request
     that is sure to need decoding) or even one more crop would wait longer than
     ``max_queue_delay_s`` for the network: under overload a refusal costs next to nothing instead of
-    a parse and a decode whose result the batcher would refuse anyway."""
+    a parse and a decode whose result the batcher would refuse anyway. The answer is held
+    ``refusal_delay_s`` first, as a 429's is, unless the service is shutting down."""
     gate: DecodeGate = request.app.state.decode_gate
     reason = (
         f"{gate.admitted} requests are decoding or waiting to; try again later"
         if check_decode_gate and gate.full
-        else batcher.refusal(1)
+        else batcher.refusal(1, client_key(request))
     )
     if reason is not None:
         metrics.queue_full.inc()
+        if settings.refusal_delay_s and reason != SHUTTING_DOWN:  # the tarpit (see Settings)
+            await asyncio.sleep(settings.refusal_delay_s)
         raise busy(settings, reason)
 
 
@@ -165,7 +148,8 @@ async def decode_items(
     request: Request, items: list[RawItem], predictor: Predictor
 ) -> tuple[np.ndarray, list[str]]:
     """If the decode gate admits the request (else 503): headers checked in a worker thread
-    (413/415/422 without decoding a pixel), then the pixels decoded in the app's pool. The gate slot
+    (413/415/422 without decoding a pixel), then the pixels decoded in the app's pool (weighted by the
+    requests the client has in flight: ``decode_request``). The gate slot
     is taken before the headers are opened, so at most ``decode_queue`` requests open or decode at
     once, and freed once the pool holds no job of this request any more."""
     settings: Settings = request.app.state.settings
@@ -177,8 +161,15 @@ async def decode_items(
     try:
         opened, errors = await asyncio.to_thread(open_all, items, limits)
         handed_over = True
+        limiter: ClientLimiter = request.app.state.client_limiter
         batch = await decode_request(
-            opened, errors, predictor.spec, request.app.state.decoder, request.receive, gate.release
+            opened,
+            errors,
+            predictor.spec,
+            request.app.state.decoder,
+            request.receive,
+            gate.release,
+            weight=limiter.in_flight(client_key(request)),
         )
         return batch, [o.mask_source for o in opened if o is not None]
     except PoolClosedError:
@@ -196,12 +187,11 @@ async def predict_dims(
     metrics: ServiceMetrics = Depends(get_metrics),
 ) -> Response:
     """Dimensions (height, width, length, metres) of each car crop, in request order."""
-    with client_slot(request, settings, metrics) as client:
-        refuse_at_the_door(request, settings, batcher, metrics)
-        try:
-            return await _answer(request, settings, predictor, batcher, metrics, client)
-        finally:  # the body's bytes leave memory with the request
-            request.app.state.body_budget.give(getattr(request.state, "body_bytes", 0))
+    await refuse_at_the_door(request, settings, batcher, metrics)
+    try:
+        return await _answer(request, settings, predictor, batcher, metrics, client_key(request))
+    finally:  # the body's bytes leave memory with the request
+        request.app.state.body_budget.give(getattr(request.state, "body_bytes", 0))
 
 
 async def _answer(

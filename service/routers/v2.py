@@ -51,7 +51,7 @@ from service.errors import ProblemError
 from service.metrics import ServiceMetrics
 from service.parsing import JSON_IN_THREAD_BYTES, read_body
 from service.predictor import Predictor
-from service.routers.predict import client_slot, decode_items, refusals_counted, refuse_at_the_door
+from service.routers.predict import client_key, decode_items, refusals_counted, refuse_at_the_door
 from service.settings import Settings
 from service.v2_schemas import (
     V2Error,
@@ -400,24 +400,23 @@ async def _infer(
     metrics: ServiceMetrics,
 ) -> Response:
     predictor = check_model(request, name, version)
-    with client_slot(request, settings, metrics) as client:
-        # FP32 crops need no decoding: the decode gate is checked once the request's inputs are known.
-        refuse_at_the_door(request, settings, batcher, metrics, check_decode_gate=False)
-        try:
-            with refusals_counted(metrics, settings):
-                body = await read_body(
-                    request, max_body_bytes(settings, predictor.spec.input_size), settings.body_timeout_s
-                )
-                req, parts = await _parse(body, request.headers.get(HEADER_LENGTH))
-                del body
-                _binary_output(req)  # refuse an unknown output before any work
-                batch = await _batch(request, req, parts, predictor)
-                dims_m = await until_disconnect(request.receive, batcher.submit(batch, client))
-        except ClientDisconnectedError:
-            metrics.disconnected.inc()
-            return Response(status_code=499)
-        finally:
-            request.app.state.body_budget.give(getattr(request.state, "body_bytes", 0))
+    # FP32 crops need no decoding: the decode gate is checked once the request's inputs are known.
+    await refuse_at_the_door(request, settings, batcher, metrics, check_decode_gate=False)
+    try:
+        with refusals_counted(metrics, settings):
+            body = await read_body(
+                request, max_body_bytes(settings, predictor.spec.input_size), settings.body_timeout_s
+            )
+            req, parts = await _parse(body, request.headers.get(HEADER_LENGTH))
+            del body
+            _binary_output(req)  # refuse an unknown output before any work
+            batch = await _batch(request, req, parts, predictor)
+            dims_m = await until_disconnect(request.receive, batcher.submit(batch, client_key(request)))
+    except ClientDisconnectedError:
+        metrics.disconnected.inc()
+        return Response(status_code=499)
+    finally:
+        request.app.state.body_budget.give(getattr(request.state, "body_bytes", 0))
     metrics.items.inc(batch.shape[0])
     return _response(req, name, predictor, dims_m)
 

@@ -137,3 +137,36 @@ def test_a_job_too_large_for_the_batch_waits_without_reordering_its_client() -> 
     asyncio.run(main())
     assert calls[0] == [0, 1, 2, 30]
     assert calls[1] == [10, 11, 12, 20]
+
+
+def test_the_delay_bound_is_each_clients_own_wait_under_round_robin() -> None:
+    """Behind a greedy client's queue a polite client is admitted: it would be served next."""
+    import threading
+
+    hold = threading.Event()
+
+    def network(batch: np.ndarray) -> np.ndarray:
+        hold.wait(10)
+        time.sleep(0.02 * batch.shape[0])  # 50 crops/s
+        return batch.reshape(batch.shape[0], -1)[:, :3].copy()
+
+    async def main() -> tuple[str | None, str | None, float | None]:
+        b = DynamicBatcher(network, max_batch=4, max_wait_s=0.0, queue_size=512, max_queue_delay_s=0.13)
+        b.start()
+        hold.set()
+        await b.submit(_crops(4, 0), "greedy")  # the speed is known
+        hold.clear()  # the next batch blocks: what follows stays queued
+        running = asyncio.ensure_future(b.submit(_crops(4, 0), "greedy"))
+        await asyncio.sleep(0.05)
+        queued = [asyncio.ensure_future(b.submit(_crops(1, i), "greedy")) for i in range(6)]
+        await asyncio.sleep(0.05)
+        reasons = (b.refusal(1, "greedy"), b.refusal(1, "polite"), b.expected_wait_s(1))
+        hold.set()
+        await asyncio.gather(running, *queued)
+        await b.stop()
+        return reasons
+
+    greedy, polite, anyone = asyncio.run(main())
+    assert greedy is not None and "would wait about 0.1 s" in greedy  # 6 + 1 crops at 50 crops/s
+    assert polite is None  # 1 + min(6, 1) crops: 0.04 s
+    assert anyone is not None and 0.12 < anyone < 0.16  # without a client: the whole queue, 7 crops

@@ -266,10 +266,10 @@ def test_a_request_that_would_wait_too_long_is_refused_before_its_body(serve, ex
 
 
 def test_one_client_cannot_hold_every_slot(serve, exported, prior) -> None:
-    """Beyond max_client_requests in flight a client gets 429 + Retry-After at once; another client
-    address is still served, and a refused or failed request gives its slot back."""
+    """Beyond max_client_requests in flight a client gets 429 + Retry-After after refusal_delay_s;
+    another client address is still served, and a refused or failed request gives its slot back."""
     live = serve(
-        settings(exported, max_client_requests=2, retry_after_s=2, max_queue_delay_s=30),
+        settings(exported, max_client_requests=2, retry_after_s=2, max_queue_delay_s=30, refusal_delay_s=0.3),
         SlowPrior(prior, 0.6),
     )
     url, body = live.url + "/predict_dims", json_body(rgba_png())
@@ -288,13 +288,23 @@ def test_one_client_cannot_hold_every_slot(serve, exported, prior) -> None:
     refused_s = time.perf_counter() - t0
     problem = assert_problem(third, 429)
     assert third.headers["retry-after"] == "2" and "max_client_requests" in problem["detail"]
-    assert refused_s < 0.5, refused_s
+    assert 0.3 <= refused_s < 0.8, refused_s  # held refusal_delay_s (the tarpit), then answered
     with httpx.Client(transport=httpx.HTTPTransport(local_address="127.0.0.2"), timeout=30) as other:
         assert other.post(url, json=body).status_code == 200  # another address: served
     for t in threads:
         t.join(30)
     assert answers == [200, 200]
-    assert metric(httpx.get(live.url + "/metrics").text, "lsp_client_limited_total") == 1
+    scrape = httpx.get(live.url + "/metrics").text
+    assert metric(scrape, "lsp_client_limited_total") == 1
+    assert metric(scrape, "lsp_http_requests_total", route="/predict_dims", status="429") == 1
+    # The Open Inference Protocol route is limited too, and answers in its own error format.
+    t = threading.Thread(target=lambda: httpx.post(url, json=body, timeout=30))
+    t2 = threading.Thread(target=lambda: httpx.post(url, json=body, timeout=30))
+    t.start(), t2.start()
+    time.sleep(0.3)
+    v2 = httpx.post(live.url + "/v2/models/lsp/infer", json={"inputs": []}, timeout=30)
+    t.join(30), t2.join(30)
+    assert v2.status_code == 429 and "max_client_requests" in v2.json()["error"]
 
 
 def test_a_flood_from_one_address_is_refused_429_while_another_is_served(serve, exported, prior) -> None:
@@ -341,6 +351,38 @@ def small_beside_two_large(url: str, big: dict, settle_s: float) -> dict[str, fl
     for t in threads:
         t.join(30)
     return times
+
+
+def test_decode_priority_counts_the_clients_requests_in_flight() -> None:
+    """A client's k-th concurrent request costs k times its pixels in the decode pool's order."""
+    import asyncio
+    import concurrent.futures
+
+    from service.admission import decode_request
+    from service.decoding import open_all
+
+    class RecordingPool:
+        def __init__(self) -> None:
+            self.priorities: list[float] = []
+
+        def submit(self, priority: float, fn, *args):
+            self.priorities.append(priority)
+            future: concurrent.futures.Future = concurrent.futures.Future()
+            future.set_result(fn(*args))
+            return future
+
+    async def never() -> dict:
+        await asyncio.sleep(3600)
+        return {"type": "http.disconnect"}
+
+    items = [RawItem(rgba_png(40, 60), None, "a"), RawItem(rgba_png(40, 60), None, "b")]
+    opened, errors = open_all(items, DecodeLimits(max_pixels=10**6, max_request_pixels=10**7))
+    pool = RecordingPool()
+    spec = CropSpec(input_size=32)
+    for weight in (1, 3):
+        out = asyncio.run(decode_request(opened, errors, spec, pool, never, lambda: None, weight=weight))
+        assert out.shape == (2, 3, 32, 32)
+    assert pool.priorities == [4800.0, 4800.0, 14400.0, 14400.0]  # 2 x 40 x 60 pixels, x1 then x3
 
 
 def test_priority_pool_keeps_a_thread_free_of_heavy_jobs() -> None:
