@@ -28,6 +28,7 @@ from benchmarks.common import LspService, machine_description, md_table, write_r
 from benchmarks.http_load import rss_mb, run_load
 from benchmarks.lsp_speed import DEFAULT_KITTI, REPO, benchmark_crops, prepare_models
 from lsp.cli import HelpFormatter, configure_logging
+from lsp.quantize import SERVICE_MAX_BATCH
 
 log = logging.getLogger("benchmarks.load_test")
 
@@ -68,7 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--warmup-requests", type=int, default=200, help="requests before the first RSS sample")
     p.add_argument("--concurrency", type=int, default=32, help="concurrent clients")
     p.add_argument("--crops-per-request", type=int, default=1, help="crops per request")
-    p.add_argument("--max-batch", type=int, default=8, help="service --max-batch")
+    p.add_argument("--max-batch", type=int, default=SERVICE_MAX_BATCH, help="service --max-batch")
     p.add_argument("--max-wait-ms", type=float, default=5.0, help="service --max-wait-ms")
     p.add_argument("--rss-tolerance-mb", type=float, default=20.0, help="allowed RSS growth, MiB")
     p.add_argument("--out", type=Path, default=REPO / "reports" / "load_test", help="report path stem")

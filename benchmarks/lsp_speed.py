@@ -37,6 +37,7 @@ from lsp.cli import HelpFormatter, configure_logging
 from lsp.export import crops_from_kitti_frame, export_onnx, random_masked_crops
 from lsp.model import create_model, load_checkpoint
 from lsp.preprocess import Crop, prepare_batch
+from lsp.quantize import SERVICE_MAX_BATCH
 from lsp.runtime import SizePrior
 
 log = logging.getLogger("benchmarks.lsp_speed")
@@ -261,14 +262,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--checkpoint", type=Path, default=None, help="lsp-train checkpoint (default: random init)"
     )
     p.add_argument("--kitti", type=Path, default=DEFAULT_KITTI, help="KITTI object root for real crops")
-    p.add_argument("--batches", type=int, nargs="+", default=[1, 8, 32], help="batch sizes")
+    p.add_argument("--batches", type=int, nargs="+", default=[1, 2, 8, 32], help="batch sizes")
     p.add_argument("--threads", type=int, default=2, help="torch / ONNX Runtime threads in-process")
     p.add_argument("--seconds", type=float, default=3.0, help="minimum timing per engine and batch")
     p.add_argument("--clients", type=int, default=16, help="concurrent HTTP clients")
     p.add_argument("--crops-per-request", type=int, default=8, help="crops per request")
     p.add_argument("--service-seconds", type=float, default=20.0, help="measured service load duration")
     p.add_argument("--warmup-seconds", type=float, default=3.0, help="service load before measuring")
-    p.add_argument("--max-batch", type=int, default=8, help="service --max-batch")
+    p.add_argument("--max-batch", type=int, default=SERVICE_MAX_BATCH, help="service --max-batch")
     p.add_argument("--max-wait-ms", type=float, default=5.0, help="service --max-wait-ms")
     p.add_argument("--service-threads", type=int, default=None, help="service --threads (default: cores)")
     p.add_argument("--out", type=Path, default=REPO / "reports" / "lsp_speed", help="report path stem")

@@ -38,7 +38,9 @@ from lsp.runtime import INPUT_NAME
 log = logging.getLogger("lsp.quantize")
 
 #: The service's default batch (``service.settings.Settings.max_batch``; a test keeps them equal).
-SERVICE_MAX_BATCH = 8  # the service default max_batch: faster than 32 on 2 cores (reports/lsp_speed.md)
+# The service default max_batch: on 2 cores ONNX Runtime is no faster at 8 or 32 than at 2, and a small
+# batch keeps a client's wait behind others' crops short (README, "Serving").
+SERVICE_MAX_BATCH = 2
 #: The int8 gate: largest height change against fp32 accepted, metres.
 DEFAULT_INT8_TOLERANCE_M = 0.005
 DEFAULT_CALIBRATION_SYNTHETIC = 32

@@ -11,7 +11,8 @@ depend on how many requests another one keeps queued.
 
 ``DecodeGate`` counts the requests inside the decode pool (running or waiting for a thread). A request
 that finds it full is answered 503 at once, before its images are decoded, so overload costs the
-server a parse of the body, not a decode.
+server a parse of the body, not a decode; a client with nothing admitted still finds a reserve of
+as many slots again, so clients that fill the gate do not lock the others out.
 
 ``PriorityPool`` runs decode work cheapest request first: every item of a request is one job whose
 priority is the request's pixel count (from its headers), so a client sending one small crop is not
@@ -148,26 +149,42 @@ class ClientLimiter:
 
 
 class DecodeGate:
-    """At most ``capacity`` requests admitted to decoding at once (event-loop thread only)."""
+    """At most ``capacity`` requests admitted to decoding at once (event-loop thread only), plus a
+    reserve of as many again for clients that have none admitted: when the gate is full of one
+    client's (or a few clients') requests, another client's first request still gets in, so the
+    gate cannot be used to lock the other clients out. Memory stays bounded by ``2 x capacity``."""
 
     def __init__(self, capacity: int) -> None:
         if capacity < 1:
             raise ValueError(f"capacity must be >= 1, got {capacity}")
         self.capacity = capacity
         self.admitted = 0
+        self._per_client: dict[str, int] = {}
 
     @property
     def full(self) -> bool:
         return self.admitted >= self.capacity
 
-    def try_acquire(self) -> bool:
-        if self.full:
+    def admits(self, client: str = "") -> bool:
+        """Whether ``try_acquire(client)`` would succeed now."""
+        if self.admitted < self.capacity:
+            return True
+        return self._per_client.get(client, 0) == 0 and self.admitted < 2 * self.capacity
+
+    def try_acquire(self, client: str = "") -> bool:
+        if not self.admits(client):
             return False
         self.admitted += 1
+        self._per_client[client] = self._per_client.get(client, 0) + 1
         return True
 
-    def release(self) -> None:
+    def release(self, client: str = "") -> None:
         self.admitted = max(0, self.admitted - 1)
+        n = self._per_client.get(client, 0) - 1
+        if n > 0:
+            self._per_client[client] = n
+        else:
+            self._per_client.pop(client, None)
 
 
 class ByteBudget:

@@ -1,6 +1,6 @@
 """``lsp-serve``: run the LSP service under uvicorn.
 
-    lsp-serve --model models/lsp.onnx --port 8000 --threads 2 --max-batch 8 --max-wait-ms 5
+    lsp-serve --model models/lsp.onnx --port 8000 --threads 2 --max-batch 2 --max-wait-ms 5
 
 Every flag falls back to its ``LSP_*`` environment variable (``LSP_MODEL_PATH``, ``LSP_PORT``,
 ``LSP_TOKEN``, ...), then to the default shown by ``--help``. The token is best passed by environment.

@@ -43,7 +43,7 @@ class Settings(BaseModel):
     spin_wait: bool = Field(
         False, description="let idle ONNX Runtime threads spin (they compete with decoding)"
     )
-    max_batch: int = Field(8, ge=1, description="most crops in one ONNX Runtime run")
+    max_batch: int = Field(2, ge=1, description="most crops in one ONNX Runtime run")
     max_wait_ms: float = Field(5.0, ge=0, description="longest a crop waits for others to fill a batch")
     queue_size: int = Field(512, ge=1, description="most crops waiting for the network; beyond: 503")
     max_queue_delay_s: float = Field(

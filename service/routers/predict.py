@@ -9,6 +9,7 @@ batcher's thread, and the event loop only moves bytes.
 from __future__ import annotations
 
 import asyncio
+import functools
 from collections.abc import Iterator
 from contextlib import contextmanager
 
@@ -134,7 +135,7 @@ async def refuse_at_the_door(
     gate: DecodeGate = request.app.state.decode_gate
     reason = (
         f"{gate.admitted} requests are decoding or waiting to; try again later"
-        if check_decode_gate and gate.full
+        if check_decode_gate and not gate.admits(client_key(request))
         else batcher.refusal(1, client_key(request))
     )
     if reason is not None:
@@ -155,8 +156,10 @@ async def decode_items(
     settings: Settings = request.app.state.settings
     limits: DecodeLimits = request.app.state.decode_limits
     gate: DecodeGate = request.app.state.decode_gate
-    if not gate.try_acquire():
+    client = client_key(request)
+    if not gate.try_acquire(client):
         raise busy(settings, f"{gate.admitted} requests are decoding or waiting to; try again later")
+    release = functools.partial(gate.release, client)
     handed_over = False  # after this, decode_request frees the slot (once its jobs are done)
     try:
         opened, errors = await asyncio.to_thread(open_all, items, limits)
@@ -168,15 +171,15 @@ async def decode_items(
             predictor.spec,
             request.app.state.decoder,
             request.receive,
-            gate.release,
-            weight=limiter.in_flight(client_key(request)),
+            release,
+            weight=limiter.in_flight(client),
         )
         return batch, [o.mask_source for o in opened if o is not None]
     except PoolClosedError:
         raise busy(settings, "the service is shutting down") from None
     finally:
         if not handed_over:
-            gate.release()
+            release()
 
 
 async def predict_dims(

@@ -353,6 +353,20 @@ def small_beside_two_large(url: str, big: dict, settle_s: float) -> dict[str, fl
     return times
 
 
+def test_decode_gate_keeps_a_reserve_for_clients_with_nothing_admitted() -> None:
+    from service.admission import DecodeGate
+
+    gate = DecodeGate(2)
+    assert gate.try_acquire("a") and gate.try_acquire("a") and gate.full
+    assert not gate.admits("a") and not gate.try_acquire("a")  # full, and a has requests in
+    assert gate.try_acquire("b") and not gate.try_acquire("b")  # b's first request: the reserve
+    assert gate.try_acquire("c") and not gate.try_acquire("d")  # the reserve is capacity deep
+    gate.release("a")
+    gate.release("a")
+    assert gate.admitted == 2 and not gate.try_acquire("b")  # b and c: full, b has one in
+    assert gate.try_acquire("a")  # a has none in any more
+
+
 def test_decode_priority_counts_the_clients_requests_in_flight() -> None:
     """A client's k-th concurrent request costs k times its pixels in the decode pool's order."""
     import asyncio
