@@ -92,7 +92,10 @@ def scale_invariant_loss(pred: Tensor, gt: Tensor, anchor: float = 0.01) -> Tens
     d = torch.where(valid, log_pred - torch.log(gt.clamp_min(1e-3)), torch.zeros_like(log_pred))
     n = valid.flatten(1).sum(1).clamp_min(1).to(pred.dtype)
     mean_d = d.flatten(1).sum(1) / n
-    var_d = (d.flatten(1) ** 2).sum(1) / n - mean_d**2
+    # Two passes, not E[d^2] - E[d]^2: a unit far from metres shifts d by log(c), and the one-pass form
+    # then loses the variance to cancellation in fp32.
+    centred = torch.where(valid, d - mean_d.view(-1, 1, 1, 1), torch.zeros_like(d))
+    var_d = (centred.flatten(1) ** 2).sum(1) / n
     mean_log = torch.where(valid, log_pred, torch.zeros_like(log_pred)).flatten(1).sum(1) / n
     loss = torch.sqrt(var_d.clamp_min(0) + 1e-8) + anchor * mean_log**2
     return loss[valid.flatten(1).any(1)].mean()
