@@ -112,24 +112,13 @@ def problem_for_path(
     return JSONResponse(body, status_code=status, media_type=PROBLEM_JSON, headers=headers)
 
 
-def problem_response(
-    request: Request,
-    status: int,
-    kind: str,
-    detail: str,
-    errors: list[dict[str, Any]] | None = None,
-    headers: dict[str, str] | None = None,
-) -> JSONResponse:
-    return problem_for_path(request.url.path, status, kind, detail, errors, headers)
-
-
 def install_handlers(app: FastAPI) -> None:
     """Map every exception to problem+json; only a fault of the service itself is a 500."""
 
     @app.exception_handler(ProblemError)
     async def _problem(request: Request, exc: ProblemError) -> JSONResponse:
-        return problem_response(
-            request,
+        return problem_for_path(
+            request.url.path,
             exc.status,
             exc.kind,
             exc.detail,
@@ -140,7 +129,7 @@ def install_handlers(app: FastAPI) -> None:
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         kind = HTTPStatus(exc.status_code).phrase.lower().replace(" ", "-")
-        return problem_response(request, exc.status_code, kind, str(exc.detail), headers=exc.headers)
+        return problem_for_path(request.url.path, exc.status_code, kind, str(exc.detail), headers=exc.headers)
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -152,14 +141,14 @@ def install_handlers(app: FastAPI) -> None:
             }
             for e in exc.errors()
         ]
-        return problem_response(
-            request, 422, "invalid-request", "the request does not match the schema", errors
+        return problem_for_path(
+            request.url.path, 422, "invalid-request", "the request does not match the schema", errors
         )
 
     @app.exception_handler(Exception)
     async def _internal(request: Request, exc: Exception) -> JSONResponse:
         log.exception("internal error on %s", request.url.path)
-        return problem_response(request, 500, "internal-error", "internal server error")
+        return problem_for_path(request.url.path, 500, "internal-error", "internal server error")
 
 
 class CutoffMiddleware:
