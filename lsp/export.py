@@ -296,7 +296,12 @@ def quantize_int8(
         chosen = next(v for v in variants if v.name == report.chosen)
         _write_metadata(
             paths[chosen.name],
-            {**metadata, "quantization": f"int8 {chosen.describe()}", "int8_variant": chosen.name},
+            {
+                **metadata,
+                "quantization": f"int8 {chosen.describe()}",
+                "int8_variant": chosen.name,
+                "int8_needs_vnni": json.dumps(chosen.needs_vnni),
+            },
             "LSP int8",
             check=chosen.saved_optimisation is None,  # ORT's fused operators are not in the ONNX schema
         )

@@ -68,6 +68,12 @@ class Variant:
     saved_optimisation: str | None = None
     skip_depthwise: bool = False
 
+    @property
+    def needs_vnni(self) -> bool:
+        """Whether its integer products overflow on x86 CPUs without VNNI: s8 weights at full range,
+        whose u8 x s8 pairs ONNX Runtime multiplies with AVX2's saturating VPMADDUBSW there."""
+        return self.weight_type == "QInt8" and not self.reduce_range
+
     def describe(self) -> str:
         weights = f"{'7-bit ' if self.reduce_range else ''}{self.weight_type[1:].lower()}"
         text = (

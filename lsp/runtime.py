@@ -17,6 +17,7 @@ The serving stack (``service``) imports this module, so it must stay free of tor
 from __future__ import annotations
 
 import json
+import logging
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -25,6 +26,34 @@ import numpy as np
 import onnxruntime as ort
 
 from lsp.preprocess import Crop, CropSpec, prepare_batch
+
+log = logging.getLogger("lsp.runtime")
+
+# x86 flags of the integer dot-product instructions that do not saturate (ONNX Runtime's int8 docs).
+VNNI_FLAGS = frozenset({"avx512_vnni", "avx_vnni", "amx_int8"})
+
+
+def cpu_flags() -> frozenset[str] | None:
+    """This CPU's flags from /proc/cpuinfo (None where there is none: not Linux)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return None
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            return frozenset(line.split(":", 1)[1].split())
+    return frozenset()
+
+
+def int8_saturates_here(metadata: Mapping[str, str], flags: frozenset[str] | None) -> bool:
+    """Whether an int8 model written by ``lsp-export`` may lose accuracy on a CPU with these flags:
+    its variant needs VNNI (``int8_needs_vnni``) and the CPU is x86 with AVX2 but without VNNI. The
+    export's parity gate held on the CPU that exported; on such a CPU the same model measured 5-6 mm
+    (parity crops) and 18 mm (synthetic) of height change."""
+    if json.loads(metadata.get("int8_needs_vnni", "false")) is not True or not flags:
+        return False
+    return "avx2" in flags and not (flags & VNNI_FLAGS)
+
 
 INPUT_NAME = "crops"
 OUTPUT_NAME = "dims_m"
@@ -123,6 +152,13 @@ class SizePrior:
         self._spec = spec_from_metadata(meta)
         self._dims = tuple(json.loads(meta["dims"]))
         check_graph(self._session, self._spec, self._dims, path)
+        if int8_saturates_here(meta, cpu_flags()):
+            log.warning(
+                "%s: int8 variant %s needs VNNI, which this CPU lacks: its heights may be off by "
+                "several mm; re-export it here (lsp-export --int8 picks a variant that passes) or serve fp32",
+                path,
+                meta.get("int8_variant"),
+            )
         inputs = self._session.get_inputs()
         self._input_name = inputs[0].name
 

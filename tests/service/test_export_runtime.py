@@ -55,6 +55,25 @@ def test_export_metadata_and_parity(exported, prior, kitti_crops) -> None:
         prior.predict_prepared(batch[:, :, :32, :32])
 
 
+def test_int8_models_that_need_vnni_are_flagged_on_cpus_without_it(caplog) -> None:
+    from lsp.quantize import Variant
+    from lsp.runtime import int8_saturates_here
+
+    needs = {"int8_needs_vnni": "true"}
+    avx2, vnni = frozenset({"sse2", "avx2"}), frozenset({"avx2", "avx512f", "avx512_vnni"})
+    assert int8_saturates_here(needs, avx2)
+    assert not int8_saturates_here(needs, vnni) and not int8_saturates_here(
+        needs, frozenset({"avx2", "amx_int8"})
+    )
+    assert not int8_saturates_here({"int8_needs_vnni": "false"}, avx2)
+    assert not int8_saturates_here({}, avx2)  # fp32, or an int8 from before the flag
+    assert not int8_saturates_here(needs, None) and not int8_saturates_here(
+        needs, frozenset({"asimd"})
+    )  # not x86
+    assert Variant("a").needs_vnni and not Variant("b", reduce_range=True).needs_vnni
+    assert not Variant("c", weight_type="QUInt8").needs_vnni
+
+
 def test_int8_export(exported, kitti_crops) -> None:
     result = exported["result"]
     assert exported["int8"] == exported["onnx"].with_name("tiny.int8.onnx") and exported["int8"].is_file()
@@ -62,6 +81,8 @@ def test_int8_export(exported, kitti_crops) -> None:
     assert int8.metadata["quantization"].startswith("int8 static")
     assert int8.version == result.metadata["version"]
     assert int8.metadata["int8_variant"] == result.int8_variant == result.int8_report.chosen
+    chosen = next(v for v in DEFAULT_VARIANTS if v.name == result.int8_variant)
+    assert json.loads(int8.metadata["int8_needs_vnni"]) is chosen.needs_vnni
     dims = int8.predict(kitti_crops)
     assert dims.shape == (6, 3) and np.isfinite(dims).all()
     assert result.int8_max_abs_diff_m is not None and result.int8_max_abs_diff_m < 0.05
