@@ -206,7 +206,7 @@ class DynamicBatcher:
         per_client: dict[str, list[_Job]] = {}
         for job in self._jobs:  # arrival order, so clients come out ordered by their oldest job
             per_client.setdefault(job.client, []).append(job)
-        if len(per_client) == 1:
+        if len(per_client) <= 1:  # one client (plain FIFO), or none (its jobs were cancelled)
             return list(self._jobs)
         queues = list(per_client.values())
         return [q[i] for i in range(max(map(len, queues))) for q in queues if i < len(q)]

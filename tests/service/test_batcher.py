@@ -170,3 +170,21 @@ def test_the_delay_bound_is_each_clients_own_wait_under_round_robin() -> None:
     assert greedy is not None and "would wait about 0.1 s" in greedy  # 6 + 1 crops at 50 crops/s
     assert polite is None  # 1 + min(6, 1) crops: 0.04 s
     assert anyone is not None and 0.12 < anyone < 0.16  # without a client: the whole queue, 7 crops
+
+
+def test_a_request_cancelled_while_its_batch_fills_leaves_the_batcher_working() -> None:
+    calls: list[list[float]] = []
+
+    async def main() -> np.ndarray:
+        b = DynamicBatcher(_recording_network(calls), max_batch=4, max_wait_s=0.2, queue_size=64)
+        b.start()
+        alone = asyncio.ensure_future(b.submit(_crops(1, 0), "gone"))
+        await asyncio.sleep(0.05)  # the worker waits for more crops to fill the batch
+        alone.cancel()  # the client went away: its crops leave the queue
+        await asyncio.sleep(0.3)  # the fill deadline passes with nothing queued
+        out = await asyncio.wait_for(b.submit(_crops(1, 7), "next"), 5)
+        await b.stop()
+        return out
+
+    assert float(asyncio.run(main())[0, 0]) == 7
+    assert calls == [[7]]
