@@ -65,7 +65,7 @@ class FaultInjector:
                 body = json.dumps({"type": "about:blank", "title": "injected", "status": status,
                                    "detail": f"injected {status}"}).encode()  # fmt: skip
                 headers = [(b"content-type", b"application/problem+json")]
-                if status == 503:
+                if status in (429, 503):
                     headers.append((b"retry-after", b"0"))
                 while (await receive()).get("more_body"):
                     pass
@@ -147,16 +147,17 @@ def test_service_and_local_model_agree(
     np.testing.assert_allclose(remote.predict(items), local.predict(items), rtol=1e-4, atol=1e-4)
 
 
-def test_retry_after_503(service: tuple[LiveServer, FaultInjector]) -> None:
+@pytest.mark.parametrize("status", [503, 429])  # 429: this client had too many requests in flight
+def test_retry_after_503(service: tuple[LiveServer, FaultInjector], status: int) -> None:
     live, app = service
     items = crops(3, seed=1)
     client = LSPClient(live.url, batch_size=8, backoff_s=0.01)
     _ = client.model_version
-    app.fail_next = [503]
+    app.fail_next = [status]
     before = app.predict_posts
     dims = client.predict(items)
-    assert app.predict_posts - before == 2  # the 503, then the retried request
-    assert client.stats.retries == 1 and client.stats.status_counts.get(503) == 1
+    assert app.predict_posts - before == 2  # the refusal, then the retried request
+    assert client.stats.retries == 1 and client.stats.status_counts.get(status) == 1
     assert np.isfinite(dims).all()
 
 
