@@ -26,6 +26,7 @@ import importlib
 import json
 import logging
 import os
+import statistics
 import tempfile
 import time
 from collections.abc import Callable, Iterator
@@ -168,13 +169,17 @@ def instrument_fumet(timer: SectionTimer) -> Iterator[None]:
 
 
 def fumet_step_cost(
-    world: Path, lsp: str, width: int, height: int, steps: int, batch: int, workdir: Path
+    world: Path, lsp: str, width: int, height: int, steps: int, batch: int, workdir: Path, repeats: int = 2
 ) -> dict:
     """Time FUMET's camera-height/scale work inside real training steps (epoch 2: L_cam active).
 
-    Two epochs of ``steps`` steps each are run with FUMET (an initial H* of 1.5 m so the outlier filter
-    runs; lambda_cam is 0 in epoch 1 by the schedule, so epoch 2 is the representative one), then the
-    same with alpha = beta = 0.
+    Two epochs of ``steps`` steps each are run with FUMET (an initial H* of 1.5 m so L_cam runs;
+    lambda_cam is 0 in epoch 1 by the schedule, so epoch 2 is the representative one), then the same
+    with alpha = beta = 0. The outlier filter's tolerance is opened so that every car is an inlier:
+    L_aux then does its full work whatever the untrained networks predict (an upper bound of the
+    cost; in a real run part of the cars are outliers). The pair runs ``repeats`` times in
+    alternating order (FUMET first, then plain first, ...) so that a drift of the machine's speed
+    does not land on one side; the ratio reported is the median of the per-pair ratios.
     """
     from fumet.config import TrainConfig
     from fumet.train import train
@@ -184,25 +189,42 @@ def fumet_step_cost(
             data_path=str(world), split="synth", out=str(workdir / name), lsp=lsp, width=width, height=height,
             encoder="resnet18", epochs=2, batch_size=batch, max_steps_per_epoch=steps, num_workers=0,
             initial_camera_height="1.5", tau_mid=2, log_every=0, lsp_cache=str(workdir / "lsp_cache"),
-            alpha=0.01 if fumet else 0.0, beta=1.0 if fumet else 0.0,
+            alpha=0.01 if fumet else 0.0, beta=1.0 if fumet else 0.0, outlier_rel_tol=1e6,
+            diagnose_frames=0, tensorboard=False,
         )  # fmt: skip
 
-    timer = SectionTimer()
-    with instrument_fumet(timer):
-        hist = train(config("fumet", True))["history"]
-    base = train(config("plain", False))["history"]
-    ep = hist[-1]
-    section_s = timer.marks[-1] - timer.marks[-2] if len(timer.marks) >= 2 else timer.marks[-1]
-    step_s = ep["step_s_mean"] * ep["steps"]
+    pairs: list[dict[str, float]] = []
+    for r in range(repeats):
+        timer = SectionTimer()
+        pair: dict[str, float] = {}
+        for fumet in (True, False) if r % 2 == 0 else (False, True):
+            name = f"{'fumet' if fumet else 'plain'}_{r}"
+            if fumet:
+                with instrument_fumet(timer):
+                    hist = train(config(name, True))["history"]
+                ep = hist[-1]
+                section_s = timer.marks[-1] - timer.marks[-2] if len(timer.marks) >= 2 else timer.marks[-1]
+                pair.update(
+                    fumet_s=ep["step_s_mean"], steps=ep["steps"], section_s=section_s / ep["steps"],
+                    cars=ep.get("cars"), inliers=ep.get("inliers"),
+                )  # fmt: skip
+            else:
+                pair["plain_s"] = train(config(name, False))["history"][-1]["step_s_mean"]
+        pair["ratio"] = pair["fumet_s"] / pair["plain_s"]
+        pairs.append(pair)
+    fumet_s = statistics.median(p["fumet_s"] for p in pairs)
+    section = statistics.median(p["section_s"] for p in pairs)
     return {
         "resolution": f"{width}x{height}",
         "batch_size": batch,
-        "steps_timed": ep["steps"],
-        "step_s_mean_fumet": ep["step_s_mean"],
-        "step_s_mean_plain": base[-1]["step_s_mean"],
-        "camera_height_and_scale_s_per_step": section_s / ep["steps"],
-        "camera_height_and_scale_share": section_s / step_s if step_s > 0 else None,
-        "fumet_over_plain_step_time": ep["step_s_mean"] / base[-1]["step_s_mean"],
+        "steps_timed": pairs[0]["steps"],
+        "repeats": repeats,
+        "pairs": pairs,
+        "step_s_mean_fumet": fumet_s,
+        "step_s_mean_plain": statistics.median(p["plain_s"] for p in pairs),
+        "camera_height_and_scale_s_per_step": section,
+        "camera_height_and_scale_share": section / fumet_s if fumet_s > 0 else None,
+        "fumet_over_plain_step_time": statistics.median(p["ratio"] for p in pairs),
         "timed_functions": [*TIMED_TRAIN_NAMES, *TIMED_GEOMETRY_NAMES],
     }
 
@@ -274,7 +296,12 @@ def render(result: dict[str, Any]) -> str:
             ),
             "",
             "Share = forward wall time in " + ", ".join(f"`{n}`" for n in cost["timed_functions"])
-            + " over the whole step (forward, backward, optimiser); FUMET/plain includes backward.",
+            + " over the whole step (forward, backward, optimiser); FUMET/plain includes backward. "
+            + f"Medians of {cost.get('repeats', 1)} FUMET/plain pairs run in alternating order, "
+            + f"{cost['steps_timed']} timed steps each; every car an inlier (L_aux at full cost). "
+            + "Per pair (FUMET s, plain s, ratio): "
+            + "; ".join(f"{p['fumet_s']:.3f}, {p['plain_s']:.3f}, {p['ratio']:.3f}" for p in cost["pairs"])
+            + ".",
             "",
         ]  # fmt: skip
     client = result.get("lsp_client")
@@ -327,8 +354,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--world", type=Path, default=None, help="fumet-synth world (default: render a small one)")
     p.add_argument("--width", type=int, default=320, help="FUMET training width")
     p.add_argument("--height", type=int, default=96, help="FUMET training height")
-    p.add_argument("--frames", type=int, default=12, help="frames per sequence of the rendered world")
-    p.add_argument("--steps", type=int, default=4, help="timed FUMET steps per epoch")
+    p.add_argument("--frames", type=int, default=40, help="frames per sequence of the rendered world")
+    p.add_argument("--steps", type=int, default=8, help="timed FUMET steps per epoch")
+    p.add_argument("--repeats", type=int, default=2, help="FUMET/plain pairs, alternating order")
     p.add_argument("--batch-size", type=int, default=4, help="FUMET batch size")
     p.add_argument(
         "--skip", nargs="*", default=[], help="parts to skip: lsp_speed render_speed train_speed fumet client"
@@ -340,7 +368,7 @@ def main(argv: list[str] | None = None) -> int:
     configure_logging()
     args = build_parser().parse_args(argv)
     if args.quick:
-        args.width, args.height, args.frames, args.steps, args.batch_size = 128, 64, 6, 1, 2
+        args.width, args.height, args.frames, args.steps, args.batch_size, args.repeats = 128, 64, 6, 1, 2, 1
         args.lsp_input_size = min(args.lsp_input_size, 32)
     with tempfile.TemporaryDirectory(prefix="bench-speed-") as tmp:
         work = args.workdir or Path(tmp)
@@ -371,7 +399,14 @@ def main(argv: list[str] | None = None) -> int:
             if "fumet" not in args.skip:
                 log.info("timing FUMET training steps")
                 result["fumet_step"] = fumet_step_cost(
-                    world, str(lsp), args.width, args.height, args.steps, args.batch_size, work / "fumet"
+                    world,
+                    str(lsp),
+                    args.width,
+                    args.height,
+                    args.steps,
+                    args.batch_size,
+                    work / "fumet",
+                    repeats=args.repeats,
                 )
             if "client" not in args.skip:
                 log.info("timing the LSP client passes")

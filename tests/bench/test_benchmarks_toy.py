@@ -104,6 +104,20 @@ def test_speed_client_passes_toy(demo_run: Path, tmp_path: Path) -> None:
     assert second["crops_predicted"] == 0 and second["cache_hits"] == first["cars"]
 
 
+def test_speed_fumet_step_pairs_alternate(demo_run: Path, tmp_path: Path) -> None:
+    """The FUMET step cost runs FUMET/plain pairs in alternating order with every car an inlier."""
+    lsp = str(demo_run / "lsp" / "lsp.onnx")
+    cost = speed.fumet_step_cost(demo_run / "world", lsp, 128, 64, 1, 2, tmp_path, repeats=2)
+    assert [sorted(p) for p in cost["pairs"]] == [sorted(cost["pairs"][0])] * 2
+    assert {p.name for p in tmp_path.iterdir()} >= {"fumet_0", "plain_0", "fumet_1", "plain_1"}
+    for pair in cost["pairs"]:
+        assert pair["ratio"] == pytest.approx(pair["fumet_s"] / pair["plain_s"])
+        assert pair["cars"] > 0 and pair["inliers"] > 0  # L_aux ran: the tolerance is open
+    ratios = sorted(p["ratio"] for p in cost["pairs"])
+    assert cost["fumet_over_plain_step_time"] == pytest.approx(sum(ratios) / 2)
+    assert "alternating order" in speed.render({"machine": "m", "sub_benchmarks": {}, "fumet_step": cost})
+
+
 def test_ablation_toy(demo_run: Path, tmp_path: Path) -> None:
     """Two of the five configurations, one epoch each, on the demo's car set and KITTI-format set."""
     from lsp import bench

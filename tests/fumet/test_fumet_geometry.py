@@ -51,6 +51,33 @@ def test_flat_road_normals_point_up_and_height_is_exact(dtype: torch.dtype, dept
     assert valid.item() and math.isclose(frame_h.item(), 1.65 * depth_scale, rel_tol=tol)
 
 
+def _eight_pair_normals(points: torch.Tensor) -> torch.Tensor:
+    """The definition, literally: sum of (P_a - P) x (P_b - P) over the 8 perpendicular pairs."""
+    H, W = points.shape[-2:]
+    padded = torch.nn.functional.pad(points, (1, 1, 1, 1), mode="replicate")
+    E, N, Wst, S, NE, NW, SW, SE = (0, 1), (-1, 0), (0, -1), (1, 0), (-1, 1), (-1, -1), (1, -1), (1, 1)
+    pairs = ((E, N), (N, Wst), (Wst, S), (S, E), (NE, NW), (NW, SW), (SW, SE), (SE, NE))
+
+    def diff(o: tuple[int, int]) -> torch.Tensor:
+        return padded[:, :, 1 + o[0] : 1 + o[0] + H, 1 + o[1] : 1 + o[1] + W] - points
+
+    total = sum(torch.linalg.cross(diff(a), diff(b), dim=1) for a, b in pairs)
+    total = total / torch.linalg.vector_norm(total, dim=1, keepdim=True).clamp_min(1e-12)
+    return torch.where(total[:, 1:2] > 0, -total, total)
+
+
+def test_surface_normals_equal_the_eight_pair_sum() -> None:
+    # The implementation sums two cross products of central differences; that must be the same
+    # vector as the eight neighbour-pair cross products it stands for, borders included.
+    gen = torch.Generator().manual_seed(3)
+    depth = torch.rand(2, 1, 7, 9, generator=gen, dtype=torch.float64) * 10 + 1
+    K = Camera(H=7, W=9, fx=8.0, fy=8.0, cx=4.0, cy=3.0).intrinsics(torch.float64)
+    points = G.backproject(depth, torch.linalg.inv(K).expand(2, 3, 3))
+    assert torch.allclose(G.surface_normals(points), _eight_pair_normals(points), atol=1e-12)
+    flat = torch.zeros(1, 3, 4, 4, dtype=torch.float64)  # degenerate: zero, never NaN
+    assert G.surface_normals(flat).eq(0).all()
+
+
 def test_level_camera_with_sky_and_cars() -> None:
     cam = Camera(camera_height_m=1.4, pitch_rad=0.0)
     scene = render(cam, cars=[Box(1.0, 9.0, yaw_rad=0.5, height_m=1.3)])
