@@ -9,8 +9,9 @@
    the share of a training step's wall time spent in camera-height and scale computation
    (back-projection and normals for the metric terms, per-frame camera height, Silhouette Projector,
    outlier filter, scale, L_cam and L_aux: forward time of those functions, timed around their calls;
-   the warping's own back-projection is not counted), and the whole step time with FUMET against the
-   same network trained with alpha = beta = 0 (the total overhead, backward included).
+   the warping's own back-projection is not counted), and the whole step time with FUMET against a
+   plain step (alpha = beta = 0) of the same model on the same batch, interleaved batch by batch (the
+   total overhead, backward and optimiser included).
 3. The pre-training LSP pass of ``fumet.lsp_client``: HTTP requests and seconds of a first pass over
    every car crop of the training frames against ``lsp-serve``, and of a second pass with a new client
    sharing the on-disk cache (it should send nothing).
@@ -31,7 +32,7 @@ import tempfile
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -105,7 +106,6 @@ class SectionTimer:
     seconds: float = 0.0
     calls: int = 0
     _depth: int = 0
-    marks: list[float] = field(default_factory=list)
 
     def timed(self, fn: Callable[..., Any]) -> Callable[..., Any]:
         @functools.wraps(fn)
@@ -153,14 +153,6 @@ def instrument_fumet(timer: SectionTimer) -> Iterator[None]:
             setattr(mod, name, timer.timed(getattr(mod, name)))
     saved.append((G, "warp_image", G.warp_image))
     G.warp_image = timer.excluded(G.warp_image)
-    original_end = T.end_epoch_update
-
-    def end_epoch(state: Any) -> dict[str, Any]:
-        timer.marks.append(timer.seconds)
-        return original_end(state)
-
-    saved.append((T, "end_epoch_update", original_end))
-    T.end_epoch_update = end_epoch
     try:
         yield
     finally:
@@ -169,62 +161,91 @@ def instrument_fumet(timer: SectionTimer) -> Iterator[None]:
 
 
 def fumet_step_cost(
-    world: Path, lsp: str, width: int, height: int, steps: int, batch: int, workdir: Path, repeats: int = 2
+    world: Path, lsp: str, width: int, height: int, steps: int, batch: int, workdir: Path
 ) -> dict:
-    """Time FUMET's camera-height/scale work inside real training steps (epoch 2: L_cam active).
+    """FUMET's training step against a plain Monodepth2 step, interleaved batch by batch.
 
-    Two epochs of ``steps`` steps each are run with FUMET (an initial H* of 1.5 m so L_cam runs;
-    lambda_cam is 0 in epoch 1 by the schedule, so epoch 2 is the representative one), then the same
-    with alpha = beta = 0. The outlier filter's tolerance is opened so that every car is an inlier:
+    One model and optimiser; every batch of the training loader is stepped twice, once with FUMET's
+    losses (epoch 2's lambdas: L_cam and L_aux on, H* 1.5 m for every rig) and once plain
+    (alpha = beta = 0), the order alternating from batch to batch. Both steps are whole training
+    steps as ``fumet.train`` runs them (forward, losses, backward, optimiser), on the same batch, a
+    second apart, so a change of the machine's speed lands on both alike: the ratio is the median of
+    the per-batch ratios. The outlier filter's tolerance is opened so that every car is an inlier:
     L_aux then does its full work whatever the untrained networks predict (an upper bound of the
-    cost; in a real run part of the cars are outliers). The pair runs ``repeats`` times in
-    alternating order (FUMET first, then plain first, ...) so that a drift of the machine's speed
-    does not land on one side; the ratio reported is the median of the per-pair ratios.
+    cost; in a real run part of the cars are outliers). The camera-height/scale share is the forward
+    time of the functions ``instrument_fumet`` times, over the FUMET step.
     """
+    import dataclasses
+
+    import torch
+
+    from fumet import train as T
     from fumet.config import TrainConfig
-    from fumet.train import train
+    from fumet.losses import lambda_schedule
+    from lsp.utils.distributed import init_distributed
 
-    def config(name: str, fumet: bool) -> TrainConfig:
-        return TrainConfig(
-            data_path=str(world), split="synth", out=str(workdir / name), lsp=lsp, width=width, height=height,
-            encoder="resnet18", epochs=2, batch_size=batch, max_steps_per_epoch=steps, num_workers=0,
-            initial_camera_height="1.5", tau_mid=2, log_every=0, lsp_cache=str(workdir / "lsp_cache"),
-            alpha=0.01 if fumet else 0.0, beta=1.0 if fumet else 0.0, outlier_rel_tol=1e6,
-            diagnose_frames=0, tensorboard=False,
-        )  # fmt: skip
+    cfg = TrainConfig(
+        data_path=str(world), split="synth", out=str(workdir / "fumet_step"), lsp=lsp, width=width,
+        height=height, encoder="resnet18", batch_size=batch, num_workers=0, tau_mid=2,
+        lsp_cache=str(workdir / "lsp_cache"), alpha=0.01, beta=1.0, outlier_rel_tol=1e6, device="cpu",
+    )  # fmt: skip
+    plain = dataclasses.replace(cfg, alpha=0.0, beta=0.0)
+    info = init_distributed(cfg.device)
+    torch.manual_seed(cfg.seed)
+    dataset, loader, _ = T.build_data(cfg, info)
+    T.load_car_heights(cfg, dataset, info)
+    models = T.build_models(cfg, info)
+    optimizer, _ = T.build_optimizer(cfg, models)
+    models.train()
+    lam_cam, lam_aux = lambda_schedule(1, cfg.tau_mid, cfg.aux_eps)  # epoch 2: both terms on
+    noise = torch.Generator().manual_seed(0)
+    timer = SectionTimer()
 
-    pairs: list[dict[str, float]] = []
-    for r in range(repeats):
-        timer = SectionTimer()
-        pair: dict[str, float] = {}
-        for fumet in (True, False) if r % 2 == 0 else (False, True):
-            name = f"{'fumet' if fumet else 'plain'}_{r}"
-            if fumet:
-                with instrument_fumet(timer):
-                    hist = train(config(name, True))["history"]
-                ep = hist[-1]
-                section_s = timer.marks[-1] - timer.marks[-2] if len(timer.marks) >= 2 else timer.marks[-1]
-                pair.update(
-                    fumet_s=ep["step_s_mean"], steps=ep["steps"], section_s=section_s / ep["steps"],
-                    cars=ep.get("cars"), inliers=ep.get("inliers"),
-                )  # fmt: skip
-            else:
-                pair["plain_s"] = train(config(name, False))["history"][-1]["step_s_mean"]
-        pair["ratio"] = pair["fumet_s"] / pair["plain_s"]
-        pairs.append(pair)
-    fumet_s = statistics.median(p["fumet_s"] for p in pairs)
-    section = statistics.median(p["section_s"] for p in pairs)
+    def step(item: dict[str, Any], c: TrainConfig) -> tuple[float, Any]:
+        t0 = time.perf_counter()
+        n = item["image"].shape[0]
+        h_star, has = torch.full((n,), 1.5), torch.ones(n, dtype=torch.bool)
+        outputs = T.forward_batch(item, models, c)
+        out = T.compute_losses(item, outputs, h_star, has, lam_cam, lam_aux, c, noise)
+        optimizer.zero_grad(set_to_none=True)
+        out.total.backward()
+        optimizer.step()
+        return time.perf_counter() - t0, out
+
+    rows: list[dict[str, float]] = []
+    batches = iter(loader)
+    with instrument_fumet(timer):
+        for i in range(steps + 1):  # the first pair warms up and is not counted
+            try:
+                item = next(batches)
+            except StopIteration:
+                batches = iter(loader)
+                item = next(batches)
+            row: dict[str, float] = {}
+            for fumet in (True, False) if i % 2 == 0 else (False, True):
+                before = timer.seconds
+                seconds, out = step(item, cfg if fumet else plain)
+                if fumet:
+                    row.update(fumet_s=seconds, section_s=timer.seconds - before, cars=out.n_cars)
+                    row["inliers"] = int(out.samples.n_inliers.sum()) if out.samples is not None else 0
+                else:
+                    row["plain_s"] = seconds
+            row["ratio"] = row["fumet_s"] / row["plain_s"]
+            if i:
+                rows.append(row)
+    fumet_s = statistics.median(r["fumet_s"] for r in rows)
+    section = statistics.median(r["section_s"] for r in rows)
     return {
         "resolution": f"{width}x{height}",
         "batch_size": batch,
-        "steps_timed": pairs[0]["steps"],
-        "repeats": repeats,
-        "pairs": pairs,
+        "steps_timed": len(rows),
+        "steps": rows,
         "step_s_mean_fumet": fumet_s,
-        "step_s_mean_plain": statistics.median(p["plain_s"] for p in pairs),
+        "step_s_mean_plain": statistics.median(r["plain_s"] for r in rows),
         "camera_height_and_scale_s_per_step": section,
         "camera_height_and_scale_share": section / fumet_s if fumet_s > 0 else None,
-        "fumet_over_plain_step_time": statistics.median(p["ratio"] for p in pairs),
+        "fumet_over_plain_step_time": statistics.median(r["ratio"] for r in rows),
+        "ratio_quartiles": statistics.quantiles([r["ratio"] for r in rows], n=4) if len(rows) > 1 else None,
         "timed_functions": [*TIMED_TRAIN_NAMES, *TIMED_GEOMETRY_NAMES],
     }
 
@@ -297,11 +318,12 @@ def render(result: dict[str, Any]) -> str:
             "",
             "Share = forward wall time in " + ", ".join(f"`{n}`" for n in cost["timed_functions"])
             + " over the whole step (forward, backward, optimiser); FUMET/plain includes backward. "
-            + f"Medians of {cost.get('repeats', 1)} FUMET/plain pairs run in alternating order, "
-            + f"{cost['steps_timed']} timed steps each; every car an inlier (L_aux at full cost). "
-            + "Per pair (FUMET s, plain s, ratio): "
-            + "; ".join(f"{p['fumet_s']:.3f}, {p['plain_s']:.3f}, {p['ratio']:.3f}" for p in cost["pairs"])
-            + ".",
+            + f"Step times are medians over {cost['steps_timed']} batches, each stepped once with FUMET "
+            + "and once plain, in alternating order (the same model and batch); FUMET/plain is the "
+            + "median of the per-batch ratios"
+            + (" (quartiles " + ", ".join(f"{q:.3f}" for q in cost["ratio_quartiles"]) + ")"
+               if cost.get("ratio_quartiles") else "")
+            + "; every car an inlier (L_aux at full cost).",
             "",
         ]  # fmt: skip
     client = result.get("lsp_client")
@@ -355,8 +377,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--width", type=int, default=320, help="FUMET training width")
     p.add_argument("--height", type=int, default=96, help="FUMET training height")
     p.add_argument("--frames", type=int, default=40, help="frames per sequence of the rendered world")
-    p.add_argument("--steps", type=int, default=8, help="timed FUMET steps per epoch")
-    p.add_argument("--repeats", type=int, default=2, help="FUMET/plain pairs, alternating order")
+    p.add_argument("--steps", type=int, default=12, help="timed batches (each: one FUMET and one plain step)")
     p.add_argument("--batch-size", type=int, default=4, help="FUMET batch size")
     p.add_argument(
         "--skip", nargs="*", default=[], help="parts to skip: lsp_speed render_speed train_speed fumet client"
@@ -368,7 +389,7 @@ def main(argv: list[str] | None = None) -> int:
     configure_logging()
     args = build_parser().parse_args(argv)
     if args.quick:
-        args.width, args.height, args.frames, args.steps, args.batch_size, args.repeats = 128, 64, 6, 1, 2, 1
+        args.width, args.height, args.frames, args.steps, args.batch_size = 128, 64, 6, 1, 2
         args.lsp_input_size = min(args.lsp_input_size, 32)
     with tempfile.TemporaryDirectory(prefix="bench-speed-") as tmp:
         work = args.workdir or Path(tmp)
@@ -406,7 +427,6 @@ def main(argv: list[str] | None = None) -> int:
                     args.steps,
                     args.batch_size,
                     work / "fumet",
-                    repeats=args.repeats,
                 )
             if "client" not in args.skip:
                 log.info("timing the LSP client passes")

@@ -39,10 +39,10 @@ def test_instrumentation_restores_fumet_functions() -> None:
     import fumet.geometry as G
     import fumet.train as T
 
-    originals = (T.compute_frame_samples, G.backproject, G.warp_image, T.end_epoch_update)
+    originals = (T.compute_frame_samples, G.backproject, G.warp_image)
     with speed.instrument_fumet(speed.SectionTimer()):
         assert T.compute_frame_samples is not originals[0] and G.backproject is not originals[1]
-    assert (T.compute_frame_samples, G.backproject, G.warp_image, T.end_epoch_update) == originals
+    assert (T.compute_frame_samples, G.backproject, G.warp_image) == originals
 
 
 def test_missing_sub_benchmark_is_reported(tmp_path: Path) -> None:

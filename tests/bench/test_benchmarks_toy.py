@@ -104,18 +104,21 @@ def test_speed_client_passes_toy(demo_run: Path, tmp_path: Path) -> None:
     assert second["crops_predicted"] == 0 and second["cache_hits"] == first["cars"]
 
 
-def test_speed_fumet_step_pairs_alternate(demo_run: Path, tmp_path: Path) -> None:
-    """The FUMET step cost runs FUMET/plain pairs in alternating order with every car an inlier."""
+def test_speed_fumet_step_interleaves_fumet_and_plain(demo_run: Path, tmp_path: Path) -> None:
+    """FUMET and plain steps alternate on the same batches, every car an inlier, medians reported."""
     lsp = str(demo_run / "lsp" / "lsp.onnx")
-    cost = speed.fumet_step_cost(demo_run / "world", lsp, 128, 64, 1, 2, tmp_path, repeats=2)
-    assert [sorted(p) for p in cost["pairs"]] == [sorted(cost["pairs"][0])] * 2
-    assert {p.name for p in tmp_path.iterdir()} >= {"fumet_0", "plain_0", "fumet_1", "plain_1"}
-    for pair in cost["pairs"]:
-        assert pair["ratio"] == pytest.approx(pair["fumet_s"] / pair["plain_s"])
-        assert pair["cars"] > 0 and pair["inliers"] > 0  # L_aux ran: the tolerance is open
-    ratios = sorted(p["ratio"] for p in cost["pairs"])
-    assert cost["fumet_over_plain_step_time"] == pytest.approx(sum(ratios) / 2)
-    assert "alternating order" in speed.render({"machine": "m", "sub_benchmarks": {}, "fumet_step": cost})
+    cost = speed.fumet_step_cost(demo_run / "world", lsp, 128, 64, 3, 2, tmp_path)
+    assert cost["steps_timed"] == len(cost["steps"]) == 3  # the warm-up pair is not counted
+    assert (cost["batch_size"], cost["resolution"]) == (2, "128x64")
+    for row in cost["steps"]:
+        assert row["ratio"] == pytest.approx(row["fumet_s"] / row["plain_s"])
+        assert 0 < row["section_s"] < row["fumet_s"]
+    assert sum(r["cars"] for r in cost["steps"]) > 0
+    assert all(r["inliers"] == r["cars"] for r in cost["steps"])  # the tolerance is open: L_aux ran
+    ratios = sorted(r["ratio"] for r in cost["steps"])
+    assert cost["fumet_over_plain_step_time"] == pytest.approx(ratios[1])
+    text = speed.render({"machine": "m", "sub_benchmarks": {}, "fumet_step": cost})
+    assert "alternating order" in text and "quartiles" in text
 
 
 def test_ablation_toy(demo_run: Path, tmp_path: Path) -> None:

@@ -25,6 +25,27 @@ def test_ssim_of_identical_images_is_one_and_dissimilar_is_less() -> None:
         L.ssim(x, y[:, :, :4])
 
 
+def _monodepth2_ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Monodepth2's SSIM module, written with nn.AvgPool2d(3, 1) on reflection-padded inputs."""
+    pool = torch.nn.AvgPool2d(3, 1)
+    x, y = torch.nn.ReflectionPad2d(1)(x), torch.nn.ReflectionPad2d(1)(y)
+    mu_x, mu_y = pool(x), pool(y)
+    sigma_x, sigma_y, sigma_xy = pool(x**2) - mu_x**2, pool(y**2) - mu_y**2, pool(x * y) - mu_x * mu_y
+    num = (2 * mu_x * mu_y + 0.01**2) * (2 * sigma_xy + 0.03**2)
+    return num / ((mu_x**2 + mu_y**2 + 0.01**2) * (sigma_x + sigma_y + 0.03**2))
+
+
+def test_ssim_matches_monodepth2_values_and_gradients() -> None:
+    gen = torch.Generator().manual_seed(5)
+    x = torch.rand(2, 3, 9, 13, generator=gen, dtype=torch.float64, requires_grad=True)
+    y = torch.rand(2, 3, 9, 13, generator=gen, dtype=torch.float64)
+    ours, ref = L.ssim(x, y), _monodepth2_ssim(x, y)
+    assert torch.allclose(ours, ref, atol=1e-12)
+    (g_ours,) = torch.autograd.grad(ours.sum(), x)
+    (g_ref,) = torch.autograd.grad(ref.sum(), x)
+    assert torch.allclose(g_ours, g_ref, atol=1e-12)
+
+
 def test_reprojection_with_identity_pose_and_identical_frames_is_zero() -> None:
     gen = torch.Generator().manual_seed(1)
     cam = Camera(H=16, W=32, fx=20.0, fy=20.0, cx=15.5, cy=7.5)
