@@ -405,13 +405,19 @@ def abuse_markdown(data: dict[str, Any], machine: str) -> str:
         [
             "# LSP service under abuse",
             "",
-            f"{m['name']} at {m['input_size']} px; {machine}; `lsp-serve` subprocess on loopback with "
-            f"default limits (max_pixels {m['max_pixels']}, max_request_pixels {m['max_request_pixels']}). "
+            f"{m['name']} at {m['input_size']} px; {machine}; `lsp-serve` subprocess on loopback "
+            f"(HTTP parser {data.get('http_parser', 'h11')}) with default limits "
+            f"(max_pixels {m['max_pixels']}, max_request_pixels {m['max_request_pixels']}). "
             f"A normal client ({data['normal_concurrency']} closed-loop connection(s)) runs "
             f"{data['seconds_per_phase']:g} s alone, then the same beside each attack. Attacker, client and "
             "server share the machine's cores: on a loaded machine these timings say little. The attacker "
             "runs in its own process; the server-side column is the service's own latency histogram for "
-            "every /predict_dims request of the phase (attacker's and normal client's), as bucket bounds.",
+            "every /predict_dims request of the phase (attacker's and normal client's), as bucket bounds."
+            + (
+                " 1-minute load average {:.2f} before, {:.2f} after.".format(*data["load_average"])
+                if "load_average" in data
+                else ""
+            ),
             "",
             *details,
             "",

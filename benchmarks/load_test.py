@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import tempfile
 import threading
 from pathlib import Path
@@ -29,6 +30,7 @@ from benchmarks.http_load import rss_mb, run_load
 from benchmarks.lsp_speed import DEFAULT_KITTI, REPO, benchmark_crops, prepare_models
 from lsp.cli import HelpFormatter, configure_logging
 from lsp.quantize import SERVICE_MAX_BATCH
+from service.server import http_implementation
 
 log = logging.getLogger("benchmarks.load_test")
 
@@ -77,6 +79,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--abuse-seconds", type=float, default=10.0, help="seconds per abuse phase")
     p.add_argument("--abuse-concurrency", type=int, default=2, help="the normal client's connections")
     p.add_argument(
+        "--http", choices=["auto", "httptools", "h11"], default="auto", help="lsp-serve --http (abuse run)"
+    )
+    p.add_argument(
         "--abuse-out", type=Path, default=REPO / "reports" / "load_test_abuse", help="abuse report path stem"
     )
     return p
@@ -88,12 +93,16 @@ def abuse_main(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="lsp-abuse-") as tmp:
         work = Path(tmp)
         model = args.model or prepare_models(work, None, args.backbone, args.input_size)[1]
-        with LspService(model, work / "serve.log", extra_args=["--log-level", "warning"]) as svc:
+        extra = ["--log-level", "warning", "--http", args.http]
+        load_before = os.getloadavg()[0]
+        with LspService(model, work / "serve.log", extra_args=extra) as svc:
             pid = svc._proc.pid  # type: ignore[union-attr]  # the lsp-serve process we started
             data = run_abuse(
                 svc.url, pid, crops, seconds=args.abuse_seconds, concurrency=args.abuse_concurrency
             )
     data["machine"] = machine_description()
+    data["http_parser"] = http_implementation(args.http)
+    data["load_average"] = [load_before, os.getloadavg()[0]]
     markdown = abuse_markdown(data, data["machine"])
     md, js = write_report(args.abuse_out, markdown, data)
     print(markdown)

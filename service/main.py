@@ -58,6 +58,7 @@ FLAGS: dict[str, str] = {  # flag -> Settings field
     "--limit-concurrency": "limit_concurrency",
     "--max-header-bytes": "max_header_bytes",
     "--graceful-timeout-s": "graceful_timeout_s",
+    "--http": "http",
 }
 BOOL_FLAGS: dict[str, str] = {"--spin-wait": "spin_wait", "--warmup": "warmup", "--access-log": "access_log"}
 _TYPES: dict[str, type] = {
@@ -67,6 +68,7 @@ _TYPES: dict[str, type] = {
     "forwarded_allow_ips": str,
     "token": str,
     "log_level": str,
+    "http": str,
 }
 
 
@@ -132,11 +134,12 @@ def main(argv: list[str] | None = None) -> int:
         sock = bind(settings.host, settings.port)
         predictor = open_model(settings)
         app = create_app(settings, predictor, warmed=settings.warmup)
+        options = uvicorn_options(settings)
     except (StartupError, ValueError) as exc:
         raise SystemExit(f"lsp-serve: {exc}") from None
     host, port = sock.getsockname()[:2]
-    log.info("listening on http://%s:%d", host, port)
-    server = LspServer(uvicorn.Config(app, **uvicorn_options(settings)), app)
+    log.info("listening on http://%s:%d (HTTP parser %s)", host, port, options["http"].__name__)
+    server = LspServer(uvicorn.Config(app, **options), app)
     server.run(sockets=[sock])
     return 0 if server.started else 1
 

@@ -23,6 +23,7 @@ EMPTY_IS_A_VALUE: frozenset[str] = frozenset({"token"})
 PIXELS_PER_INPUT_SIDE = 8
 HEAVY_INPUTS_PER_REQUEST = 16  # default heavy request: as many pixels as 16 network inputs
 LogLevel = Literal["critical", "error", "warning", "info", "debug", "trace"]
+HttpImpl = Literal["auto", "httptools", "h11"]
 
 
 class Settings(BaseModel):
@@ -115,7 +116,12 @@ class Settings(BaseModel):
         256, ge=1, description="most connections or requests at once; beyond: uvicorn's plain 503"
     )
     max_header_bytes: int = Field(
-        16 * 1024, ge=1024, description="largest request line + headers (h11); beyond: 400, closed"
+        16 * 1024,
+        ge=1024,
+        description="largest request line + headers (h11: of a head still incomplete); beyond: 400, closed",
+    )
+    http: HttpImpl = Field(
+        "auto", description="HTTP parser: httptools (C) or h11 (pure Python); auto: httptools if installed"
     )
     graceful_timeout_s: float = Field(
         30.0, ge=0, description="how long shutdown waits for in-flight work (fractions allowed); then 503"

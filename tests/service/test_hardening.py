@@ -542,8 +542,9 @@ def test_bodies_held_at_once_are_bounded(serve, exported) -> None:
     assert live.server.lsp_app.state.body_budget.held == 0
 
 
-def test_silent_connection_is_closed_by_the_header_timeout(serve, exported) -> None:
-    live = serve(settings(exported, header_timeout_s=0.5))
+@pytest.mark.parametrize("http", ["h11", "httptools"])
+def test_silent_connection_is_closed_by_the_header_timeout(http: str, serve, exported) -> None:
+    live = serve(settings(exported, header_timeout_s=0.5, http=http))
     idle, partial = raw_connect(live.url), raw_connect(live.url)
     partial.sendall(b"GET /healthz HTTP/1.1\r\nHo")  # a head that never ends (slowloris)
     t0 = time.perf_counter()
@@ -557,19 +558,69 @@ def test_silent_connection_is_closed_by_the_header_timeout(serve, exported) -> N
             time.sleep(0.3)
 
 
-def test_uvicorn_limits_come_from_settings(serve, exported) -> None:
+def test_uvicorn_limits_come_from_settings() -> None:
     opts = uvicorn_options(Settings(graceful_timeout_s=0.9, limit_concurrency=7, keep_alive_s=3))
     assert opts["timeout_graceful_shutdown"] == 0.9  # no int truncation
     assert (opts["limit_concurrency"], opts["timeout_keep_alive"]) == (7, 3)
     assert uvicorn_options(Settings(access_log=True))["access_log"] is True
     assert uvicorn_options(Settings())["access_log"] is False
-    live = serve(settings(exported, max_header_bytes=4096))
+
+
+@pytest.mark.parametrize("http", ["h11", "httptools"])
+def test_request_heads_over_the_limit_are_400(http: str, serve, exported) -> None:
+    live = serve(settings(exported, max_header_bytes=4096, http=http))
+    heads = [b"GET /healthz HTTP/1.1\r\nHost: x\r\nx-big: " + b"a" * 8000]  # a head that has not ended
+    if http == "httptools":  # h11's limit is on a head still incomplete; ours counts whole heads too
+        big = b"x-h: " + b"b" * 3000 + b"\r\nx-i: " + b"c" * 3000 + b"\r\n\r\n"
+        heads.append(b"GET /healthz HTTP/1.1\r\nHost: x\r\n" + big)
+    for head in heads:
+        sock = raw_connect(live.url)
+        sock.sendall(head)
+        answer = read_all(sock, timeout_s=5)
+        sock.close()
+        assert answer.startswith(b"HTTP/1.1 400"), answer[:100]
+    # A body far above the head limit, sent in one write with its head, is a body: answered.
+    body = json.dumps(json_body(rgba_png(64, 64))).encode()
+    assert len(body) > 3 * 4096
     sock = raw_connect(live.url)
-    sock.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\nx-big: " + b"a" * 8000)  # head not ended yet
-    answer = read_all(sock, timeout_s=5)
+    sock.sendall(
+        b"POST /predict_dims HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+        + f"Content-Length: {len(body)}\r\nConnection: close\r\n\r\n".encode()
+        + body
+    )
+    answer = read_all(sock, timeout_s=30)
     sock.close()
-    assert answer.startswith(b"HTTP/1.1 400"), answer[:100]  # h11's head limit, answered by uvicorn
+    assert answer.startswith(b"HTTP/1.1 200"), answer[:200]
     assert httpx.get(live.url + "/healthz", timeout=10).status_code == 200
+
+
+@pytest.mark.parametrize("http", ["h11", "httptools"])
+def test_pipelined_requests_outlive_the_header_timeout(http: str, serve, exported) -> None:
+    # The second request's head arrives with the first: the head timer must not cut it off while
+    # the first one (slow: a real crop) is answered and the second one runs.
+    live = serve(settings(exported, header_timeout_s=0.5, http=http))
+    body = json.dumps(json_body(*[rgba_png(64, 64)] * 8)).encode()
+    one = (
+        b"POST /predict_dims HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+        + f"Content-Length: {len(body)}\r\n\r\n".encode()
+        + body
+    )
+    sock = raw_connect(live.url)
+    sock.sendall(one + one.replace(b"Host: x", b"Host: x\r\nConnection: close"))
+    answer = read_all(sock, timeout_s=30)
+    sock.close()
+    assert answer.count(b"HTTP/1.1 200") == 2, answer[:300]
+
+
+def test_http_parser_choice() -> None:
+    from service.server import http_implementation, http_protocol
+
+    assert http_implementation("auto") == "httptools"  # installed with the serve extra
+    assert http_implementation("h11") == "h11"
+    assert "HttpTools" in http_protocol(Settings()).__name__
+    assert "H11" in http_protocol(Settings(http="h11")).__name__
+    with pytest.raises(ValueError, match="http"):
+        Settings(http="nghttp2")
 
 
 def test_help_lists_every_limit_with_its_default() -> None:
@@ -588,6 +639,7 @@ def test_help_lists_every_limit_with_its_default() -> None:
         "--keep-alive-s",
         "--graceful-timeout-s",
         "--access-log",
+        "--http",
     ):
         assert flag in text, flag
     assert "LSP_BODY_TIMEOUT_S; default: 30.0" in " ".join(text.split())
@@ -663,16 +715,20 @@ def test_multipart_ids_are_capped_like_json_ids(server) -> None:
 # -- 4. metric labels, empty tokens, model metadata, warm-up ----------------------------------------
 
 
-def test_invented_methods_share_one_metric_label(server) -> None:
-    with httpx.Client(base_url=server.url, timeout=30) as client:
-        for i in range(5):
-            client.request(f"INVENTED{i}", "/predict_dims")
+@pytest.mark.parametrize("http", ["h11", "httptools"])
+def test_invented_methods_share_one_metric_label(http: str, serve, exported) -> None:
+    live = serve(settings(exported, http=http))
+    with httpx.Client(base_url=live.url, timeout=30) as client:
+        statuses = {client.request(f"INVENTED{i}", "/predict_dims").status_code for i in range(5)}
         text = client.get("/metrics").text
     assert "INVENTED" not in text
-    resp = httpx.get(server.url + "/healthz/", headers={"host": "evil.example"}, timeout=10)
+    resp = httpx.get(live.url + "/healthz/", headers={"host": "evil.example"}, timeout=10)
     assert resp.status_code == 404 and "location" not in resp.headers  # no redirect built from Host
-    assert metric(text, "lsp_http_requests_total", method="other") >= 5
-    assert httpx.head(server.url + "/healthz", timeout=10).status_code == 200
+    if http == "h11":  # h11 hands any token as a method to the app: one "other" label
+        assert statuses == {405} and metric(text, "lsp_http_requests_total", method="other") >= 5
+    else:  # llhttp knows the registered methods only: the parser answers 400, the app never sees it
+        assert statuses == {400} and 'method="other"' not in text
+    assert httpx.head(live.url + "/healthz", timeout=10).status_code == 200
 
 
 @pytest.mark.parametrize("how", ["env", "flag", "blank"])
