@@ -686,6 +686,9 @@ def test_many_multipart_parts_are_refused_without_blocking(server) -> None:
 
     thread = threading.Thread(target=probe)
     thread.start()
+    deadline = time.monotonic() + 10  # the probe is answering before the parts go in
+    while not latencies and time.monotonic() < deadline:
+        time.sleep(0.01)
     try:
         t0 = time.perf_counter()
         resp = httpx.post(server.url + "/predict_dims", content=body, headers=mp, timeout=30)
