@@ -76,7 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rss-tolerance-mb", type=float, default=20.0, help="allowed RSS growth, MiB")
     p.add_argument("--out", type=Path, default=REPO / "reports" / "load_test", help="report path stem")
     p.add_argument("--abuse", action="store_true", help="run the abuse section instead of the load run")
-    p.add_argument("--abuse-seconds", type=float, default=10.0, help="seconds per abuse phase")
+    p.add_argument("--abuse-seconds", type=float, default=30.0, help="seconds per abuse phase")
     p.add_argument("--abuse-concurrency", type=int, default=2, help="the normal client's connections")
     p.add_argument(
         "--http", choices=["auto", "httptools", "h11"], default="auto", help="lsp-serve --http (abuse run)"
