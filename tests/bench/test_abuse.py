@@ -45,3 +45,22 @@ def test_attacks_can_be_sent_to_a_child_process() -> None:
     assert attacks[2].args[3] == ("127.0.0.2",) and "from 127.0.0.2," in attacks[2].detail
     assert len(attacks[3].args[3]) == 8 and "from 127.0.0.2-9," in attacks[3].detail
     assert "127.0.0.1" not in attacks[3].args[3]  # the normal client's address
+
+
+def test_abuse_report_names_the_parser_and_the_load() -> None:
+    from benchmarks.abuse import abuse_markdown
+
+    data = {
+        "baseline": {"p50_ms": 100.0, "p99_ms": 150.0, "statuses": {"200": 10}},
+        "idle_rss_mb": 200.0,
+        "attacks": {},
+        "checks": {"overload: normal p99 <= 3x baseline": True},
+        "model": {"name": "m", "input_size": 64, "max_pixels": 1, "max_request_pixels": 2},
+        "normal_concurrency": 2,
+        "seconds_per_phase": 30.0,
+        "http_parser": "httptools",
+        "load_average": [0.5, 1.75],
+    }
+    text = abuse_markdown(data, "test machine")
+    assert "HTTP parser httptools" in text and "load average 0.50 before, 1.75 after" in text
+    assert "PASS: overload" in text
