@@ -5,9 +5,10 @@ uvicorn's options do most of the work: ``limit_concurrency`` (beyond it, uvicorn
 is httptools (llhttp, C) when it is installed, else h11 (pure Python), as uvicorn's own "auto"
 chooses; ``--http`` picks one. httptools costs the server 0.67-0.79x h11's CPU per request
 (pairs of 10-s floods of /healthz and of refused requests on this project's 2-core machine), which is
-what a flood of cheap requests spends. (uvloop on top saved more, 0.43x h11 for a refusal, but
-raised the RSS under the abuse benchmark's attacks by about a tenth, so it is not a dependency;
-uvicorn uses it when it is installed.)
+what a flood of cheap requests spends. Its price: the server's peak RSS under the abuse
+benchmark's attacks is 15-25 % higher than with h11 (still under 2x idle). uvloop on top saved more
+CPU (0.43x h11 for a refusal) but is not a dependency: over two runs each its RSS and latency could
+not be told apart from httptools on asyncio; uvicorn uses it when it is installed.
 
 uvicorn has neither a timeout for a request's headers nor, with httptools, a limit on their size, so
 ``http_protocol`` subclasses the chosen protocol: a connection that has not sent a complete request
