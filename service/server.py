@@ -6,7 +6,7 @@ is httptools (llhttp, C) when it is installed, else h11 (pure Python), as uvicor
 chooses; ``--http`` picks one. httptools costs the server 0.67-0.79x h11's CPU per request
 (pairs of 10-s floods of /healthz and of refused requests on this project's 2-core machine), which is
 what a flood of cheap requests spends. Its price: the server's peak RSS under the abuse
-benchmark's attacks is 15-25 % higher than with h11 (still under 2x idle). uvloop on top saved more
+benchmark's attacks is 5-30 % higher than with h11 (still under 2x idle). uvloop on top saved more
 CPU (0.43x h11 for a refusal) but is not a dependency: over two runs each its RSS and latency could
 not be told apart from httptools on asyncio; uvicorn uses it when it is installed.
 
