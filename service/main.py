@@ -22,7 +22,7 @@ import uvicorn
 from lsp.cli import configure_logging
 from service.app import create_app, load_predictor, warm_up
 from service.predictor import Predictor
-from service.server import LspServer, uvicorn_options
+from service.server import LspServer, limit_malloc_arenas, uvicorn_options
 from service.settings import ENV_PREFIX, Settings
 
 log = logging.getLogger("service")
@@ -59,6 +59,7 @@ FLAGS: dict[str, str] = {  # flag -> Settings field
     "--max-header-bytes": "max_header_bytes",
     "--graceful-timeout-s": "graceful_timeout_s",
     "--http": "http",
+    "--malloc-arenas": "malloc_arenas",
 }
 BOOL_FLAGS: dict[str, str] = {"--spin-wait": "spin_wait", "--warmup": "warmup", "--access-log": "access_log"}
 _TYPES: dict[str, type] = {
@@ -130,6 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     if settings.model_path is None:
         raise SystemExit("lsp-serve: no model; pass --model MODEL.onnx or set LSP_MODEL_PATH")
     configure_logging(settings.log_level.upper())
+    limit_malloc_arenas(settings.malloc_arenas)  # before ONNX Runtime and the pools start threads
     try:
         sock = bind(settings.host, settings.port)
         predictor = open_model(settings)

@@ -123,6 +123,12 @@ class Settings(BaseModel):
     http: HttpImpl = Field(
         "auto", description="HTTP parser: httptools (C) or h11 (pure Python); auto: httptools if installed"
     )
+    malloc_arenas: int = Field(
+        2,
+        ge=0,
+        description="glibc malloc arenas (M_ARENA_MAX; 0: glibc's default of 8 per core); "
+        "fewer arenas, lower peak RSS under load",
+    )
     graceful_timeout_s: float = Field(
         30.0, ge=0, description="how long shutdown waits for in-flight work (fractions allowed); then 503"
     )

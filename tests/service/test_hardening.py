@@ -612,6 +612,19 @@ def test_pipelined_requests_outlive_the_header_timeout(http: str, serve, exporte
     assert answer.count(b"HTTP/1.1 200") == 2, answer[:300]
 
 
+def test_malloc_arenas_are_capped_unless_the_user_chose(monkeypatch: pytest.MonkeyPatch) -> None:
+    import platform
+
+    from service.server import limit_malloc_arenas
+
+    monkeypatch.delenv("MALLOC_ARENA_MAX", raising=False)
+    assert limit_malloc_arenas(0) is False  # 0: glibc's default, untouched
+    if sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc":
+        assert limit_malloc_arenas(2) is True
+    monkeypatch.setenv("MALLOC_ARENA_MAX", "4")
+    assert limit_malloc_arenas(2) is False  # the user's setting wins
+
+
 def test_http_parser_choice() -> None:
     from service.server import http_implementation, http_protocol
 
@@ -640,6 +653,7 @@ def test_help_lists_every_limit_with_its_default() -> None:
         "--graceful-timeout-s",
         "--access-log",
         "--http",
+        "--malloc-arenas",
     ):
         assert flag in text, flag
     assert "LSP_BODY_TIMEOUT_S; default: 30.0" in " ".join(text.split())
