@@ -277,16 +277,26 @@ def train_runs(
                 fh,
                 t0,
             )
-        for name, (proc, fh, start) in procs.items():
-            rc = proc.wait()
-            fh.close()
-            seconds[name] = time.perf_counter() - start
-            if rc != 0:
-                for other, (p, _, _) in procs.items():
-                    if other != name and p.poll() is None:
+        # Poll rather than wait in order: a run that fails early stops the other at once instead
+        # of after the other's full run.
+        running = dict(procs)
+        while running:
+            for name, (proc, fh, start) in list(running.items()):
+                rc = proc.poll()
+                if rc is None:
+                    continue
+                fh.close()
+                seconds[name] = time.perf_counter() - start
+                del running[name]
+                if rc != 0:
+                    for p, other_fh, _ in running.values():
                         p.terminate()
-                tail = (logs / f"fumet-train-{name}.log").read_text(errors="replace")[-3000:]
-                raise RuntimeError(f"fumet-train {name} failed with exit code {rc}; last output:\n{tail}")
+                        p.wait()
+                        other_fh.close()
+                    tail = (logs / f"fumet-train-{name}.log").read_text(errors="replace")[-3000:]
+                    raise RuntimeError(f"fumet-train {name} failed with exit code {rc}; last output:\n{tail}")
+            if running:
+                time.sleep(2.0)
     else:
         for name, argv in todo.items():
             t0 = time.perf_counter()
@@ -340,9 +350,20 @@ def trivial_baselines(world: Path, max_depth_m: float = 80.0) -> dict[str, Any]:
     return out
 
 
-def oracle(world: Path, run: Path, lsp_url: str, truth: dict[str, float]) -> dict[str, Any]:
-    """H* from the exact depth of the training frames, with the LSP's and the true car heights."""
-    from benchmarks.fumet_synthetic import load_training_frames, oracle_geometry
+def oracle(
+    world: Path,
+    run: Path,
+    lsp_url: str,
+    truth: dict[str, float],
+    networks: dict[str, Path] | None = None,
+) -> dict[str, Any]:
+    """H* from the exact depth of the training frames, with the LSP's and the true car heights.
+
+    ``networks`` ({name: checkpoint}) also puts each trained network's depth of the same frames
+    through the same bank (``benchmarks.fumet_synthetic.network_h_star``), with ``run``'s
+    settings for all of them: what each network's geometry alone would give H*.
+    """
+    from benchmarks.fumet_synthetic import load_training_frames, network_h_star, oracle_geometry
     from fumet.config import TrainConfig
     from fumet.lsp_client import make_predictor
 
@@ -352,7 +373,8 @@ def oracle(world: Path, run: Path, lsp_url: str, truth: dict[str, float]) -> dic
     assert predictor is not None
     frames = load_training_frames(cfg, predictor)
     result = oracle_geometry(frames, cfg, truth)
-    return {"rows": result["rows"], "depth_divisor": result["depth_divisor"]}
+    nets = {name: network_h_star(ckpt, frames, cfg, truth) for name, ckpt in (networks or {}).items()}
+    return {"rows": result["rows"], "depth_divisor": result["depth_divisor"], "networks": nets}
 
 
 def judge(result: dict[str, Any]) -> dict[str, Any]:
@@ -387,6 +409,56 @@ def _min(seconds: float | None) -> str:
 
 def _pct(v: float | None) -> str:
     return "–" if v is None else f"{100 * v:+.1f} %"
+
+
+NETWORK_LABELS = {"fumet": "FUMET", "baseline": "plain Monodepth2", "init": "pretrained init"}
+
+
+def render_decomposition(r: dict[str, Any]) -> list[str]:
+    """The section 'where the H* error comes from' (empty for results without network rows)."""
+    nets = r["oracle"].get("networks") or {}
+    if not nets:
+        return []
+    learned = {x["rig"]: x["rel_error"] for x in r["rigs"]}
+    names = [n for n in ("fumet", "baseline", "init") if n in nets]
+    header = ["sequence", "true (m)", "exact depth, LSP", "exact depth, true heights"]
+    header += [f"{NETWORK_LABELS[n]} depth, {src}" for n in names for src in ("true heights", "LSP")]
+    header += ["learned H* (training)"]
+    by_rig = {n: {x["rig"]: x for x in nets[n]["rows"]} for n in names}
+    rows = []
+    for x in r["oracle"]["rows"]:
+        rig = x["rig"]
+        row = [rig, x["true_m"], _pct(x["lsp_filtered_rel_error"]), _pct(x["true_filtered_rel_error"])]
+        for n in names:
+            y = by_rig[n].get(rig, {})
+            row += [_pct(y.get("true_filtered_rel_error")), _pct(y.get("lsp_filtered_rel_error"))]
+        rows.append([*row, _pct(learned.get(rig))])
+    geo_rows = []
+    for n in names:
+        for rig, g in nets[n]["geometry"].items():
+            ratios = [g["road_height_ratio"], g["silhouette_ratio"], g["cam_over_sil_ratio"]]
+            geo_rows.append([NETWORK_LABELS[n], rig, *ratios, g["cars"]])
+    geo = md_table(
+        ["network", "sequence", "road height", "silhouette", "(h_road/H_sil) / (H_cam/H_car)", "cars"],
+        geo_rows,
+    )
+    return [
+        "## Where the H* error comes from",
+        "",
+        "Each trained network's depth of the same training frames (eval mode, no augmentation) through "
+        "the same bank as the oracle (two epochs, outlier filter, the FUMET run's car selection), with "
+        "the true car heights (the network's geometry alone) and with the LSP's. H* is scale-free, so "
+        "the scale-ambiguous baseline and the pretrained initialisation can be read the same way. "
+        "Error against the true camera height:",
+        "",
+        md_table(header, rows),
+        "",
+        "Geometry per rig on the cars that give samples, after per-image median alignment (1.0 is "
+        "right; the last ratio is the factor by which a car's sample misses the truth, median):",
+        "",
+        geo,
+        "",
+    ]
 
 
 def render_markdown(r: dict[str, Any]) -> str:
@@ -517,6 +589,7 @@ def render_markdown(r: dict[str, Any]) -> str:
         ["sequence", "true (m)", "H* with LSP heights (m)", "error", "H* with true heights (m)", "error"],
         oracle_rows,
     )
+    decomposition = render_decomposition(r)
     secs = r["seconds"]
     sc = r.get("stage_compute_s", {})
     heights = ", ".join(f"{h:g}" for h in w["camera_heights_m"])
@@ -589,6 +662,7 @@ def render_markdown(r: dict[str, Any]) -> str:
         "",
         oracle_tab,
         "",
+        *decomposition,
         "Reproduce the AbsRel figures: "
         f"`fumet-eval --data-path {r['out']}/{w['path']} --checkpoint {r['out']}/{r['fumet']['checkpoint']} "
         "--split synth --part test` (and the same with the baseline's checkpoint).",
@@ -782,8 +856,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     seconds: dict[str, float] = {}
 
     t0 = time.perf_counter()
-    pre_world = make_world(out / "pretrain_world", spec.pretrain_world, logs)
-    world = make_world(out / "world", spec.world, logs)
+    # Rendering is the one stage that parallelises over processes; every core helps.
+    workers = os.cpu_count() or 1
+    pre_world = make_world(out / "pretrain_world", spec.pretrain_world, logs, workers=workers)
+    world = make_world(out / "world", spec.world, logs, workers=workers)
     seconds["render"] = time.perf_counter() - t0
     truth = true_camera_heights(world)
 
@@ -795,7 +871,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.lsp_model is not None:
         lsp_model = args.lsp_model.resolve()
     else:
-        lsp_model, _ = make_lsp(out / "lsp", replace(spec.lsp, seed=spec.train.seed), logs)
+        lsp_model, _ = make_lsp(out / "lsp", replace(spec.lsp, seed=spec.train.seed), logs, workers=workers)
     seconds["lsp"] = time.perf_counter() - t0
 
     with LspService(lsp_model, logs / "lsp-serve.log", threads=1) as service:
@@ -810,14 +886,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         seconds["train"] = time.perf_counter() - t0
         seconds.update({f"train_{k}": v for k, v in train_s.items()})
         t0 = time.perf_counter()
-        oracle_result = oracle(world, runs / "fumet", service.url, truth)
+        init_ckpt = init_checkpoint(pretrained, runs / "baseline", out)
+        nets = {name: runs / name / "last.pt" for name in jobs} | {"init": init_ckpt}
+        oracle_result = oracle(world, runs / "fumet", service.url, truth, nets)
         seconds["oracle"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     evals = {
         name: evaluate_depth(world, runs / name / "last.pt", out / f"eval_{name}", logs) for name in jobs
     }
-    init_ckpt = init_checkpoint(pretrained, runs / "baseline", out)
     evals["init"] = evaluate_depth(world, init_ckpt, out / "eval_init", logs)
     trivial = trivial_baselines(world)
     seconds["eval"] = time.perf_counter() - t0

@@ -56,7 +56,7 @@ from fumet.config import TrainConfig
 from fumet.data.base import NO_AUGMENT
 from fumet.lsp_client import LSPClient, SizePredictor, collect_car_heights
 from fumet.networks import disp_to_depth
-from fumet.scale import CameraHeightBank, compute_frame_samples
+from fumet.scale import CameraHeightBank, compute_frame_samples, sample_cars
 from fumet.train import car_tensors, load_depth_model, make_dataset
 from lsp.cli import HelpFormatter, configure_logging
 
@@ -434,9 +434,14 @@ def bank_estimates(
     }
 
 
-def oracle_geometry(frames: TrainingFrames, cfg: TrainConfig, truth: dict[str, float]) -> dict[str, Any]:
-    """H* from the exact depth (divided by :data:`GT_DEPTH_DIVISOR`) with LSP and with true car heights."""
-    depth = frames.depth_gt_m / GT_DEPTH_DIVISOR
+def h_star_rows(
+    depth: Tensor, frames: TrainingFrames, cfg: TrainConfig, truth: dict[str, float]
+) -> dict[str, Any]:
+    """H* per rig from ``depth`` (any unit) through the bank, with the LSP's and with the true car heights.
+
+    H* is scale-free (a ratio of the road's camera height to the silhouettes in the same depth),
+    so ``depth`` may be exact, a network's raw output or a median-aligned one.
+    """
     runs = {
         "lsp": bank_estimates(depth, frames, frames.lsp_heights_m, cfg),
         "true": bank_estimates(depth, frames, frames.true_heights_m, cfg),
@@ -450,7 +455,50 @@ def oracle_geometry(frames: TrainingFrames, cfg: TrainConfig, truth: dict[str, f
                 row[f"{src}_{mode}_m"] = got
                 row[f"{src}_{mode}_rel_error"] = None if got is None else (got - true_m) / true_m
         rows.append(row)
-    return {"depth_divisor": GT_DEPTH_DIVISOR, "rows": rows, "runs": runs}
+    return {"rows": rows, "runs": runs}
+
+
+def oracle_geometry(frames: TrainingFrames, cfg: TrainConfig, truth: dict[str, float]) -> dict[str, Any]:
+    """H* from the exact depth (divided by :data:`GT_DEPTH_DIVISOR`) with LSP and with true car heights."""
+    exact = h_star_rows(frames.depth_gt_m / GT_DEPTH_DIVISOR, frames, cfg, truth)
+    return {"depth_divisor": GT_DEPTH_DIVISOR, **exact}
+
+
+def subset_frames(frames: TrainingFrames, keep: list[int]) -> TrainingFrames:
+    """The frames at indices ``keep``."""
+    idx = torch.as_tensor(keep, dtype=torch.long)
+    return TrainingFrames(
+        image=frames.image[idx],
+        depth_gt_m=frames.depth_gt_m[idx],
+        K=frames.K[idx],
+        inv_K=frames.inv_K[idx],
+        segms=frames.segms[idx],
+        lsp_heights_m=frames.lsp_heights_m[idx],
+        true_heights_m=frames.true_heights_m[idx],
+        rig_ids=[frames.rig_ids[i] for i in keep],
+    )
+
+
+def network_h_star(
+    ckpt: Path, frames: TrainingFrames, cfg: TrainConfig, truth: dict[str, float]
+) -> dict[str, Any]:
+    """Where a trained network's H* error comes from, rig by rig.
+
+    The network's depth (median-aligned per image; H* does not depend on it) goes through the
+    bank with the LSP's heights and with the true ones (:func:`h_star_rows`), and its geometry
+    per rig is compared with the exact depth's (:func:`geometry_figures` on the cars that give
+    samples under ``cfg``). With the exact-depth oracle beside it this separates the LSP's share
+    of the error (exact depth, LSP heights) from the network's (network depth, true heights).
+    """
+    aligned, abs_rel = network_depth_median_aligned(ckpt, frames)
+    result = h_star_rows(aligned, frames, cfg, truth)
+    geometry: dict[str, Any] = {}
+    for rig in sorted(truth):
+        keep = [i for i, r in enumerate(frames.rig_ids) if r == rig]
+        if keep:
+            sub = subset_frames(frames, keep)
+            geometry[rig] = geometry_figures(aligned[keep], sub, cfg, truth, sample_cars_only=True)
+    return {"rows": result["rows"], "geometry": geometry, "abs_rel_median_aligned": abs_rel}
 
 
 def erode_masks(masks: Tensor, pixels: int) -> Tensor:
@@ -462,7 +510,12 @@ def erode_masks(masks: Tensor, pixels: int) -> Tensor:
 
 
 def geometry_figures(
-    depth_m: Tensor, frames: TrainingFrames, cfg: TrainConfig, truth: dict[str, float], erode_px: int = 0
+    depth_m: Tensor,
+    frames: TrainingFrames,
+    cfg: TrainConfig,
+    truth: dict[str, float],
+    erode_px: int = 0,
+    sample_cars_only: bool = False,
 ) -> dict[str, float | int | None]:
     """How far a metric depth's road plane and car silhouettes are from the truth (medians).
 
@@ -470,17 +523,22 @@ def geometry_figures(
     frames with road), ``silhouette_ratio`` (silhouette / true car height, median over cars) and
     ``cam_over_sil_ratio`` (``(h_road / H_sil) / (H_cam / H_car)`` per car, median: the factor by
     which the car samples' H* would miss the truth), with the frame and car counts.
+    ``sample_cars_only``: only the cars that may give a scale sample under ``cfg``
+    (``min_car_height_px``, ``skip_border_cars``; :func:`fumet.scale.sample_cars`).
     """
     masks = car_tensors(frames.segms, frames.true_heights_m)
+    valid = masks.valid
+    if sample_cars_only:
+        valid = valid & sample_cars(masks.cars, cfg.min_car_height_px, cfg.skip_border_cars)
     cars = erode_masks(masks.cars, erode_px) if erode_px else masks.cars
     s = compute_frame_samples(
         depth_m, frames.K, frames.inv_K, masks.road, cars, masks.heights_m,
-        car_valid=masks.valid, min_road_fraction=cfg.min_road_fraction,
+        car_valid=valid, min_road_fraction=cfg.min_road_fraction,
     )  # fmt: skip
     cam_true = torch.tensor([truth[r] for r in frames.rig_ids], dtype=depth_m.dtype)
     road_ok = s.road_valid & (s.unscaled_height > 0)
     road_ratio = s.unscaled_height[road_ok] / cam_true[road_ok]
-    car_ok = masks.valid & (s.silhouette_heights > 1e-9) & road_ok.unsqueeze(1)
+    car_ok = valid & (s.silhouette_heights > 1e-9) & road_ok.unsqueeze(1)
     heights = masks.heights_m.to(depth_m.dtype)
     sil_ratio = (s.silhouette_heights / heights)[car_ok]
     per_car = (s.unscaled_height.unsqueeze(1) / s.silhouette_heights) / (cam_true.unsqueeze(1) / heights)

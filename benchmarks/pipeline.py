@@ -36,8 +36,11 @@ class WorldSpec:
     seed: int = 0
 
 
-def make_world(out: Path, spec: WorldSpec, logs: Path) -> Path:
-    """Render the world with ``fumet-synth`` unless ``out`` already holds it; returns ``out``."""
+def make_world(out: Path, spec: WorldSpec, logs: Path, workers: int = 1) -> Path:
+    """Render the world with ``fumet-synth`` unless ``out`` already holds it; returns ``out``.
+
+    ``workers`` is ``fumet-synth --workers`` (the output does not depend on it).
+    """
     if (out / "fumet_synth_config.json").is_file():
         log.info("reusing synthetic world %s", out)
         return out
@@ -52,7 +55,7 @@ def make_world(out: Path, spec: WorldSpec, logs: Path) -> Path:
         str(spec.frames),
     ]
     argv += ["--width", str(spec.width), "--height", str(spec.height), "--camera-heights", heights]
-    argv += ["--seed", str(spec.seed)]
+    argv += ["--seed", str(spec.seed), "--workers", str(max(1, workers))]
     if spec.kitti_object_frames > 0:
         argv += ["--kitti-object", str(spec.kitti_object_frames)]
         argv += ["--kitti-width", str(spec.kitti_width), "--kitti-height", str(spec.kitti_height)]
@@ -82,11 +85,15 @@ class LspSpec:
     seed: int = 0
 
 
-def make_lsp(out: Path, spec: LspSpec, logs: Path) -> tuple[Path, Path]:
-    """``lsp-synth`` -> ``lsp-train`` -> ``lsp-export``; returns (ONNX model, checkpoint)."""
+def make_lsp(out: Path, spec: LspSpec, logs: Path, workers: int = 1) -> tuple[Path, Path]:
+    """``lsp-synth`` -> ``lsp-train`` -> ``lsp-export``; returns (ONNX model, checkpoint).
+
+    ``workers`` is ``lsp-synth --workers`` (the photos do not depend on it).
+    """
     dvm = out / "dvm"
     if not (dvm / "resized_DVM").is_dir():
         argv = ["lsp-synth", "--out", str(dvm), "--images", str(spec.images), "--seed", str(spec.seed)]
+        argv += ["--workers", str(max(1, workers))]
         run_cli(argv, logs / "lsp-synth.log")
     run = out / "lsp_run"
     ckpt = run / "last.pt"

@@ -36,6 +36,7 @@ import json
 import logging
 import math
 import os
+import random
 import sqlite3
 import threading
 import time
@@ -466,12 +467,20 @@ def _retry_after_s(value: str | None) -> float | None:
     return max(0.0, (when - datetime.datetime.now(datetime.timezone.utc)).total_seconds())
 
 
+OVERLOAD_STATUSES = (429, 503)  # the service's "not now, come back": the request was not served
+
+
 class _RetryableHTTPError(Exception):
     """A 5xx or 429 answer: worth another try (after ``retry_after_s`` if the service said so)."""
 
-    def __init__(self, message: str, retry_after_s: float | None) -> None:
+    def __init__(self, message: str, retry_after_s: float | None, status: int = 500) -> None:
         super().__init__(message)
         self.retry_after_s = retry_after_s
+        self.status = status
+
+    @property
+    def overload(self) -> bool:
+        return self.status in OVERLOAD_STATUSES
 
 
 def _run_sync(coro: Coroutine[Any, Any, T]) -> T:
@@ -503,9 +512,13 @@ class LSPClient(_CachedPredictor):
         token: bearer token, if the service requires one.
         batch_size: crops per request.
         max_concurrency: requests in flight at once.
-        retries: extra attempts after a 5xx or 429 answer or a connection error (tenacity).
+        retries: extra attempts after a 5xx answer or a connection error (tenacity).
         backoff_s: first retry delay, seconds; doubled each attempt up to 30 s (a ``Retry-After``
-            header, capped at 30 s, wins when longer).
+            header, capped at 30 s, wins when longer), times a random 1-1.5 so that concurrent
+            requests refused together do not come back together.
+        overload_patience_s: how long one request keeps retrying while the service answers 503 or
+            429 (overloaded, draining, not ready: the request was not served), whatever ``retries``
+            says; a busy service then slows a pass down instead of failing it.
         timeout_s: per-request timeout, seconds.
         cache_dir: folder of the on-disk cache (``None``: in memory for this object only).
         show_progress: tqdm bar over requests.
@@ -526,11 +539,15 @@ class LSPClient(_CachedPredictor):
         show_progress: bool = False,
         transport: httpx.AsyncBaseTransport | None = None,
         request_format: str = "multipart",
+        overload_patience_s: float = 300.0,
     ) -> None:
         if request_format not in ("multipart", "json"):
             raise ValueError(f"request_format must be multipart or json, got {request_format!r}")
-        if batch_size < 1 or max_concurrency < 1 or retries < 0:
-            raise ValueError("batch_size and max_concurrency must be >= 1 and retries >= 0")
+        if batch_size < 1 or max_concurrency < 1 or retries < 0 or overload_patience_s < 0:
+            raise ValueError(
+                "batch_size and max_concurrency must be >= 1, retries and overload_patience_s >= 0"
+            )
+        self.overload_patience_s = overload_patience_s
         self.base_url = base_url.rstrip("/")
         self.token = token
         self.batch_size = batch_size
@@ -607,16 +624,16 @@ class LSPClient(_CachedPredictor):
                 problem = response.text
             raise LSPRequestError(code, problem)
         raise _RetryableHTTPError(
-            f"HTTP {code}: {response.text[:200]}", _retry_after_s(response.headers.get("Retry-After"))
+            f"HTTP {code}: {response.text[:200]}", _retry_after_s(response.headers.get("Retry-After")), code
         )
 
     def _wait_s(self, state: tenacity.RetryCallState) -> float:
-        """Exponential backoff, or the service's ``Retry-After`` (capped at 30 s) when longer."""
+        """Exponential backoff, or the service's ``Retry-After`` (capped at 30 s) when longer, jittered."""
         delay = self._backoff(state)
         exc = state.outcome.exception() if state.outcome is not None else None
         if isinstance(exc, _RetryableHTTPError) and exc.retry_after_s is not None:
             delay = max(delay, min(exc.retry_after_s, MAX_DELAY_S))
-        return delay
+        return delay * random.uniform(1.0, 1.5)
 
     async def _send(self, client: httpx.AsyncClient, method: str, url: str, **kwargs: Any) -> httpx.Response:
         """One request with retries on 5xx, 429 and connection errors; raises on other 4xx at once."""
@@ -633,18 +650,31 @@ class LSPClient(_CachedPredictor):
                 state.upcoming_sleep,
             )
 
+        failures = 0  # attempts that were not an overload answer: bounded by ``retries``
+
+        def stop(state: tenacity.RetryCallState) -> bool:
+            nonlocal failures
+            exc = state.outcome.exception() if state.outcome is not None else None
+            if isinstance(exc, _RetryableHTTPError) and exc.overload:
+                return state.seconds_since_start >= self.overload_patience_s
+            failures += 1
+            return failures >= self.retries + 1
+
         retrying = tenacity.AsyncRetrying(
-            stop=tenacity.stop_after_attempt(self.retries + 1),
+            stop=stop,
             wait=self._wait_s,
             retry=tenacity.retry_if_exception_type((_RetryableHTTPError, httpx.TransportError)),
             before_sleep=before_sleep,
         )
+        started = time.monotonic()
         try:
             return await retrying(self._send_once, client, method, url, **kwargs)
         except tenacity.RetryError as exc:
             last = exc.last_attempt.exception()
+            tries, spent = exc.last_attempt.attempt_number, time.monotonic() - started
+            where = f"{method} {self.base_url}{url}"
             raise LSPUnavailableError(
-                f"LSP {method} {self.base_url}{url} failed after {self.retries + 1} tries: {_describe(last)}"
+                f"LSP {where} failed after {tries} tries in {spent:.1f} s: {_describe(last)}"
             ) from last
 
     async def _predict_batch(

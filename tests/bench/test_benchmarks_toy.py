@@ -81,6 +81,18 @@ def test_oracle_geometry_is_scale_free_and_exact(demo_run: Path, tmp_path: Path)
         assert chosen["no_filter"][rig] == pytest.approx(true_m, rel=0.03)
     figures = fumet_synthetic.geometry_figures(frames.depth_gt_m, frames, cfg, truth)
     assert figures["road_height_ratio"] == pytest.approx(1.0, rel=0.05)
+    # The decomposition's pieces: rows from any depth unit agree, per-rig subsets, sample cars only.
+    rows = fumet_synthetic.h_star_rows(frames.depth_gt_m * 3.0, frames, tall, truth)["rows"]
+    for row in rows:
+        assert row["true_no_filter_m"] == pytest.approx(chosen["no_filter"][row["rig"]], rel=1e-4)
+    rig = sorted(truth)[0]
+    keep = [i for i, r in enumerate(frames.rig_ids) if r == rig]
+    sub = fumet_synthetic.subset_frames(frames, keep)
+    assert sub.rig_ids == [rig] * len(keep) and sub.image.shape[0] == len(keep)
+    sampled = fumet_synthetic.geometry_figures(sub.depth_gt_m, sub, tall, truth, sample_cars_only=True)
+    every = fumet_synthetic.geometry_figures(sub.depth_gt_m, sub, tall, truth)
+    assert 0 < sampled["cars"] < every["cars"]
+    assert sampled["cam_over_sil_ratio"] == pytest.approx(1.0, rel=0.05)
 
 
 def test_speed_client_passes_toy(demo_run: Path, tmp_path: Path) -> None:

@@ -35,7 +35,13 @@ def test_report_carries_the_contract(proof: Path) -> None:
     assert len(data["fumet_history"]) == data["spec"]["train"]["epochs"]
     assert all("diagnostics" in h for h in data["fumet_history"])
     assert (proof / "h_star.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    networks = data["oracle"]["networks"]
+    assert set(networks) == {"fumet", "baseline", "init"}
+    for net in networks.values():
+        assert [r["rig"] for r in net["rows"]] == [r["rig"] for r in data["rigs"]]
+        assert set(net["geometry"]) <= {r["rig"] for r in data["rigs"]}
     text = (proof / "fumet_proof.md").read_text()
+    assert "## Where the H* error comes from" in text
     assert "## Targets" in text and "trivial: constant depth" in text and "Per-epoch diagnostics" in text
     copy = proof / "copy"
     assert (copy / "fumet_proof.md").is_file() and (copy / "fumet_proof_h_star.png").is_file()
@@ -65,3 +71,20 @@ def test_ablation_rows(proof: Path) -> None:
     assert configs["first_update_0"]["first_update_epoch"] == 0
     assert reference["road_masking"] is True and configs["official_road"]["road_masking"] is False
     assert "where we differ from the official code" in (proof / "fumet_ablation.md").read_text()
+
+
+def test_parallel_runs_stop_at_the_first_failure(tmp_path: Path) -> None:
+    """A run that fails early stops its partner at once, with the failing run's log tail."""
+    import sys
+    import time
+
+    logs, runs = tmp_path / "logs", tmp_path / "runs"
+    logs.mkdir()
+    jobs = {
+        "slow": [sys.executable, "-c", "import time; time.sleep(60)"],
+        "broken": [sys.executable, "-c", "print('no LSP'); raise SystemExit(3)"],
+    }
+    t0 = time.perf_counter()
+    with pytest.raises(RuntimeError, match=r"fumet-train broken failed with exit code 3(.|\n)*no LSP"):
+        fumet_proof.train_runs(jobs, runs, logs, epochs=1, parallel=True)
+    assert time.perf_counter() - t0 < 30

@@ -161,6 +161,37 @@ def test_retry_after_503(service: tuple[LiveServer, FaultInjector], status: int)
     assert np.isfinite(dims).all()
 
 
+def test_overload_answers_are_retried_past_the_attempt_limit(
+    service: tuple[LiveServer, FaultInjector],
+) -> None:
+    """503/429 (not served) are retried for ``overload_patience_s``, however many tries; other
+    5xx count against ``retries``. A training pass beside a busy service slows down, not fails."""
+    live, app = service
+    items = crops(3, seed=6)
+    client = LSPClient(live.url, batch_size=8, retries=1, backoff_s=0.01)
+    _ = client.model_version
+    app.fail_next = [503, 429, 503, 503, 503]
+    before = app.predict_posts
+    dims = client.predict(items)
+    assert app.predict_posts - before == 6 and client.stats.retries == 5
+    assert np.isfinite(dims).all()
+    # Other 5xx: two tries (retries=1), then a one-line error that says how many and how long.
+    app.fail_next = [502, 502, 502]
+    with pytest.raises(LSPUnavailableError, match=r"failed after 2 tries in [0-9.]+ s: HTTP 502"):
+        client.predict(crops(2, seed=7))
+    app.fail_next = []
+    # An impatient client gives up on overload once its patience is spent.
+    impatient = LSPClient(live.url, batch_size=8, retries=0, backoff_s=0.05, overload_patience_s=1.0)
+    _ = impatient.model_version
+    app.fail_next = [503] * 50
+    try:
+        with pytest.raises(LSPUnavailableError, match="HTTP 503"):
+            impatient.predict(crops(2, seed=8))
+    finally:
+        app.fail_next = []
+    assert 2 <= impatient.stats.status_counts[503] < 50  # stopped by its patience, not the list
+
+
 def test_no_retry_after_4xx(service: tuple[LiveServer, FaultInjector]) -> None:
     live, app = service
     client = LSPClient(live.url, batch_size=8, backoff_s=0.01)
@@ -348,7 +379,7 @@ def test_uncached_pass_checks_the_version_too(two_models: tuple[LiveServer, Mode
 # --- a failed pass keeps what it got ------------------------------------------------------------
 
 
-@pytest.mark.parametrize("fault", ["422", "503-exhausted"])
+@pytest.mark.parametrize("fault", ["422", "502-exhausted"])
 def test_failed_pass_keeps_answers_and_retry_resumes(
     service: tuple[LiveServer, FaultInjector], onnx_model: Path, tmp_path: Path, fault: str
 ) -> None:
@@ -358,7 +389,7 @@ def test_failed_pass_keeps_answers_and_retry_resumes(
         live.url, batch_size=2, max_concurrency=1, retries=2, backoff_s=0.01, cache_dir=tmp_path
     )
     _ = client.model_version
-    app.fail_next = [None, None, *([422] if fault == "422" else [503] * 3)]
+    app.fail_next = [None, None, *([422] if fault == "422" else [502] * 3)]
     before = app.predict_posts
     with pytest.raises(LSPRequestError if fault == "422" else LSPUnavailableError):
         client.predict(items)
