@@ -442,6 +442,12 @@ def render_decomposition(r: dict[str, Any]) -> list[str]:
         ["network", "sequence", "road height", "silhouette", "(h_road/H_sil) / (H_cam/H_car)", "cars"],
         geo_rows,
     )
+    band_rows = []
+    for n in names:
+        for kind, values in (nets[n].get("depth_ratio_by_row_band") or {}).items():
+            band_rows.append([NETWORK_LABELS[n], kind, *["–" if v is None else f"{v:.2f}" for v in values]])
+    n_bands = max((len(r) - 2 for r in band_rows), default=0)
+    bands = md_table(["network", "pixels", *[f"rows {i + 1}/{n_bands}" for i in range(n_bands)]], band_rows)
     return [
         "## Where the H* error comes from",
         "",
@@ -457,6 +463,12 @@ def render_decomposition(r: dict[str, Any]) -> list[str]:
         "right; the last ratio is the factor by which a car's sample misses the truth, median):",
         "",
         geo,
+        "",
+        "Depth after per-image median alignment over the exact depth, median per band of image rows "
+        "(band 1 at the top): a road bent upwards (far bands below 1) tilts "
+        "the fitted plane and raises the camera height measured against it.",
+        "",
+        bands,
         "",
     ]
 

@@ -54,6 +54,7 @@ from benchmarks.pipeline import (
 )
 from fumet.config import TrainConfig
 from fumet.data.base import NO_AUGMENT
+from fumet.data.masks import ROAD_LABEL
 from fumet.lsp_client import LSPClient, SizePredictor, collect_car_heights
 from fumet.networks import disp_to_depth
 from fumet.scale import CameraHeightBank, compute_frame_samples, sample_cars
@@ -492,13 +493,55 @@ def network_h_star(
     """
     aligned, abs_rel = network_depth_median_aligned(ckpt, frames)
     result = h_star_rows(aligned, frames, cfg, truth)
+    bands = depth_ratio_by_row_band(aligned, frames)
     geometry: dict[str, Any] = {}
     for rig in sorted(truth):
         keep = [i for i, r in enumerate(frames.rig_ids) if r == rig]
         if keep:
             sub = subset_frames(frames, keep)
             geometry[rig] = geometry_figures(aligned[keep], sub, cfg, truth, sample_cars_only=True)
-    return {"rows": result["rows"], "geometry": geometry, "abs_rel_median_aligned": abs_rel}
+    return {
+        "rows": result["rows"],
+        "geometry": geometry,
+        "depth_ratio_by_row_band": bands,
+        "abs_rel_median_aligned": abs_rel,
+    }
+
+
+def depth_ratio_by_row_band(
+    depth: Tensor, frames: TrainingFrames, bands: int = 6, max_depth_m: float = 80.0
+) -> dict[str, list[float | None]]:
+    """Where a median-aligned depth is too near or too far: median ``depth / exact`` per row band.
+
+    The image rows are cut into ``bands`` equal bands, top to bottom; for each band and each of
+    road, car and other pixels (with exact depth in (0, ``max_depth_m``]), the median over frames of
+    each frame's median ratio (None with fewer than 10 pixels in every frame). 1.0 is right; a road
+    whose far bands read well below 1 and near bands above is a road bent upwards, which tilts the
+    fitted plane and inflates the camera height measured against it.
+
+    Args:
+        depth: (B, 1, H, W) depth aligned to metres (e.g. :func:`network_depth_median_aligned`).
+        frames: the frames ``depth`` belongs to.
+    """
+    gt = frames.depth_gt_m
+    valid = (gt > 1e-3) & (gt <= max_depth_m)
+    seg = frames.segms.long().unsqueeze(1)
+    kinds = {"road": seg == ROAD_LABEL, "car": (seg > 0) & (seg < ROAD_LABEL), "other": seg == 0}
+    ratio = depth / torch.where(valid, gt, torch.ones_like(gt))
+    H = gt.shape[-2]
+    out: dict[str, list[float | None]] = {}
+    for kind, mask in kinds.items():
+        row: list[float | None] = []
+        for b in range(bands):
+            rows = slice(b * H // bands, (b + 1) * H // bands)
+            per_frame = []
+            for i in range(gt.shape[0]):
+                m = (mask[i] & valid[i])[:, rows]
+                if int(m.sum()) >= 10:
+                    per_frame.append(float(ratio[i][:, rows][m].median()))
+            row.append(float(np.median(per_frame)) if per_frame else None)
+        out[kind] = row
+    return out
 
 
 def erode_masks(masks: Tensor, pixels: int) -> Tensor:

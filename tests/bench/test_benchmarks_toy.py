@@ -93,6 +93,10 @@ def test_oracle_geometry_is_scale_free_and_exact(demo_run: Path, tmp_path: Path)
     every = fumet_synthetic.geometry_figures(sub.depth_gt_m, sub, tall, truth)
     assert 0 < sampled["cars"] < every["cars"]
     assert sampled["cam_over_sil_ratio"] == pytest.approx(1.0, rel=0.05)
+    bands = fumet_synthetic.depth_ratio_by_row_band(frames.depth_gt_m * 2.0, frames, bands=4)
+    assert set(bands) == {"road", "car", "other"} and all(len(v) == 4 for v in bands.values())
+    assert bands["road"][-1] == pytest.approx(2.0) and bands["road"][0] is None  # no road at the top
+    assert all(v == pytest.approx(2.0) for row in bands.values() for v in row if v is not None)
 
 
 def test_speed_client_passes_toy(demo_run: Path, tmp_path: Path) -> None:
