@@ -17,7 +17,10 @@ project's real CLIs and reused when its output is already there:
 3. An LSP is trained (``lsp-synth`` -> ``lsp-train`` -> ``lsp-export``) unless ``--lsp-model`` is
    given, and ``lsp-serve`` serves it on loopback.
 4. From the same initialisation and seed, ``fumet-train`` trains (a) plain Monodepth2 (alpha = beta
-   = 0, auto-masking on every pixel) and (b) FUMET, car heights from the service over HTTP, with
+   = 0) and (b) FUMET, both with a pose-only first epoch (road pixels auto-masked there only), then
+   the depth network at lr 2e-5 and the pose network at 1e-3
+   (``reports/fumet_first_depth_epoch.md`` measured why), and FUMET car heights from the service
+   over HTTP, with
    four of our options (``TrainSpec``; the ablation runs the official forms): L_cam and L_aux as a
    frame-wide change of scale (``--scale-losses global``) acting on one learnt metric scale shared
    by depth and pose translation (``--scale-parameter``: the photometric loss cannot see it, so the
@@ -83,12 +86,13 @@ class TrainSpec:
 
     epochs: int = 6
     batch_size: int = 4
-    lr: float = 1e-4
+    lr: float = 2e-5
     lr_step_epochs: int = 5
     lr_gamma: float = 0.1
     tau_mid: int = 3
-    pose_lr_scale: float = 10.0
+    pose_lr_scale: float = 50.0  # the pose network at 1e-3, the depth network (pretrained) at 2e-5
     freeze_depth_epochs: int = 1
+    road_masking_epochs: int = 1  # road pixels auto-masked in the pose warm-up only (ours)
     encoder: str = "resnet18"
     seed: int = 0
     max_steps_per_epoch: int | None = None
@@ -136,7 +140,7 @@ PRESETS: dict[str, ProofSpec] = {
         pretrain_world=_world(320, 96, 4, 200, PRETRAIN_HEIGHTS_M, 1000),
         pretrain=PretrainSpec(steps=900, batch_size=8, lr=2e-4),
         lsp=LspSpec(images=1500, image_size=96, epochs=6, batch_size=32),
-        train=TrainSpec(epochs=6, batch_size=4, lr=1e-4, lr_step_epochs=5, tau_mid=3),
+        train=TrainSpec(epochs=6, batch_size=4, lr=2e-5, lr_step_epochs=5, tau_mid=3),
     ),
     # One GPU at 640x192: a first sizing for the issue's "under 10 minutes on one H100", never run (no GPU
     # was lent to the session that wrote it); time it before trusting it.
@@ -145,7 +149,7 @@ PRESETS: dict[str, ProofSpec] = {
         pretrain_world=_world(640, 192, 6, 300, PRETRAIN_HEIGHTS_M, 1000),
         pretrain=PretrainSpec(steps=3000, batch_size=12, lr=2e-4),
         lsp=LspSpec(images=5000, image_size=160, epochs=8, batch_size=64),
-        train=TrainSpec(epochs=12, batch_size=12, lr=1e-4, lr_step_epochs=10, tau_mid=5),
+        train=TrainSpec(epochs=12, batch_size=12, lr=2e-5, lr_step_epochs=10, tau_mid=5),
     ),
     # Seconds: the test suite's end-to-end check of the plumbing (learns nothing).
     "smoke": ProofSpec(
@@ -153,7 +157,7 @@ PRESETS: dict[str, ProofSpec] = {
         pretrain_world=_world(128, 64, 2, 12, PRETRAIN_HEIGHTS_M, 1000),
         pretrain=PretrainSpec(steps=2, batch_size=2, lr=2e-4),
         lsp=LspSpec(images=24, image_size=32, epochs=1, batch_size=8),
-        train=TrainSpec(epochs=2, batch_size=2, lr=1e-4, lr_step_epochs=5, tau_mid=1, max_steps_per_epoch=2),
+        train=TrainSpec(epochs=2, batch_size=2, lr=2e-5, lr_step_epochs=5, tau_mid=1, max_steps_per_epoch=2),
     ),
 }
 
@@ -226,10 +230,10 @@ def train_argv(
         argv += ["--max-steps-per-epoch", str(t.max_steps_per_epoch)]
     if t.cpu_bf16:
         argv.append("--cpu-bf16")
-    # Road pixels are auto-masked in both runs (Monodepth2's rule): with the official
-    # --disable_road_masking the pose warm-up of this route diverged (see the README), and this
-    # way the two runs differ in the FUMET terms alone.
-    argv.append("--road-masking")
+    # Road pixels are auto-masked in the pose warm-up only, in both runs: with the official
+    # --disable_road_masking from the start the warm-up diverged, while auto-masking them once the
+    # depth network trains let the far road bend (see the README).
+    argv += ["--no-road-masking", "--road-masking-epochs", str(t.road_masking_epochs)]
     if not fumet:
         argv += ["--alpha", "0", "--beta", "0"]  # plain Monodepth2 losses
     else:
@@ -396,7 +400,8 @@ def judge(result: dict[str, Any]) -> dict[str, Any]:
         "fumet_over_baseline_median": fumet["abs_rel_median"] / base["abs_rel_median"],
         "fumet_within_5pct_of_baseline": fumet["abs_rel_median"]
         <= FUMET_VS_BASELINE_MAX * base["abs_rel_median"],
-        "baseline_scale_ambiguous": abs(np.log(base["scale_ratio_median"])) > np.log(1.5),
+        # bool(): a numpy bool would reach the JSON as the string "True"
+        "baseline_scale_ambiguous": bool(abs(np.log(base["scale_ratio_median"])) > np.log(1.5)),
     }
 
 
@@ -626,7 +631,9 @@ def render_markdown(r: dict[str, Any]) -> str:
         f"({r['spec']['pretrain']['steps']} steps), then Monodepth2 {tr['encoder']} trained "
         f"{tr['epochs']} epochs, batch {tr['batch_size']}, lr {tr['lr']:g} (x{tr['lr_gamma']:g} after "
         f"epoch {tr['lr_step_epochs']}), pose lr x{tr['pose_lr_scale']:g}, the first "
-        f"{tr['freeze_depth_epochs']} epoch(s) training the pose only, tau_mid {tr['tau_mid']}, twice from "
+        f"{tr['freeze_depth_epochs']} epoch(s) training the pose only, road pixels auto-masked in the first "
+        f"{tr.get('road_masking_epochs', 0)} epoch(s) only (official afterwards), tau_mid {tr['tau_mid']}, "
+        "twice from "
         f"the same initialisation and seed"
         + (", forward pass in bf16 autocast (`--cpu-bf16`)" if tr.get("cpu_bf16") else ", fp32")
         + f". LSP `{r['lsp_model']}` over HTTP.",
@@ -700,7 +707,11 @@ ABLATIONS: dict[str, tuple[str, list[str]]] = {
     ),
     "aux_cars": ("L_aux averaged over cars only (ours)", ["--aux-normalisation", "cars"]),
     "first_update_0": ("first epoch's samples kept in H* (ours)", ["--first-update-epoch", "0"]),
-    "official_road": ("road pixels never auto-masked (official)", ["--no-road-masking"]),
+    "official_road": (
+        "road pixels never auto-masked, warm-up included (official)",
+        ["--road-masking-epochs", "0"],
+    ),
+    "road_masked": ("road pixels auto-masked in every epoch (Monodepth2's rule)", ["--road-masking"]),
     "cpu_bf16": ("bf16 autocast of the forward pass on the CPU (ours)", ["--cpu-bf16"]),
     "top_silhouette": ("Silhouette Projector from the road plane (ours; diverged)", ["--silhouette", "top"]),
 }

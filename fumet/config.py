@@ -6,7 +6,8 @@ beta 1.0, tau_mid 20, eps 0.005, Monodepth2 ResNet-50 depth and pose networks, a
 FUMET code's choices: L_aux divided by the number of frames holding cars (``aux_normalisation``
 official; ``cars`` is our plain mean over cars), the first epoch's camera-height samples discarded
 (``first_update_epoch`` 1; 0 keeps them), and road pixels never auto-masked (the official
-``--disable_road_masking``; ``road_masking`` true masks them like any other pixel).
+``--disable_road_masking``; ``road_masking`` true masks them like any other pixel, and
+``road_masking_epochs`` N does so in the first N epochs only, e.g. a pose warm-up).
 
 Camera-height modes (paper table 4):
 
@@ -102,6 +103,7 @@ class TrainConfig:
     aux_space: str = "height"
     aux_normalisation: str = "official"
     road_masking: bool = False
+    road_masking_epochs: int = 0
     scale_losses: str = "per-pixel"
     scale_parameter: bool = False
     scale_lr: float = 0.02
@@ -119,6 +121,10 @@ class TrainConfig:
     log_every: int = 50
     diagnose_frames: int = 32
     tensorboard: bool = True
+
+    def road_masked(self, epoch_index: int) -> bool:
+        """Whether road pixels are auto-masked like any other in 0-based epoch ``epoch_index``."""
+        return self.road_masking or epoch_index < self.road_masking_epochs
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first inconsistent setting."""
@@ -145,6 +151,8 @@ class TrainConfig:
             raise ValueError(f"aux_normalisation must be official or cars, got {self.aux_normalisation!r}")
         if self.pose_lr_scale <= 0 or self.freeze_depth_epochs < 0:
             raise ValueError("pose_lr_scale must be > 0 and freeze_depth_epochs >= 0")
+        if self.road_masking_epochs < 0:
+            raise ValueError(f"road_masking_epochs must be >= 0, got {self.road_masking_epochs}")
         if self.first_update_epoch < 0:
             raise ValueError(f"first_update_epoch must be >= 0, got {self.first_update_epoch}")
         if self.aux_space not in ("height", "depth"):

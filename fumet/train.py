@@ -366,6 +366,7 @@ def compute_losses(
     lam_aux: float,
     cfg: TrainConfig,
     noise_generator: torch.Generator | None = None,
+    road_masking: bool | None = None,
 ) -> LossOutput:
     """FUMET's loss ``alpha lam_cam L_cam + beta lam_aux L_aux + L_sm + L_rec``, averaged over scales.
 
@@ -379,6 +380,8 @@ def compute_losses(
         camera_height_m: (B,) ``H*`` of each frame's rig, metres (0 where none).
         has_camera_height: (B,) bool, rig has ``H*``.
         lam_cam, lam_aux: this epoch's ``lambda_schedule``.
+        road_masking: auto-mask road pixels like any other (None: ``cfg.road_masking``; the
+            trainer passes ``cfg.road_masked(epoch)``).
     """
     raw = batch["image_raw"]
     K, inv_K = batch["K"], batch["inv_K"]
@@ -389,6 +392,7 @@ def compute_losses(
     prior = camera_height_m.to(torch.float32)
     use_cam = bool(has_camera_height.any()) and cfg.alpha * lam_cam > 0
     use_aux = cfg.beta * lam_aux > 0
+    road_masked = cfg.road_masking if road_masking is None else road_masking
     metric = cfg.alpha > 0 or cfg.beta > 0  # else plain Monodepth2: no geometry, no samples
     scale = outputs.get("depth_scale")
     rec_sum = smooth_sum = cam_sum = aux_sum = torch.zeros((), device=raw.device)
@@ -407,7 +411,7 @@ def compute_losses(
         warped = [G.warp_image(raw[:, j], depth, K, inv_K, outputs["T"][j]) for j in range(1, raw.shape[1])]
         rec, _ = min_reprojection_loss(
             target, warped, sources, automask=cfg.automask, generator=noise_generator,
-            ssim_weight=cfg.ssim_weight, identity_excluded=None if cfg.road_masking else masks.road,
+            ssim_weight=cfg.ssim_weight, identity_excluded=None if road_masked else masks.road,
         )  # fmt: skip
         target_s = target if s == 0 else F.interpolate(target, size=disp.shape[-2:], mode="area")
         smooth = smoothness_weight(s, cfg.smoothness_weight) * edge_aware_smoothness(disp, target_s)
@@ -555,7 +559,17 @@ def train_one_epoch(state: TrainState, loader: DataLoader, sampler: DistributedS
         autocast_on = amp_dtype is not None
         with torch.autocast(info.device.type, dtype=amp_dtype or torch.float32, enabled=autocast_on):
             outputs = forward_batch(batch, state.models, cfg, frozen_depth=frozen)
-        out = compute_losses(batch, outputs, h_star, has, lam_cam, lam_aux, cfg, noise)
+        out = compute_losses(
+            batch,
+            outputs,
+            h_star,
+            has,
+            lam_cam,
+            lam_aux,
+            cfg,
+            noise,
+            road_masking=cfg.road_masked(epoch_index),
+        )
         state.optimizer.zero_grad(set_to_none=True)
         state.scaler.scale(out.total).backward()
         state.scaler.step(state.optimizer)
@@ -1015,6 +1029,8 @@ HELP = {
     "aux_normalisation": "L_aux normalisation: official (mean over cars / frames holding cars) or cars "
     "(mean over cars)",
     "road_masking": "auto-mask road pixels like any other (off: the official --disable_road_masking)",
+    "road_masking_epochs": "auto-mask road pixels in the first N epochs even with --no-road-masking (ours: "
+    "a pose warm-up that the official road handling destabilises)",
     "silhouette": "Silhouette Projector: official (max - min(0, min) of heights above the road) or top "
     "(road plane to the top pixel's upper edge; no feedback from cars misplaced against the road)",
     "scale_losses": "form of L_cam and L_aux: per-pixel (official: each road pixel's height, each car "

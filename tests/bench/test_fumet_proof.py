@@ -32,6 +32,10 @@ def test_report_carries_the_contract(proof: Path) -> None:
     assert set(data) >= {"world", "split", "device", "wall_s", "trivial_baselines", "targets"}
     assert (proof / data["world"]["path"] / "fumet_synth_config.json").is_file()
     assert set(data["trivial_baselines"]) == {"constant", "mean_depth"}
+    figures = {"h_star_max_abs_rel_error", "fumet_raw_over_median", "fumet_over_baseline_median"}
+    verdicts = {k: v for k, v in data["targets"].items() if k not in figures}
+    assert len(verdicts) == 8 and all(isinstance(v, bool) for v in verdicts.values()), verdicts
+    assert "## Targets" in fumet_proof.render_markdown(data)  # the report renders again from its JSON
     assert len(data["fumet_history"]) == data["spec"]["train"]["epochs"]
     assert all("diagnostics" in h for h in data["fumet_history"])
     assert (proof / "h_star.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -62,14 +66,16 @@ def test_ablation_rows(proof: Path) -> None:
     data = json.loads((proof / "fumet_ablation.json").read_text())
     assert [r["variant"] for r in data["rows"]] == list(fumet_proof.ABLATIONS)
     flags = {r["variant"]: r["flags"] for r in data["rows"]}
-    assert flags["proof"] == "(none)" and flags["official_road"] == "--no-road-masking"
+    assert flags["proof"] == "(none)" and flags["official_road"] == "--road-masking-epochs 0"
     runs = proof / "ablation"
     configs = {n: json.loads((runs / n / "config.json").read_text()) for n in fumet_proof.ABLATIONS}
     reference = configs["proof"]
     assert reference["aux_normalisation"] == "official" and reference["first_update_epoch"] == 1
     assert configs["aux_cars"]["aux_normalisation"] == "cars"
     assert configs["first_update_0"]["first_update_epoch"] == 0
-    assert reference["road_masking"] is True and configs["official_road"]["road_masking"] is False
+    assert reference["road_masking"] is False and reference["road_masking_epochs"] == 1
+    assert configs["official_road"]["road_masking_epochs"] == 0
+    assert configs["road_masked"]["road_masking"] is True
     assert "where we differ from the official code" in (proof / "fumet_ablation.md").read_text()
 
 

@@ -308,6 +308,27 @@ def test_frozen_depth_epochs_train_only_the_pose(world: Path, tmp_path: Path) ->
     assert [g["lr"] for g in ckpt["optimizer"]["param_groups"]] == pytest.approx([cfg.lr, 3.0 * cfg.lr])
 
 
+def test_road_masking_epochs_mask_the_road_in_the_warm_up_only(
+    world: Path, tmp_path: Path, monkeypatch
+) -> None:
+    import fumet.train as fumet_train
+
+    excluded: list[bool] = []  # per step: did the road skip the identity candidates of the automask?
+    real = fumet_train.min_reprojection_loss
+
+    def recording(*args, **kwargs):
+        excluded.append(kwargs.get("identity_excluded") is not None)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(fumet_train, "min_reprojection_loss", recording)
+    cfg = config(world, tmp_path, epochs=2, max_steps_per_epoch=1, road_masking_epochs=1, scales=[0])
+    assert not cfg.road_masking and [cfg.road_masked(e) for e in range(3)] == [True, False, False]
+    train(cfg)
+    assert excluded == [False, True]  # epoch 1 auto-masks the road like any pixel, epoch 2 is official
+    with pytest.raises(ValueError, match="road_masking_epochs must be >= 0"):
+        TrainConfig(data_path="d", split="s", out="o", lsp="l", road_masking_epochs=-1).validate()
+
+
 def test_predict_writes_metric_depth_maps(world: Path, full_run: dict, tmp_path: Path) -> None:
     from PIL import Image
 
