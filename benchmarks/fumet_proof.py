@@ -84,10 +84,10 @@ FUMET_VS_BASELINE_MAX = 1.05
 class TrainSpec:
     """Settings shared by the baseline and the FUMET run."""
 
-    epochs: int = 6
+    epochs: int = 5
     batch_size: int = 4
     lr: float = 2e-5
-    lr_step_epochs: int = 5
+    lr_step_epochs: int = 4
     lr_gamma: float = 0.1
     tau_mid: int = 3
     pose_lr_scale: float = 50.0  # the pose network at 1e-3, the depth network (pretrained) at 2e-5
@@ -139,8 +139,12 @@ PRESETS: dict[str, ProofSpec] = {
         world=_world(320, 96, 6, 240, PROOF_HEIGHTS_M, 7),
         pretrain_world=_world(320, 96, 4, 200, PRETRAIN_HEIGHTS_M, 1000),
         pretrain=PretrainSpec(steps=900, batch_size=8, lr=2e-4),
-        lsp=LspSpec(images=1500, image_size=96, epochs=6, batch_size=32),
-        train=TrainSpec(epochs=6, batch_size=4, lr=2e-5, lr_step_epochs=5, tau_mid=3),
+        # ResNet-18 at lr 1e-3 -> 1e-4: learns car size from random weights in a CPU budget where the
+        # paper's ConvNeXt V2 schedule (made for ImageNet weights) does not (reports/lsp_from_scratch.md).
+        lsp=LspSpec(
+            images=1500, image_size=96, epochs=6, batch_size=32, backbone="resnet18", lr=1e-3, lr_end=1e-4
+        ),
+        train=TrainSpec(epochs=5, batch_size=4, lr=2e-5, lr_step_epochs=4, tau_mid=3),
     ),
     # One GPU at 640x192: a first sizing for the issue's "under 10 minutes on one H100", never run (no GPU
     # was lent to the session that wrote it); time it before trusting it.
@@ -636,7 +640,7 @@ def render_markdown(r: dict[str, Any]) -> str:
         "twice from "
         f"the same initialisation and seed"
         + (", forward pass in bf16 autocast (`--cpu-bf16`)" if tr.get("cpu_bf16") else ", fp32")
-        + f". LSP `{r['lsp_model']}` over HTTP.",
+        + f". LSP `{r['lsp_model']}` over HTTP{_lsp_recipe(r)}.",
         "",
         "## Learned camera heights (FUMET)",
         "",
@@ -869,6 +873,19 @@ def init_checkpoint(pretrained: Path, run: Path, out: Path) -> Path:
     return path
 
 
+def _lsp_recipe(r: dict[str, Any]) -> str:
+    """How the proof's own LSP was trained (empty for ``--lsp-model`` or an older JSON)."""
+    lsp = r.get("spec", {}).get("lsp")
+    if r.get("lsp_given") or not lsp or "lr" not in lsp:
+        return ""
+    augment = "the paper's augmentations" if lsp["augment"] else "no augmentations"
+    return (
+        f" (trained here: {lsp['images']} `lsp-synth` photos, {lsp['backbone']} from random weights at "
+        f"{lsp['image_size']} px, {lsp['epochs']} epochs, batch {lsp['batch_size']}, lr {lsp['lr']:g} -> "
+        f"{lsp['lr_end']:g}, {augment})"
+    )
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     t_start = time.perf_counter()
     spec = build_spec(args)
@@ -957,6 +974,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "machine": machine_description(),
         "load_average": list(load),
         "lsp_model": str(lsp_model),
+        "lsp_given": args.lsp_model is not None,
         "oracle": oracle_result,
         "fumet_history": history,
         "baseline_history": fumet_history(runs / "baseline"),

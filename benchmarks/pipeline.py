@@ -83,6 +83,19 @@ class LspSpec:
     batch_size: int = 16
     backbone: str = "convnextv2_atto"
     seed: int = 0
+    lr: float = 5e-4  # lsp-train's defaults: the paper's fine-tuning schedule
+    lr_end: float = 4e-4
+    augment: bool = True  # the paper's five augmentations; False passes every --no-* flag
+
+
+#: ``lsp-train`` flags that switch every augmentation off.
+NO_AUGMENTATION_FLAGS: tuple[str, ...] = (
+    "--no-color",
+    "--no-blur",
+    "--no-beam",
+    "--no-instance",
+    "--no-truncation",
+)
 
 
 def make_lsp(out: Path, spec: LspSpec, logs: Path, workers: int = 1) -> tuple[Path, Path]:
@@ -101,7 +114,9 @@ def make_lsp(out: Path, spec: LspSpec, logs: Path, workers: int = 1) -> tuple[Pa
         argv = ["lsp-train", "--data-root", str(dvm), "--out", str(run), "--backbone", spec.backbone]
         argv += ["--image-size", str(spec.image_size), "--epochs", str(spec.epochs)]
         argv += ["--batch-size", str(spec.batch_size), "--workers", "0", "--seed", str(spec.seed)]
-        argv += ["--warmup-epochs", "0.5"]
+        argv += ["--warmup-epochs", "0.5", "--lr", str(spec.lr), "--lr-end", str(spec.lr_end)]
+        if not spec.augment:
+            argv += list(NO_AUGMENTATION_FLAGS)
         if any((run / m).exists() for m in RUN_MARKERS):
             argv.append("--overwrite")  # a partial earlier run (no last.pt): start afresh
         run_cli(argv, logs / "lsp-train.log")

@@ -1,4 +1,7 @@
-"""The LSP network: a timm ConvNeXt V2 backbone and two linear layers giving car dimensions in metres.
+"""The LSP network: a timm backbone and two linear layers giving car dimensions in metres.
+
+The paper's backbone is ConvNeXt V2 (the default, ``convnextv2_atto``); any timm model name builds
+(``resnet18`` trains much faster from random init on a CPU: see the README's LSP section).
 
 Model building (``create_model``) is separate from checkpoint loading (``load_checkpoint``), as in
 timm. Targets are standardised with the training set's statistics during training; the statistics
@@ -36,8 +39,10 @@ class ModelConfig:
 
     def __post_init__(self) -> None:
         self.dims = tuple(self.dims)
-        if not self.backbone.startswith("convnextv2_"):
-            raise ValueError(f"backbone must be a timm convnextv2_* model, got {self.backbone!r}")
+        if not timm.is_model(self.backbone):
+            raise ValueError(
+                f"backbone must be a timm model name (the paper's is convnextv2_*), got {self.backbone!r}"
+            )
         unknown = set(self.dims) - set(ALL_DIMS)
         if not self.dims or unknown:
             raise ValueError(f"dims must be a non-empty subset of {ALL_DIMS}, got {self.dims}")
@@ -119,7 +124,7 @@ def load_backbone_weights(backbone: nn.Module, path: str | Path, name: str) -> N
 
 
 class SizePriorNet(nn.Module):
-    """ConvNeXt V2 features -> Linear -> GELU -> Linear -> standardised dims -> metres.
+    """Backbone features (ConvNeXt V2 by default) -> Linear -> GELU -> Linear -> standardised dims -> metres.
 
     Input: float (N, 3, S, S) prepared by ``lsp.preprocess``. Output of ``forward``: (N, D) metres in
     the order of ``config.dims`` (always a sub-sequence of height, width, length).

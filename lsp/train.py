@@ -604,7 +604,7 @@ def build_parser(defaults: TrainConfig | None = None) -> argparse.ArgumentParser
     p.add_argument(
         "--out", default=d.out, help="run directory (config.json, metrics.jsonl, last.pt, best.pt)"
     )
-    p.add_argument("--backbone", default=d.backbone, help="timm convnextv2_* model name")
+    p.add_argument("--backbone", default=d.backbone, help="timm model name (the paper's: convnextv2_*)")
     p.add_argument(
         "--pretrained", default=d.pretrained, help="local backbone weights file (never downloaded)"
     )

@@ -110,3 +110,25 @@ def test_lsp_bench_speed_hands_flags_to_benchmarks_speed(monkeypatch: pytest.Mon
     monkeypatch.setattr(speed, "main", lambda argv: seen.append(argv) or 0)
     assert bench.main(["speed", "--quick", "--skip", "fumet"]) == 0
     assert seen == [["--quick", "--skip", "fumet"]]
+
+
+def test_make_lsp_hands_its_schedule_and_augmentations_to_lsp_train(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    from lsp.train import parse_config
+
+    calls: list[list[str]] = []
+    monkeypatch.setattr(pipeline, "run_cli", lambda argv, log, **kw: calls.append(list(argv)) or 0.0)
+    (tmp_path / "lsp" / "dvm" / "resized_DVM").mkdir(parents=True)  # photos "already rendered"
+    spec = pipeline.LspSpec(backbone="resnet18", lr=1e-3, lr_end=1e-4, augment=False)
+    pipeline.make_lsp(tmp_path / "lsp", spec, tmp_path / "logs")
+    train_argv = next(a for a in calls if a[0] == "lsp-train")
+    config = parse_config(train_argv[1:])
+    assert (config.backbone, config.lr, config.lr_end) == ("resnet18", 1e-3, 1e-4)
+    augment = config.augment.to_dict()
+    assert not any(augment[name] for name in ("color", "blur", "beam", "instance", "truncation"))
+    calls.clear()
+    pipeline.make_lsp(tmp_path / "lsp", pipeline.LspSpec(), tmp_path / "logs")
+    default = parse_config(next(a for a in calls if a[0] == "lsp-train")[1:])
+    assert default.augment.to_dict() == type(default.augment)().to_dict()  # the paper's, all on
+    assert (default.lr, default.lr_end) == (5e-4, 4e-4)

@@ -80,3 +80,29 @@ def test_a_file_of_another_backbone_is_a_one_line_error(
         create_model(BACKBONE, pretrained=femto)
     with pytest.raises(FileNotFoundError, match="no such file"):
         create_model(BACKBONE, pretrained=tmp_path / "missing.pth")
+
+
+def test_any_timm_backbone_builds_and_loads_its_own_weights(tmp_path: Path) -> None:
+    """Not only the paper's ConvNeXt V2: a ResNet (fast from random init on a CPU) builds, gives
+    metres, and takes a timm ResNet state dict such as the depth pretraining's ``encoder.pth``."""
+    torch.manual_seed(1)
+    reference = timm.create_model("resnet18", pretrained=False)
+    path = tmp_path / "resnet18.pth"
+    torch.save(reference.state_dict(), path)
+    net = create_model("resnet18", pretrained=path, input_size=32).eval()
+    assert torch.equal(net.backbone.conv1.weight, reference.conv1.weight)
+    with torch.no_grad():
+        metres = net(torch.zeros(2, 3, 32, 32))
+    assert metres.shape == (2, 3) and torch.isfinite(metres).all()
+    assert net.crop_spec.mean == tuple(reference.pretrained_cfg["mean"])
+
+
+def test_an_unknown_backbone_name_is_a_one_line_error(
+    train_dvm, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(ValueError, match=r"backbone must be a timm model name .*'convnext_v9'"):
+        create_model("convnext_v9")
+    argv = ["--data-root", str(train_dvm.root), "--out", str(tmp_path / "run"), "--backbone", "convnext_v9"]
+    assert entry.run("lsp-train", argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "convnext_v9" in err
