@@ -152,7 +152,9 @@ PRESETS: dict[str, ProofSpec] = {
         world=_world(640, 192, 8, 400, PROOF_HEIGHTS_M, 7),
         pretrain_world=_world(640, 192, 6, 300, PRETRAIN_HEIGHTS_M, 1000),
         pretrain=PretrainSpec(steps=3000, batch_size=12, lr=2e-4),
-        lsp=LspSpec(images=5000, image_size=160, epochs=8, batch_size=64),
+        lsp=LspSpec(
+            images=5000, image_size=160, epochs=8, batch_size=64, backbone="resnet18", lr=1e-3, lr_end=1e-4
+        ),
         train=TrainSpec(epochs=12, batch_size=12, lr=2e-5, lr_step_epochs=10, tau_mid=5),
     ),
     # Seconds: the test suite's end-to-end check of the plumbing (learns nothing).
