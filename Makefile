@@ -21,7 +21,7 @@ setup: $(STAMP) ## create .venv and install the project with all extras
 demo: $(STAMP) ## the main job on the embedded default (synthetic world), end to end
 	$(BIN)/python -m benchmarks.demo --out $(DEMO_DIR)
 
-proof: $(STAMP) ## the FUMET proof on the synthetic world (about 100 min on 2 CPU cores; the issue budgets 90 min)
+proof: $(STAMP) ## the FUMET proof on the synthetic world (87.6 min on 2 CPU cores in the latest run; the issue budgets 90 min)
 	$(BIN)/python -m benchmarks.fumet_proof --out $(PROOF_DIR) --report reports/fumet_proof
 
 test: $(STAMP) ## lint and the whole test suite

@@ -422,6 +422,11 @@ def _pct(v: float | None) -> str:
     return "–" if v is None else f"{100 * v:+.1f} %"
 
 
+def _abs_pct(v: float | None) -> str:
+    """An unsigned magnitude (a largest absolute error), so no sign that could read as a direction."""
+    return "–" if v is None else f"{100 * v:.1f} %"
+
+
 NETWORK_LABELS = {"fumet": "FUMET", "baseline": "plain Monodepth2", "init": "pretrained init"}
 
 
@@ -661,7 +666,7 @@ def render_markdown(r: dict[str, Any]) -> str:
         f"- Both networks beat both trivial predictions: baseline {ok[t['baseline_beats_trivial']]}, "
         f"FUMET {ok[t['fumet_beats_trivial']]}.",
         f"- FUMET H* within 5 % of the truth for every rig: {ok[t['h_star_within_5pct']]} (largest "
-        f"error {_pct(t['h_star_max_abs_rel_error'])}; 2 % aim: {ok[t['h_star_within_2pct']]}).",
+        f"|error| {_abs_pct(t['h_star_max_abs_rel_error'])}; 2 % aim: {ok[t['h_star_within_2pct']]}).",
         f"- FUMET AbsRel without scaling <= {RAW_OVER_MEDIAN_MAX}x with median scaling: "
         f"{ok[t['fumet_raw_over_median_le_1p10']]} ({t['fumet_raw_over_median']:.3f}x).",
         "- FUMET median-scaled AbsRel within 5 % of the baseline's: "
