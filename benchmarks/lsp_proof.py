@@ -14,7 +14,8 @@ in ``DIR`` (an interrupted proof continues; delete a stage's folder to redo it):
    switches; the variation of light and colour comes from ``lsp-train``'s augmentations.
 2. ``lsp-train`` trains the LSP with the paper's augmentations (colour jitter, blur, beam
    occlusion, instance occlusion, truncation: all on, ``lsp-train``'s defaults) and the paper's
-   optimiser (AdamW, 5e-4 -> 4e-4, weight decay 0.05, L1 on standardised targets).
+   loss and optimiser (L1 on standardised targets, AdamW, weight decay 0.05) at the preset's
+   backbone and learning-rate schedule.
 3. ``lsp-export --int8`` writes ``DIR/lsp.onnx`` and ``DIR/lsp.int8.onnx`` (static int8; its
    activations are calibrated on ``lsp-synth`` renders of train-part models only; no
    ``--parity-kitti``, so no real evaluation frame touches the model).
@@ -30,10 +31,13 @@ in ``DIR`` (an interrupted proof continues; delete a stage's folder to redo it):
 
 Presets (``PRESETS``):
 
-- ``cpu`` (default): ConvNeXt V2 atto at 128 px, 5000 photos, 5 epochs, batch 32. It was sized
-  from 4.6 images/s measured on a busy core; on the 2 idle cores training runs at 37-39 images/s
-  at 128 px (2026-12-16), so these 5 epochs take about 10 minutes and the 60-minute budget allows
-  about 30 (``--epochs``); 3 epochs of 3,000 photos learnt nothing (``reports/lsp_proof_3000x3.md``).
+- ``cpu`` (default): ResNet-18 from random weights at 128 px, 5000 photos, 15 epochs, batch 32,
+  lr 1e-3 -> 1e-4 after one warm-up epoch (the paper's augmentations on). The paper's ConvNeXt V2
+  atto and its 5e-4 -> 4e-4 schedule are made for ImageNet weights; from random weights the same 15
+  epochs reached only height AbsRel 0.078 against the best constant's 0.080
+  (``reports/lsp_from_scratch.md`` measures why; the backbone and schedule were chosen there, on
+  validation photos of the training models). ResNet-18 trains at ~34 images/s at 128 px on the 2
+  idle cores, so the 15 epochs take ~35 minutes and the whole proof ~45 within its 60-minute budget.
 - ``gpu``: the paper's recipe (300 px, 15 epochs, batch 32, 5 warm-up epochs) on 20000 photos;
   a first sizing, never run (no GPU was lent to the session that wrote it).
 - ``quick`` (``--quick``): toy sizes that check the plumbing in well under 2 minutes; its figures
@@ -124,7 +128,9 @@ class ProofSpec:
 
 
 PRESETS: dict[str, ProofSpec] = {
-    "cpu": ProofSpec(),
+    "cpu": ProofSpec(
+        lsp=LspTrainSpec(image_size=128, epochs=15, backbone="resnet18", lr=1e-3, lr_end=1e-4)
+    ),
     "gpu": ProofSpec(
         lsp=LspTrainSpec(
             images=20000, image_size=300, epochs=15, batch_size=32, warmup_epochs=5.0, train_workers=8
