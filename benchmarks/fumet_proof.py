@@ -880,10 +880,29 @@ def init_checkpoint(pretrained: Path, run: Path, out: Path) -> Path:
     return path
 
 
+def lsp_identity(onnx_path: Path) -> dict[str, Any]:
+    """What an exported LSP says about itself (``lsp-export``'s metadata): name, backbone, input
+    size, weights version and training-config hash, so a report names the model it used."""
+    import onnxruntime as ort
+
+    meta = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"]).get_modelmeta()
+    props = meta.custom_metadata_map
+    keys = ("name", "backbone", "input_size", "version", "config_hash")
+    return {k: props[k] for k in keys if k in props}
+
+
 def _lsp_recipe(r: dict[str, Any]) -> str:
-    """How the proof's own LSP was trained (empty for ``--lsp-model`` or an older JSON)."""
+    """How the proof's LSP was trained, or what a given one (``--lsp-model``) says it is."""
     lsp = r.get("spec", {}).get("lsp")
-    if r.get("lsp_given") or not lsp or "lr" not in lsp:
+    if r.get("lsp_given"):
+        ident = r.get("lsp_identity") or {}
+        if not ident:
+            return ""
+        return (
+            f" (given: {ident.get('backbone', '?')} at {ident.get('input_size', '?')} px, "
+            f"weights version {ident.get('version', '?')}, training config {ident.get('config_hash', '?')})"
+        )
+    if not lsp or "lr" not in lsp:
         return ""
     augment = "the paper's augmentations" if lsp["augment"] else "no augmentations"
     return (
@@ -982,6 +1001,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "load_average": list(load),
         "lsp_model": str(lsp_model),
         "lsp_given": args.lsp_model is not None,
+        "lsp_identity": lsp_identity(lsp_model),
         "oracle": oracle_result,
         "fumet_history": history,
         "baseline_history": fumet_history(runs / "baseline"),

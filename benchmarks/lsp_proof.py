@@ -128,9 +128,7 @@ class ProofSpec:
 
 
 PRESETS: dict[str, ProofSpec] = {
-    "cpu": ProofSpec(
-        lsp=LspTrainSpec(image_size=128, epochs=15, backbone="resnet18", lr=1e-3, lr_end=1e-4)
-    ),
+    "cpu": ProofSpec(lsp=LspTrainSpec(image_size=128, epochs=15, backbone="resnet18", lr=1e-3, lr_end=1e-4)),
     "gpu": ProofSpec(
         lsp=LspTrainSpec(
             images=20000, image_size=300, epochs=15, batch_size=32, warmup_epochs=5.0, train_workers=8

@@ -119,8 +119,10 @@ def cmd_ablation(args: argparse.Namespace) -> int:
         batch_size=args.batch_size,
         backbone=args.backbone,
         seed=args.seed,
+        seeds=tuple(args.seeds),
         threads=args.threads,
         lr=args.lr,
+        lr_end=args.lr_end,
         warmup_epochs=args.warmup_epochs,
         dvm_data=args.dvm_data,
         eval_data=args.eval_data,
@@ -175,10 +177,18 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--image-size", type=int, default=64, help="LSP input size (px)")
     a.add_argument("--epochs", type=int, default=3, help="training epochs per config (same for all)")
     a.add_argument("--batch-size", type=int, default=16, help="training batch size")
-    a.add_argument("--backbone", default="convnextv2_atto", help="timm ConvNeXt V2 backbone")
-    a.add_argument("--lr", type=float, default=None, help="learning rate (default: lsp.train's)")
+    a.add_argument("--backbone", default="convnextv2_atto", help="timm backbone name (lsp-train's)")
+    a.add_argument("--lr", type=float, default=None, help="peak learning rate (default: lsp.train's)")
+    a.add_argument("--lr-end", type=float, default=None, help="final learning rate (default: lsp.train's)")
     a.add_argument("--warmup-epochs", type=float, default=0.5, help="linear warm-up epochs")
-    a.add_argument("--seed", type=int, default=0, help="seed shared by all configs")
+    a.add_argument("--seed", type=int, default=0, help="seed of the generated training and evaluation sets")
+    a.add_argument(
+        "--seeds",
+        type=int,
+        nargs="+",
+        default=[0, 1, 2],
+        help="training seeds; every config is trained once per seed (mean ± std in the report)",
+    )
     a.add_argument("--threads", type=int, default=None, help="torch / ONNX Runtime threads")
     a.add_argument(
         "--dvm-data", type=Path, default=None, help="existing DVM-CAR-layout set (skips lsp-synth)"

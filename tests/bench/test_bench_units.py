@@ -132,3 +132,47 @@ def test_make_lsp_hands_its_schedule_and_augmentations_to_lsp_train(
     default = parse_config(next(a for a in calls if a[0] == "lsp-train")[1:])
     assert default.augment.to_dict() == type(default.augment)().to_dict()  # the paper's, all on
     assert (default.lr, default.lr_end) == (5e-4, 4e-4)
+
+
+def test_ablation_seed_statistics_and_verdicts() -> None:
+    """Mean/std over seeds per cell, and 'helps' only when the gain exceeds the seeds' spread."""
+    from lsp.bench_ablation import AblationConfig, effect_verdicts, seed_statistics
+
+    def cells(h: float) -> dict[str, dict[str, float | None]]:
+        return {"hard": {"height": h, "width": None}, "all": {"height": h / 2, "width": None}}
+
+    st = seed_statistics([cells(0.10), cells(0.12), cells(0.14)])
+    assert st["mean"]["hard"]["height"] == pytest.approx(0.12)
+    assert st["std"]["hard"]["height"] == pytest.approx(0.02)  # ddof 1
+    assert st["mean"]["hard"]["width"] is None
+
+    def entry(mean: float, std: float) -> dict:
+        return {"n_seeds": 3, "mean": {"hard": {"height": mean}}, "std": {"hard": {"height": std}}}
+
+    stats = {
+        "all": entry(0.080, 0.004),
+        "no_beam": entry(0.090, 0.003),  # +0.010 > 0.004: helps
+        "no_instance": entry(0.082, 0.005),  # +0.002 < 0.005: noise
+        "no_truncation": entry(0.070, 0.002),  # -0.010: hurts
+    }
+    verdicts = {v["without"]: v for v in effect_verdicts(stats)}
+    assert set(verdicts) == {"no_beam", "no_instance", "no_truncation"}  # "none" did not run
+    assert verdicts["no_beam"]["verdict"] == "helps"
+    assert verdicts["no_beam"]["gain"] == pytest.approx(0.010)
+    assert verdicts["no_beam"]["spread"] == pytest.approx(0.004)
+    assert verdicts["no_instance"]["verdict"] == "within the seeds' spread"
+    assert verdicts["no_truncation"]["verdict"] == "hurts"
+    with pytest.raises(ValueError, match="seeds must be distinct"):
+        AblationConfig(seeds=(1, 1))
+
+
+def test_fumet_proof_names_a_given_lsp_by_its_metadata(tiny_onnx: Path) -> None:
+    """With ``--lsp-model`` the report says which model it used (backbone, size, weights version)."""
+    from benchmarks.fumet_proof import _lsp_recipe, lsp_identity
+
+    ident = lsp_identity(tiny_onnx)
+    assert ident["backbone"] == "convnextv2_atto" and ident["input_size"] == "32"
+    assert len(ident["version"]) >= 8
+    text = _lsp_recipe({"lsp_given": True, "lsp_identity": ident})
+    assert "given: convnextv2_atto at 32 px" in text and ident["version"] in text
+    assert _lsp_recipe({"lsp_given": True}) == ""  # an older JSON without the identity

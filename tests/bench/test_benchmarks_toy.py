@@ -138,15 +138,32 @@ def test_speed_fumet_step_interleaves_fumet_and_plain(demo_run: Path, tmp_path: 
 
 
 def test_ablation_toy(demo_run: Path, tmp_path: Path) -> None:
-    """Two of the five configurations, one epoch each, on the demo's car set and KITTI-format set."""
+    """Two of the five configurations x two seeds, one epoch each, on the demo's car set and
+    KITTI-format set; a second call reuses every finished model."""
     from lsp import bench
 
     argv = ["ablation", "--out", str(tmp_path), "--dvm-data", str(demo_run / "lsp" / "dvm")]
     argv += ["--eval-data", str(demo_run / "world" / "kitti_object"), "--image-size", "32", "--epochs", "1"]
-    argv += ["--batch-size", "8", "--only", "none", "all", "--threads", "1"]
+    argv += ["--batch-size", "8", "--only", "none", "all", "--threads", "1", "--seeds", "0", "1"]
     assert bench.main(argv) == 0
     data = json.loads((tmp_path / "ablation.json").read_text())
     rows = data["table"]["rows"]
     assert [r["label"] for r in rows[:2]] == ["Fixed height", "Best constant (oracle)"]
     assert [r["model"] for r in rows[2:]] == ["none", "all"]
-    assert data["training"]["none"]["config_hash"] != data["training"]["all"]["config_hash"]
+    assert rows[2]["label"].endswith("(mean of 2 seeds)")
+    runs = data["training"]
+    assert [r["seed"] for r in runs["none"]] == [0, 1]
+    assert len({r["config_hash"] for r in runs["none"] + runs["all"]}) == 4
+    stats = data["seed_statistics"]["all"]
+    heights = [r["abs_rel"]["hard"]["height"] for r in runs["all"]]
+    assert stats["n_seeds"] == 2
+    assert stats["mean"]["hard"]["height"] == pytest.approx(sum(heights) / 2)
+    assert stats["std"]["hard"]["height"] == pytest.approx(abs(heights[0] - heights[1]) / 2**0.5)
+    [verdict] = data["verdicts"]  # only none-vs-all ran
+    assert verdict["without"] == "none"
+    assert verdict["verdict"] in {"helps", "hurts", "within the seeds' spread"}
+    text = (tmp_path / "ablation.md").read_text()
+    assert "mean ± standard deviation" in text and verdict["verdict"] in text
+    mtime = (tmp_path / "models" / "all" / "seed1.onnx").stat().st_mtime_ns
+    assert bench.main(argv) == 0  # resumed: nothing retrained
+    assert (tmp_path / "models" / "all" / "seed1.onnx").stat().st_mtime_ns == mtime
