@@ -36,8 +36,9 @@ Presets (``PRESETS``):
   atto and its 5e-4 -> 4e-4 schedule are made for ImageNet weights; from random weights the same 15
   epochs reached only height AbsRel 0.078 against the best constant's 0.080
   (``reports/lsp_from_scratch.md`` measures why; the backbone and schedule were chosen there, on
-  validation photos of the training models). ResNet-18 trains at ~34 images/s at 128 px on the 2
-  idle cores, so the 15 epochs take ~35 minutes and the whole proof ~45 within its 60-minute budget.
+  validation photos of the training models). ResNet-18 trains at 25-27 images/s at 128 px on the 2
+  idle cores (augmentations and loading included), so the 15 epochs take ~43 minutes and the whole
+  proof 50 (2026-12-17, ``reports/lsp_proof.md``) within its 60-minute budget.
 - ``gpu``: the paper's recipe (300 px, 15 epochs, batch 32, 5 warm-up epochs) on 20000 photos;
   a first sizing, never run (no GPU was lent to the session that wrote it).
 - ``quick`` (``--quick``): toy sizes that check the plumbing in well under 2 minutes; its figures
