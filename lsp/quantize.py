@@ -30,7 +30,13 @@ from typing import Any
 import numpy as np
 import onnx
 import onnxruntime as ort
-from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+from onnxruntime.quantization import (
+    CalibrationDataReader,
+    CalibrationMethod,
+    QuantFormat,
+    QuantType,
+    quantize_static,
+)
 
 from lsp.preprocess import Crop, CropSpec, prepare_batch
 from lsp.runtime import INPUT_NAME
@@ -67,6 +73,9 @@ class Variant:
     reduce_range: bool = False  # 7-bit weights: no VPMADDUBSW saturation on AVX2 CPUs without VNNI
     saved_optimisation: str | None = None
     skip_depthwise: bool = False
+    calibration: str = "MinMax"  # onnxruntime.quantization.CalibrationMethod name
+    fp32_first_conv: bool = False  # the stem sees raw pixels: the usual first layer kept in float
+    fp32_last_convs: int = 0  # the last convolutions (graph order) kept in float, next to the head
 
     @property
     def needs_vnni(self) -> bool:
@@ -82,6 +91,13 @@ class Variant:
         text += f"activations, ops {'+'.join(self.op_types)}"
         if self.skip_depthwise:
             text += " (depthwise convs left fp32)"
+        kept = (["first conv"] if self.fp32_first_conv else []) + (
+            [f"last {self.fp32_last_convs} convs"] if self.fp32_last_convs else []
+        )
+        if kept:
+            text += f" ({' and '.join(kept)} left fp32)"
+        if self.calibration != "MinMax":
+            text += f", {self.calibration.lower()} calibration"
         if self.saved_optimisation:
             text += f", ORT {self.saved_optimisation} optimisation saved"
         return text
@@ -98,6 +114,17 @@ DEFAULT_VARIANTS: tuple[Variant, ...] = (
     Variant("qdq-conv-reduce-range", reduce_range=True),
     Variant("qdq-conv-u8u8", weight_type="QUInt8"),
 )
+
+
+def float_convs(model: onnx.ModelProto, variant: Variant) -> list[str]:
+    """Names of the convolutions ``variant`` leaves in fp32 (depthwise, first, last ones)."""
+    convs = [node.name for node in model.graph.node if node.op_type == "Conv"]
+    keep = set(depthwise_convs(model)) if variant.skip_depthwise else set()
+    if variant.fp32_first_conv and convs:
+        keep.add(convs[0])
+    if variant.fp32_last_convs:
+        keep.update(convs[-variant.fp32_last_convs :])
+    return [name for name in convs if name in keep]
 
 
 def depthwise_convs(model: onnx.ModelProto) -> list[str]:
@@ -200,13 +227,13 @@ class _BatchReader(CalibrationDataReader):
 
 
 def quantize_variant(fp32_path: Path, out_path: Path, variant: Variant, calibration: np.ndarray) -> None:
-    """Write ``variant`` of ``fp32_path`` at ``out_path``, activations calibrated (min-max) on the batch."""
+    """Write ``variant`` of ``fp32_path`` at ``out_path``, activations calibrated on the batch."""
     reader = _BatchReader(calibration)
     with tempfile.TemporaryDirectory(prefix="lsp-quant-") as tmp:
         source = Path(tmp) / "inlined.onnx"
         model = inline_shared_initializers(onnx.load(str(fp32_path)))
         onnx.save(model, str(source))
-        exclude = depthwise_convs(model) if variant.skip_depthwise else []
+        exclude = float_convs(model, variant)
         target = Path(tmp) / "qdq.onnx" if variant.saved_optimisation else out_path
         quiet = logging.getLogger()
         level = quiet.level
@@ -220,6 +247,7 @@ def quantize_variant(fp32_path: Path, out_path: Path, variant: Variant, calibrat
                 op_types_to_quantize=list(variant.op_types),
                 nodes_to_exclude=exclude,
                 per_channel=True,
+                calibrate_method=getattr(CalibrationMethod, variant.calibration),
                 activation_type=getattr(QuantType, variant.activation_type),
                 weight_type=getattr(QuantType, variant.weight_type),
                 reduce_range=variant.reduce_range,

@@ -1,0 +1,50 @@
+"""``lsp.quantize``'s choice of the convolutions a variant leaves in float (no quantisation run)."""
+
+from __future__ import annotations
+
+import onnx
+from onnx import helper
+
+from lsp.quantize import Variant, float_convs
+
+
+def _three_convs() -> onnx.ModelProto:
+    """stem (3 -> 4) -> depthwise (group 4) -> pointwise (4 -> 4): three Conv nodes in graph order."""
+
+    def conv(name: str, x: str, w: str, group: int = 1) -> onnx.NodeProto:
+        return helper.make_node("Conv", [x, w], [name + "_out"], name=name, group=group)
+
+    nodes = [conv("stem", "x", "w0"), conv("dw", "stem_out", "w1", group=4), conv("pw", "dw_out", "w2")]
+    inits = [
+        helper.make_tensor("w0", onnx.TensorProto.FLOAT, [4, 3, 3, 3], [0.0] * 108),
+        helper.make_tensor("w1", onnx.TensorProto.FLOAT, [4, 1, 3, 3], [0.0] * 36),
+        helper.make_tensor("w2", onnx.TensorProto.FLOAT, [4, 4, 1, 1], [0.0] * 16),
+    ]
+    graph = helper.make_graph(
+        nodes,
+        "g",
+        [helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [1, 3, 8, 8])],
+        [helper.make_tensor_value_info("pw_out", onnx.TensorProto.FLOAT, None)],
+        inits,
+    )
+    return helper.make_model(graph)
+
+
+def test_float_convs_follow_the_variant() -> None:
+    model = _three_convs()
+    assert float_convs(model, Variant("all-int8")) == []
+    assert float_convs(model, Variant("dw", skip_depthwise=True)) == ["dw"]
+    assert float_convs(model, Variant("first", fp32_first_conv=True)) == ["stem"]
+    assert float_convs(model, Variant("last", fp32_last_convs=1)) == ["pw"]
+    both = Variant("ends", fp32_first_conv=True, fp32_last_convs=1, skip_depthwise=True)
+    assert float_convs(model, both) == ["stem", "dw", "pw"]  # graph order, no duplicates
+    assert float_convs(model, Variant("more-than-there-are", fp32_last_convs=9)) == ["stem", "dw", "pw"]
+
+
+def test_variant_description_names_what_stays_float_and_the_calibration() -> None:
+    text = Variant("v", reduce_range=True, fp32_first_conv=True, fp32_last_convs=4, calibration="Percentile")
+    described = text.describe()
+    assert "7-bit int8 weights" in described
+    assert "first conv and last 4 convs left fp32" in described
+    assert "percentile calibration" in described
+    assert "calibration" not in Variant("plain").describe()
