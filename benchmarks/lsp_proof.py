@@ -204,12 +204,30 @@ def export_lsp(ckpt: Path, out: Path, int8_seconds: float, logs: Path) -> dict[s
         run_cli([*argv, "--int8", "--int8-seconds", str(int8_seconds)], logs / "lsp-export.log")
         data = json.loads(report.read_text())
     except RuntimeError as exc:
-        log.warning("int8 export refused; exporting fp32 only: %s", str(exc).splitlines()[0])
+        reason, variants = int8_refusal(logs / "lsp-export.log", exc)
+        log.warning("int8 export refused; exporting fp32 only: %s", reason)
         run_cli(argv, logs / "lsp-export-fp32.log")
-        data = {**json.loads(report.read_text()), "int8_refused": str(exc).splitlines()[0]}
+        data = {**json.loads(report.read_text()), "int8_refused": reason, "int8_variants": variants}
         report.write_text(json.dumps(data, indent=2) + "\n")
     data["int8_onnx"] = str(int8) if int8.is_file() else None
     return data
+
+
+def int8_refusal(export_log: Path, exc: Exception) -> tuple[str, str | None]:
+    """Why ``lsp-export --int8`` refused (its "export refused:" line) and the variants table it
+    printed last (``lsp.quantize.format_report``), read from its log; the exception's first line
+    when the log does not say."""
+    lines = export_log.read_text(errors="replace").splitlines() if export_log.is_file() else []
+    reason = next(
+        (ln.split("export refused:", 1)[1].strip() for ln in reversed(lines) if "export refused:" in ln), None
+    )
+    starts = [i for i, ln in enumerate(lines) if ln.startswith("int8 variants at batch")]
+    table = None
+    if starts:
+        block = lines[starts[-1] :]
+        end = next((i for i, ln in enumerate(block) if ln.startswith("chosen:")), len(block) - 1)
+        table = "\n".join(block[: end + 1])
+    return reason or str(exc).splitlines()[0], table
 
 
 def render_eval_set(out: Path, spec: ProofSpec, workers: int, logs: Path) -> Path:
@@ -543,6 +561,11 @@ def render_markdown(r: dict[str, Any]) -> str:
         f"lr {lsp['lr']:g} -> {lsp['lr_end']:g} after {lsp['warmup_epochs']:g} warm-up epochs, every paper "
         f"augmentation on, seed {lsp['seed']}; exported with `lsp-export --int8` "
         f"({'int8 model written' if int8 else 'int8 refused: ' + str(r['export'].get('int8_refused'))}).",
+        *(
+            ["", "The int8 variants `lsp-export` tried:", "", "```", r["export"]["int8_variants"], "```", ""]
+            if not int8 and r["export"].get("int8_variants")
+            else []
+        ),
         f"Evaluation: `fumet-synth --kitti-object {s['eval_frames']} --catalogue-part test` at "
         f"{s['eval_width']} x {s['eval_height']} (car models the training set never shows), and the real "
         "KITTI frames of the repository.",

@@ -176,3 +176,22 @@ def test_fumet_proof_names_a_given_lsp_by_its_metadata(tiny_onnx: Path) -> None:
     text = _lsp_recipe({"lsp_given": True, "lsp_identity": ident})
     assert "given: convnextv2_atto at 32 px" in text and ident["version"] in text
     assert _lsp_recipe({"lsp_given": True}) == ""  # an older JSON without the identity
+
+
+def test_lsp_proof_reads_the_int8_refusal_from_the_export_log(tmp_path: Path) -> None:
+    from benchmarks.lsp_proof import int8_refusal
+
+    log = tmp_path / "lsp-export.log"
+    log.write_text(
+        "INFO exporting\nint8 variants at batch 2 (fp32 100 img/s)\nvariant  convs\nqdq-conv 20/20 FAIL\n"
+        "chosen: none (no variant passed the gate)\n"
+        "ERROR lsp.export: export refused: no int8 variant kept the heights within 0.005 m of fp32\n"
+        "int8 variants at batch 2 (fp32 101 img/s)\nvariant  convs\nqdq-conv 20/20 FAIL\n"
+        "chosen: none (no variant passed the gate)\n"
+    )
+    reason, table = int8_refusal(log, RuntimeError("lsp-export exited with 1; see LOG:\ntail"))
+    assert reason == "no int8 variant kept the heights within 0.005 m of fp32"
+    assert table is not None and table.startswith("int8 variants at batch 2 (fp32 101 img/s)")
+    assert table.endswith("chosen: none (no variant passed the gate)") and table.count("qdq-conv") == 1
+    reason, table = int8_refusal(tmp_path / "missing.log", RuntimeError("first line\nsecond"))
+    assert (reason, table) == ("first line", None)
