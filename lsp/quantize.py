@@ -113,6 +113,9 @@ DEFAULT_VARIANTS: tuple[Variant, ...] = (
     # For x86 CPUs without VNNI (AVX2 only), where u8 x s8 products saturate (ONNX Runtime's docs):
     Variant("qdq-conv-reduce-range", reduce_range=True),
     Variant("qdq-conv-u8u8", weight_type="QUInt8"),
+    # The two that came closest to the gate on a ResNet-18 LSP (reports/lsp_int8_resnet18.md):
+    Variant("qdq-conv-reduce-range-float-stem", reduce_range=True, fp32_first_conv=True),
+    Variant("qdq-conv-reduce-range-percentile", reduce_range=True, calibration="Percentile"),
 )
 
 
