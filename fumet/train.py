@@ -801,7 +801,9 @@ def save_checkpoint(state: TrainState, path: Path) -> None:
         "step": state.step,
         "depth": state.models.depth_module.state_dict(),
         "pose": state.models.pose_module.state_dict(),
-        "metric_log_scale": None if state.models.scale is None else float(state.models.scale.log_scale),
+        "metric_log_scale": (
+            None if state.models.scale is None else float(state.models.scale.log_scale.detach())
+        ),
         "optimizer": state.optimizer.state_dict(),
         "scheduler": state.scheduler.state_dict(),
         "scaler": state.scaler.state_dict(),
