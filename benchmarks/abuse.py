@@ -295,20 +295,39 @@ def _sample_rss(pid: int, stop: threading.Event, samples: list[float]) -> thread
     return thread
 
 
-def run_abuse(
-    url: str, pid: int, crops: list[Crop], *, seconds: float, concurrency: int, warmup_s: float = 2.0
-) -> dict[str, Any]:
-    """Baseline, then each attack with the normal client beside it; returns the figures and checks."""
-    model = httpx.get(url + "/v1/model", timeout=30).json()
-    run_load(url, crops, concurrency=concurrency, duration_s=warmup_s)
-    idle_rss = rss_mb(pid)
-    baseline = run_load(url, crops, concurrency=concurrency, duration_s=seconds).summary()
-    attacks = {
+ATTACK_NAMES = ("decode amplification", "slow clients", "overload", "overload, 8 addresses")
+
+
+def attacks_for(model: dict[str, Any], crops: list[Crop]) -> dict[str, Attack]:
+    """Every attack of the abuse section by name (``ATTACK_NAMES``), for the model ``/v1/model`` describes."""
+    return {
         "decode amplification": decode_amplification(model),
         "slow clients": slow_clients(),
         "overload": overload(crops),
         "overload, 8 addresses": overload(crops, addresses=8),
     }
+
+
+def run_abuse(
+    url: str,
+    pid: int,
+    crops: list[Crop],
+    *,
+    seconds: float,
+    concurrency: int,
+    warmup_s: float = 2.0,
+    only: tuple[str, ...] | None = None,
+) -> dict[str, Any]:
+    """Baseline, then each attack (``only``: those of ``ATTACK_NAMES``; None: all) with the normal
+    client beside it; returns the figures and checks."""
+    unknown = sorted(set(only or ()) - set(ATTACK_NAMES))
+    if unknown:
+        raise ValueError(f"unknown attack(s) {unknown}; known: {list(ATTACK_NAMES)}")
+    model = httpx.get(url + "/v1/model", timeout=30).json()
+    run_load(url, crops, concurrency=concurrency, duration_s=warmup_s)
+    idle_rss = rss_mb(pid)
+    baseline = run_load(url, crops, concurrency=concurrency, duration_s=seconds).summary()
+    attacks = {k: v for k, v in attacks_for(model, crops).items() if only is None or k in only}
     phases: dict[str, Any] = {}
     ctx = multiprocessing.get_context("spawn")  # a fresh interpreter: no threads of ours forked
     for name, attack in attacks.items():

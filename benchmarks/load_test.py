@@ -24,7 +24,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from benchmarks.abuse import abuse_markdown, run_abuse
+from benchmarks.abuse import ATTACK_NAMES, abuse_markdown, run_abuse
 from benchmarks.common import LspService, machine_description, md_table, write_report
 from benchmarks.http_load import rss_mb, run_load
 from benchmarks.lsp_speed import DEFAULT_KITTI, REPO, benchmark_crops, prepare_models
@@ -79,6 +79,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--abuse-seconds", type=float, default=30.0, help="seconds per abuse phase")
     p.add_argument("--abuse-concurrency", type=int, default=2, help="the normal client's connections")
     p.add_argument(
+        "--abuse-attacks",
+        nargs="+",
+        choices=ATTACK_NAMES,
+        default=None,
+        metavar="NAME",
+        help=f"run only these attacks (default: all of {', '.join(repr(n) for n in ATTACK_NAMES)})",
+    )
+    p.add_argument(
         "--http", choices=["auto", "httptools", "h11"], default="auto", help="lsp-serve --http (abuse run)"
     )
     p.add_argument(
@@ -98,7 +106,12 @@ def abuse_main(args: argparse.Namespace) -> int:
         with LspService(model, work / "serve.log", extra_args=extra) as svc:
             pid = svc._proc.pid  # type: ignore[union-attr]  # the lsp-serve process we started
             data = run_abuse(
-                svc.url, pid, crops, seconds=args.abuse_seconds, concurrency=args.abuse_concurrency
+                svc.url,
+                pid,
+                crops,
+                seconds=args.abuse_seconds,
+                concurrency=args.abuse_concurrency,
+                only=tuple(args.abuse_attacks) if args.abuse_attacks else None,
             )
     data["machine"] = machine_description()
     data["http_parser"] = http_implementation(args.http)

@@ -11,8 +11,8 @@ depend on how many requests another one keeps queued.
 
 ``DecodeGate`` counts the requests inside the decode pool (running or waiting for a thread). A request
 that finds it full is answered 503 at once, before its images are decoded, so overload costs the
-server a parse of the body, not a decode; a client with nothing admitted still finds a reserve of
-as many slots again, so clients that fill the gate do not lock the others out.
+server a parse of the body, not a decode; a client below its fair share of the gate still finds a
+reserve of as many slots again, so clients that fill the gate do not lock the others out.
 
 ``PriorityPool`` runs decode work cheapest request first: every item of a request is one job whose
 priority is the request's pixel count (from its headers), so a client sending one small crop is not
@@ -150,9 +150,11 @@ class ClientLimiter:
 
 class DecodeGate:
     """At most ``capacity`` requests admitted to decoding at once (event-loop thread only), plus a
-    reserve of as many again for clients that have none admitted: when the gate is full of one
-    client's (or a few clients') requests, another client's first request still gets in, so the
-    gate cannot be used to lock the other clients out. Memory stays bounded by ``2 x capacity``."""
+    reserve of as many again for clients below their fair share of the gate (``capacity`` divided
+    by the clients with requests admitted, at least 1): when the gate is full of one client's (or a
+    few clients') requests, another client's first request, and a polite client's next few, still
+    get in, so the gate cannot be used to lock the other clients out. Memory stays bounded by
+    ``2 x capacity``."""
 
     def __init__(self, capacity: int) -> None:
         if capacity < 1:
@@ -169,7 +171,8 @@ class DecodeGate:
         """Whether ``try_acquire(client)`` would succeed now."""
         if self.admitted < self.capacity:
             return True
-        return self._per_client.get(client, 0) == 0 and self.admitted < 2 * self.capacity
+        share = max(1, self.capacity // max(1, len(self._per_client)))
+        return self._per_client.get(client, 0) < share and self.admitted < 2 * self.capacity
 
     def try_acquire(self, client: str = "") -> bool:
         if not self.admits(client):

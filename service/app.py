@@ -123,6 +123,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
         queue_size=settings.queue_size,
         max_queue_delay_s=settings.max_queue_delay_s,
         metrics=m,
+        client_load=app.state.client_limiter.in_flight,  # a flood's many requests in flight go last
     )
     batcher.start()
     app.state.batcher = batcher

@@ -5,15 +5,21 @@ queued requests in arrival order while they fit in ``max_batch`` crops, waits at
 after the oldest one arrived for more, runs the merged batch in a dedicated inference thread and
 hands each request its own rows. While one batch runs, the next one fills. The queue is bounded in
 crops: a request that does not fit is refused at once (``QueueFullError``), which the API answers 503.
-It is also bounded in time: once the network's speed is known (crops per second over the recent
-batches), a request whose crops would wait longer than ``max_queue_delay_s`` behind the queue is
+It is also bounded in time: once the service's speed is known (crops per second over the recent
+batches, from taking a batch to handing out its answers, so a busy event loop or a contended core
+counts), a request whose crops would wait longer than ``max_queue_delay_s`` behind the queue is
 refused the same way, so under overload the requests that are admitted are served within about that
 delay instead of queueing for the whole ``queue_size`` (512 crops at 50 crops/s: ten seconds).
 
 Each request names its client (the service passes the client's address). A batch is filled
-round-robin over the clients with queued crops, in the order of each client's oldest request, each
-client's own requests in arrival order: a client's request waits for about one request of every
-other client, not for every request another client has queued. With one client it is plain FIFO.
+round-robin over the clients with queued crops, each client's own requests in arrival order: a
+client's request waits for at most about one request of every other client, not for every request
+another client has queued. With ``client_load`` (the service passes each client's requests in
+flight), light clients (a load at most half the mean of the clients with crops queued) go before
+heavy ones: a client with a request or two in flight rides in the next batch while the clients that
+keep many in flight (a flood, from one address or several) take turns with what is left; a client
+whose oldest request has waited longer than ``starvation_s`` goes before them all, so a heavy client
+is still served under a steady stream of light ones. With one client it is plain FIFO.
 """
 
 from __future__ import annotations
@@ -64,6 +70,10 @@ class DynamicBatcher:
             this, estimated as queued crops / measured crops per second; None: no time bound. An
             empty queue always admits.
         metrics: where batch sizes, queue depth and inference time go (optional).
+        starvation_s: a client whose oldest queued request has waited longer than this is served
+            before the less loaded ones (None: twice ``max_queue_delay_s``, or 2 s without one).
+        client_load: a client's load (requests in flight, say); light clients are served before
+            heavy ones (``_ranks``). None: every client alike (plain round-robin).
     """
 
     def __init__(
@@ -75,13 +85,19 @@ class DynamicBatcher:
         queue_size: int,
         max_queue_delay_s: float | None = None,
         metrics: ServiceMetrics | None = None,
+        starvation_s: float | None = None,
+        client_load: Callable[[str], float] | None = None,
     ) -> None:
         if max_batch < 1 or queue_size < 1 or max_wait_s < 0:
             raise ValueError("need max_batch >= 1, queue_size >= 1, max_wait_s >= 0")
         if max_queue_delay_s is not None and max_queue_delay_s <= 0:
             raise ValueError(f"max_queue_delay_s must be > 0 or None, got {max_queue_delay_s}")
+        if starvation_s is not None and starvation_s <= 0:
+            raise ValueError(f"starvation_s must be > 0 or None, got {starvation_s}")
         self.max_queue_delay_s = max_queue_delay_s
-        self._crops_per_s: float | None = None  # EWMA over batches, written by the inference thread
+        self.starvation_s = starvation_s or (2.0 * max_queue_delay_s if max_queue_delay_s else 2.0)
+        self._client_load = client_load
+        self._crops_per_s: float | None = None  # EWMA over batches, on the event loop
         self._run = run
         self.max_batch = max_batch
         self.max_wait_s = max_wait_s
@@ -101,26 +117,40 @@ class DynamicBatcher:
 
     @property
     def crops_per_s(self) -> float | None:
-        """The network's measured speed (moving average over batches); None before the first batch."""
+        """The measured speed (moving average over batches, each from being taken off the queue to its
+        answers being handed out on the event loop); None before the first batch."""
         return self._crops_per_s
 
     def expected_wait_s(self, n: int, client: str | None = None) -> float | None:
         """Seconds ``n`` more crops would wait behind the queue (None while the speed is unknown).
 
-        With ``client``, under the round-robin service: every other client's queued crops count up
-        to this client's own queued crops plus ``n`` (beyond that the new crops are served first),
-        so a client with little queued waits little behind a client with much.
+        With ``client``, in the service's order (``_fair_order``): the crops of clients served before
+        it count in full (an overdue client's, a less loaded client's), an equally loaded client's
+        count up to this client's own queued crops plus ``n`` (they take turns), a more loaded
+        client's not at all; so a client with little queued or in flight waits little behind a
+        client with much.
         """
         rate = self._crops_per_s
         if rate is None or rate <= 0:
             return None
         if client is None:
             return (self._pending + n) / rate
-        per_client: dict[str, int] = {}
-        for job in self._jobs:
-            per_client[job.client] = per_client.get(job.client, 0) + job.n
-        own = per_client.pop(client, 0) + n
-        return (own + sum(min(q, own) for q in per_client.values())) / rate
+        per_client = self._queues()
+        own_jobs = per_client.get(client, [])
+        own = sum(job.n for job in own_jobs) + n
+        ranks = self._ranks({**per_client, client: own_jobs})
+        mine = ranks.pop(client)
+        ahead = 0
+        for other, rank in ranks.items():
+            queued = sum(job.n for job in per_client[other])
+            if rank < mine:
+                ahead += queued
+            elif rank == mine:
+                ahead += min(queued, own)
+        return (own + ahead) / rate
+
+    def _load(self, client: str) -> float:
+        return self._client_load(client) if self._client_load else 0.0
 
     @property
     def running(self) -> bool:
@@ -133,7 +163,7 @@ class DynamicBatcher:
     def refusal(self, n: int, client: str = "") -> str | None:
         """Why ``n`` more crops of ``client`` would be refused now (None: they would be queued).
         With ``n = 1`` it is the check a request can be given at the door, before its body is read or
-        decoded. The wait is ``client``'s own under the round-robin service (``expected_wait_s``)."""
+        decoded. The wait is ``client``'s own in the service's order (``expected_wait_s``)."""
         if self._closing or not self.running:
             return SHUTTING_DOWN
         if self._pending + n > self.queue_size:
@@ -200,16 +230,39 @@ class DynamicBatcher:
         if self._metrics is not None:
             self._metrics.queue_depth.set(value)
 
-    def _fair_order(self) -> list[_Job]:
-        """The queued jobs in serving order: round-robin over clients (first the client whose oldest
-        job is oldest), each client's jobs in arrival order."""
+    def _queues(self) -> dict[str, list[_Job]]:
+        """Each client's queued jobs in arrival order; clients in the order of their oldest job."""
         per_client: dict[str, list[_Job]] = {}
-        for job in self._jobs:  # arrival order, so clients come out ordered by their oldest job
+        for job in self._jobs:
             per_client.setdefault(job.client, []).append(job)
+        return per_client
+
+    def _ranks(self, queues: dict[str, list[_Job]]) -> dict[str, tuple[bool, bool]]:
+        """Each client's place in a round, lower first: (not overdue, heavy). Overdue: its oldest
+        job has waited longer than ``starvation_s``. Heavy: its load is more than half the mean load
+        of the clients with jobs queued; half the mean, not the mean, so that clients flooding alike
+        stay in one class as their loads go up and down, taking turns instead of overtaking each
+        other."""
+        overdue_since = time.perf_counter() - self.starvation_s
+        loads = {client: self._load(client) for client in queues}
+        mean = sum(loads.values()) / max(1, len(loads))
+        return {
+            client: (not (jobs and jobs[0].enqueued <= overdue_since), 2 * loads[client] > mean)
+            for client, jobs in queues.items()
+        }
+
+    def _fair_order(self) -> list[_Job]:
+        """The queued jobs in serving order: round-robin over clients, each client's jobs in arrival
+        order. Within a round: first the clients with a job older than ``starvation_s``, then the
+        light clients, then the heavy ones (``_ranks``), each group in the order of its clients'
+        oldest jobs. Recomputed for every batch, so a light client is served before a heavy one
+        until its queue is empty (or the other's oldest job is overdue)."""
+        per_client = self._queues()
         if len(per_client) <= 1:  # one client (plain FIFO), or none (its jobs were cancelled)
             return list(self._jobs)
-        queues = list(per_client.values())
-        return [q[i] for i in range(max(map(len, queues))) for q in queues if i < len(q)]
+        ranks = self._ranks(per_client)
+        queues = sorted(per_client.items(), key=lambda kv: ranks[kv[0]])  # stable: oldest-job order
+        return [q[i] for i in range(max(len(q) for _, q in queues)) for _, q in queues if i < len(q)]
 
     def _next_batch(self) -> list[_Job]:
         """Jobs, in serving order, that the next batch would hold: while they fit in ``max_batch``
@@ -264,6 +317,7 @@ class DynamicBatcher:
             jobs = self._take()
             if not jobs:
                 continue
+            taken_at = time.perf_counter()
             batch = jobs[0].batch if len(jobs) == 1 else np.concatenate([j.batch for j in jobs], axis=0)
             try:
                 out = await loop.run_in_executor(self._executor, self._infer, batch)
@@ -278,6 +332,16 @@ class DynamicBatcher:
                 if not job.future.done():
                     job.future.set_result(out[start : start + job.n])
                 start += job.n
+            self._measure(batch.shape[0], time.perf_counter() - taken_at)
+
+    def _measure(self, crops: int, seconds: float) -> None:
+        """Fold one batch into the speed estimate. Timed on the event loop, not in the inference
+        thread: the wait for the loop to resume after the network (long when the loop is busy with
+        a flood of requests) is part of every queued crop's wait."""
+        if seconds > 0:
+            rate = crops / seconds
+            prev = self._crops_per_s
+            self._crops_per_s = rate if prev is None else 0.7 * prev + 0.3 * rate
 
     def _infer(self, batch: np.ndarray) -> np.ndarray:
         t0 = time.perf_counter()
@@ -286,10 +350,6 @@ class DynamicBatcher:
         if out.shape[0] != batch.shape[0]:
             raise RuntimeError(f"predictor answered {out.shape[0]} rows for {batch.shape[0]} crops")
         seconds = time.perf_counter() - t0
-        if seconds > 0:
-            rate = batch.shape[0] / seconds
-            prev = self._crops_per_s
-            self._crops_per_s = rate if prev is None else 0.7 * prev + 0.3 * rate
         if self._metrics is not None:
             self._metrics.inference.observe(seconds)
             for i in range(0, batch.shape[0], self.max_batch):

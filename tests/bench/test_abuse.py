@@ -64,3 +64,20 @@ def test_abuse_report_names_the_parser_and_the_load() -> None:
     text = abuse_markdown(data, "test machine")
     assert "HTTP parser httptools" in text and "load average 0.50 before, 1.75 after" in text
     assert "PASS: overload" in text
+
+
+def test_attacks_can_be_chosen_by_name() -> None:
+    import pytest
+
+    from benchmarks.abuse import ATTACK_NAMES, attacks_for, run_abuse
+    from benchmarks.load_test import build_parser
+
+    crop = (np.zeros((20, 30, 3), np.uint8), np.ones((20, 30), bool))
+    model = {"max_pixels": 64 * 64, "max_items": 4, "max_request_pixels": 3 * 64 * 64}
+    assert tuple(attacks_for(model, [crop])) == ATTACK_NAMES
+    args = build_parser().parse_args(["--abuse", "--abuse-attacks", "overload, 8 addresses", "slow clients"])
+    assert args.abuse_attacks == ["overload, 8 addresses", "slow clients"]
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["--abuse", "--abuse-attacks", "overlaod"])
+    with pytest.raises(ValueError, match="unknown attack"):  # before any request is sent
+        run_abuse("http://127.0.0.1:9", 0, [crop], seconds=1, concurrency=1, only=("overlaod",))

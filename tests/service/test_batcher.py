@@ -119,6 +119,82 @@ def test_clients_share_batches_round_robin_and_each_keeps_its_order() -> None:
     assert [float(o[0, 0]) for o in outs] == [*range(12), 100]  # every answer is its own crops'
 
 
+def _served_after_a_blocked_batch(starvation_s: float) -> list[list[float]]:
+    """Client "greedy" (3 requests in flight) queues three crops behind a running batch, 0.15 s later
+    "polite" (1 in flight) queues one; the batches that follow, one crop each."""
+    import threading
+
+    calls: list[list[float]] = []
+    hold = threading.Event()
+
+    def network(batch: np.ndarray) -> np.ndarray:
+        hold.wait(10)
+        calls.append(batch[:, 0, 0, 0].tolist())
+        return batch.reshape(batch.shape[0], -1)[:, :3].copy()
+
+    async def main() -> None:
+        load = {"greedy": 3, "polite": 1, "other": 1}.get
+        b = DynamicBatcher(
+            network, max_batch=1, max_wait_s=0.0, queue_size=64, starvation_s=starvation_s, client_load=load
+        )
+        b.start()
+        running = asyncio.ensure_future(b.submit(_crops(1, -1), "other"))
+        await asyncio.sleep(0.05)  # the worker holds "other"'s batch: what follows stays queued
+        greedy = [asyncio.ensure_future(b.submit(_crops(1, i), "greedy")) for i in range(3)]
+        await asyncio.sleep(0.15)
+        polite = asyncio.ensure_future(b.submit(_crops(1, 100), "polite"))
+        await asyncio.sleep(0.01)
+        hold.set()
+        await asyncio.gather(running, *greedy, polite)
+        await b.stop()
+
+    asyncio.run(main())
+    return calls[1:]
+
+
+def test_the_less_loaded_client_goes_first() -> None:
+    assert _served_after_a_blocked_batch(starvation_s=10.0) == [[100], [0], [1], [2]]
+
+
+def test_a_client_waiting_longer_than_starvation_s_goes_before_lighter_ones() -> None:
+    # greedy's crops have waited 0.15 s > 0.1 s: all served before polite's (less loaded, not overdue).
+    assert _served_after_a_blocked_batch(starvation_s=0.1) == [[0], [1], [2], [100]]
+
+
+@pytest.mark.parametrize(
+    ("load", "expected"),
+    [({"flood": 16, "polite": 2}, [[100], [101], [0]]), (None, [[0], [100], [101]])],
+    ids=["requests-in-flight", "no-load"],
+)
+def test_client_load_puts_the_less_loaded_client_first(
+    load: dict[str, int] | None, expected: list[list[float]]
+) -> None:
+    """With the service's requests-in-flight load, the flood's crop (queued first, 16 requests in
+    flight) goes after both of the polite client's (2 in flight); without a load, they take turns."""
+    calls: list[list[float]] = []
+
+    async def main() -> None:
+        b = DynamicBatcher(
+            _recording_network(calls),
+            max_batch=1,
+            max_wait_s=0.05,
+            queue_size=64,
+            client_load=load.get if load else None,
+        )
+        b.start()
+        jobs = [b.submit(_crops(1, 0), "flood"), *(b.submit(_crops(1, 100 + i), "polite") for i in range(2))]
+        await asyncio.gather(*jobs)
+        await b.stop()
+
+    asyncio.run(main())
+    assert calls == expected
+
+
+def test_bad_starvation_bound_is_refused() -> None:
+    with pytest.raises(ValueError, match="starvation_s"):
+        DynamicBatcher(lambda b: b, max_batch=1, max_wait_s=0, queue_size=1, starvation_s=0)
+
+
 def test_a_job_too_large_for_the_batch_waits_without_reordering_its_client() -> None:
     calls: list[list[float]] = []
 
@@ -170,6 +246,42 @@ def test_the_delay_bound_is_each_clients_own_wait_under_round_robin() -> None:
     assert greedy is not None and "would wait about 0.1 s" in greedy  # 6 + 1 crops at 50 crops/s
     assert polite is None  # 1 + min(6, 1) crops: 0.04 s
     assert anyone is not None and 0.12 < anyone < 0.16  # without a client: the whole queue, 7 crops
+
+
+def test_the_delay_bound_counts_only_the_crops_served_before_a_less_loaded_client() -> None:
+    """Under client_load a polite client's wait leaves out a more loaded client's queue entirely."""
+    import threading
+
+    hold = threading.Event()
+    load = {"flood": 16, "polite": 1}
+
+    def network(batch: np.ndarray) -> np.ndarray:
+        hold.wait(10)
+        time.sleep(0.02 * batch.shape[0])  # 50 crops/s
+        return batch.reshape(batch.shape[0], -1)[:, :3].copy()
+
+    async def main() -> tuple[float | None, float | None, str | None]:
+        b = DynamicBatcher(
+            network, max_batch=4, max_wait_s=0.0, queue_size=512, max_queue_delay_s=0.13, client_load=load.get
+        )
+        b.start()
+        hold.set()
+        await b.submit(_crops(4, 0), "flood")  # the speed is known
+        hold.clear()
+        running = asyncio.ensure_future(b.submit(_crops(4, 0), "flood"))
+        await asyncio.sleep(0.05)
+        queued = [asyncio.ensure_future(b.submit(_crops(1, i), "flood")) for i in range(6)]
+        await asyncio.sleep(0.05)
+        waits = (b.expected_wait_s(1, "polite"), b.expected_wait_s(1, "flood"), b.refusal(1, "flood"))
+        hold.set()
+        await asyncio.gather(running, *queued)
+        await b.stop()
+        return waits
+
+    polite, flood, refusal = asyncio.run(main())
+    assert polite is not None and flood is not None
+    assert polite < 0.03  # its own crop only (round-robin would count min(6, 1) more)
+    assert 0.12 < flood < 0.16 and refusal is not None  # 7 crops: beyond the 0.13 s bound
 
 
 def test_a_request_cancelled_while_its_batch_fills_leaves_the_batcher_working() -> None:

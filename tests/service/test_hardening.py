@@ -367,6 +367,20 @@ def test_decode_gate_keeps_a_reserve_for_clients_with_nothing_admitted() -> None
     assert gate.try_acquire("a")  # a has none in any more
 
 
+def test_decode_gate_reserve_admits_a_client_up_to_its_fair_share() -> None:
+    """Two flooding clients fill a gate of 6; a polite client still gets two requests in (the share
+    is 6 / 3 clients), not a third, and the flooders none."""
+    from service.admission import DecodeGate
+
+    gate = DecodeGate(6)
+    for _ in range(3):
+        assert gate.try_acquire("f1") and gate.try_acquire("f2")
+    assert gate.full and not gate.admits("f1")
+    assert gate.try_acquire("polite") and gate.try_acquire("polite")
+    assert not gate.try_acquire("polite") and not gate.try_acquire("f2")
+    assert gate.admitted == 8
+
+
 def test_decode_priority_counts_the_clients_requests_in_flight() -> None:
     """A client's k-th concurrent request costs k times its pixels in the decode pool's order."""
     import asyncio
