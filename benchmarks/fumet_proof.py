@@ -373,7 +373,12 @@ def oracle(
     through the same bank (``benchmarks.fumet_synthetic.network_h_star``), with ``run``'s
     settings for all of them: what each network's geometry alone would give H*.
     """
-    from benchmarks.fumet_synthetic import load_training_frames, network_h_star, oracle_geometry
+    from benchmarks.fumet_synthetic import (
+        load_training_frames,
+        lsp_height_errors,
+        network_h_star,
+        oracle_geometry,
+    )
     from fumet.config import TrainConfig
     from fumet.lsp_client import make_predictor
 
@@ -384,7 +389,12 @@ def oracle(
     frames = load_training_frames(cfg, predictor)
     result = oracle_geometry(frames, cfg, truth)
     nets = {name: network_h_star(ckpt, frames, cfg, truth) for name, ckpt in (networks or {}).items()}
-    return {"rows": result["rows"], "depth_divisor": result["depth_divisor"], "networks": nets}
+    return {
+        "rows": result["rows"],
+        "depth_divisor": result["depth_divisor"],
+        "networks": nets,
+        "lsp_heights": lsp_height_errors(frames, cfg),
+    }
 
 
 def judge(result: dict[str, Any]) -> dict[str, Any]:
@@ -618,6 +628,29 @@ def render_markdown(r: dict[str, Any]) -> str:
         oracle_rows,
     )
     decomposition = render_decomposition(r)
+    lsp_cars = r["oracle"].get("lsp_heights") or {}
+
+    lsp_tab = md_table(
+        ["sequence", "car-frames", "distinct true heights", "median LSP / true", "mean abs(LSP / true - 1)"],
+        [
+            [rig, e["cars"], e["distinct_heights"],
+             "–" if e["median_ratio"] is None else f"{e['median_ratio']:.3f}",
+             "–" if e["mean_abs_rel"] is None else f"{100 * e['mean_abs_rel']:.1f} %"]
+            for rig, e in lsp_cars.items()
+        ],
+    )  # fmt: skip
+    lsp_section = (
+        [
+            "The LSP's heights on the same cars (those that may give samples), against the truth: its "
+            "bias per rig (median ratio) goes straight into H*; the same car is seen in many frames, so "
+            "a rig's cars are far fewer than its car-frames.",
+            "",
+            lsp_tab,
+            "",
+        ]
+        if lsp_cars
+        else []
+    )
     secs = r["seconds"]
     sc = r.get("stage_compute_s", {})
     heights = ", ".join(f"{h:g}" for h in w["camera_heights_m"])
@@ -692,6 +725,7 @@ def render_markdown(r: dict[str, Any]) -> str:
         "",
         oracle_tab,
         "",
+        *lsp_section,
         *decomposition,
         "Reproduce the AbsRel figures: "
         f"`fumet-eval --data-path {r['out']}/{w['path']} --checkpoint {r['out']}/{r['fumet']['checkpoint']} "

@@ -465,6 +465,32 @@ def oracle_geometry(frames: TrainingFrames, cfg: TrainConfig, truth: dict[str, f
     return {"depth_divisor": GT_DEPTH_DIVISOR, **exact}
 
 
+def lsp_height_errors(frames: TrainingFrames, cfg: TrainConfig) -> dict[str, dict[str, float | int | None]]:
+    """The LSP's heights against the true ones, per rig, on the cars that may give a scale sample
+    under ``cfg`` (:func:`fumet.scale.sample_cars`): the LSP's share of the H* error, car by car.
+
+    Returns {rig: {"cars": car-frames, "distinct_heights": distinct true heights among them (a
+    lower bound on the distinct cars: the same car is seen in many frames), "median_ratio": median
+    LSP / true height, "mean_abs_rel": mean |LSP / true - 1|}}.
+    """
+    true = car_tensors(frames.segms, frames.true_heights_m)
+    lsp = car_tensors(frames.segms, frames.lsp_heights_m)  # same ids, same order
+    valid = true.valid & lsp.valid & sample_cars(true.cars, cfg.min_car_height_px, cfg.skip_border_cars)
+    ratio = lsp.heights_m / true.heights_m
+    out: dict[str, dict[str, float | int | None]] = {}
+    for rig in sorted(set(frames.rig_ids)):
+        rows = torch.tensor([r == rig for r in frames.rig_ids])
+        sel = valid & rows.unsqueeze(1)
+        r = ratio[sel]
+        out[rig] = {
+            "cars": int(sel.sum()),
+            "distinct_heights": int(torch.unique(true.heights_m[sel]).numel()),
+            "median_ratio": float(r.median()) if r.numel() else None,
+            "mean_abs_rel": float((r - 1).abs().mean()) if r.numel() else None,
+        }
+    return out
+
+
 def subset_frames(frames: TrainingFrames, keep: list[int]) -> TrainingFrames:
     """The frames at indices ``keep``."""
     idx = torch.as_tensor(keep, dtype=torch.long)

@@ -195,3 +195,37 @@ def test_lsp_proof_reads_the_int8_refusal_from_the_export_log(tmp_path: Path) ->
     assert table.endswith("chosen: none (no variant passed the gate)") and table.count("qdq-conv") == 1
     reason, table = int8_refusal(tmp_path / "missing.log", RuntimeError("first line\nsecond"))
     assert (reason, table) == ("first line", None)
+
+
+def test_lsp_height_errors_per_rig_on_the_sample_cars_only() -> None:
+    """Rig a's LSP reads 10 % high, rig b's 20 % low; a short car and a car at the border are left out."""
+    import torch
+
+    from benchmarks.fumet_synthetic import TrainingFrames, lsp_height_errors
+    from fumet.config import TrainConfig
+
+    segms = torch.zeros(2, 40, 60, dtype=torch.uint8)
+    segms[:, 5:35, 10:20] = 1  # 30 rows: a sample car
+    segms[:, 30:35, 30:40] = 2  # 5 rows: too short
+    segms[:, 5:35, 50:60] = 3  # touches the right edge
+    true = torch.full((2, 99), float("nan"))
+    true[:, :3] = torch.tensor([1.5, 1.4, 1.6])
+    lsp = true.clone()
+    lsp[0, 0], lsp[1, 0] = 1.65, 1.2
+    frames = TrainingFrames(
+        image=torch.zeros(2, 3, 40, 60),
+        depth_gt_m=torch.ones(2, 1, 40, 60),
+        K=torch.eye(3).repeat(2, 1, 1),
+        inv_K=torch.eye(3).repeat(2, 1, 1),
+        segms=segms,
+        lsp_heights_m=lsp,
+        true_heights_m=true,
+        rig_ids=["a", "b"],
+    )
+    cfg = TrainConfig(min_car_height_px=20, skip_border_cars=True)
+    got = lsp_height_errors(frames, cfg)
+    assert got["a"]["cars"] == 1 and got["a"]["distinct_heights"] == 1
+    assert got["a"]["median_ratio"] == pytest.approx(1.1) and got["a"]["mean_abs_rel"] == pytest.approx(0.1)
+    assert got["b"]["median_ratio"] == pytest.approx(0.8) and got["b"]["mean_abs_rel"] == pytest.approx(0.2)
+    everything = lsp_height_errors(frames, TrainConfig(min_car_height_px=0, skip_border_cars=False))
+    assert everything["a"]["cars"] == 3 and everything["a"]["median_ratio"] == pytest.approx(1.0)

@@ -44,8 +44,12 @@ def test_report_carries_the_contract(proof: Path) -> None:
     for net in networks.values():
         assert [r["rig"] for r in net["rows"]] == [r["rig"] for r in data["rigs"]]
         assert set(net["geometry"]) <= {r["rig"] for r in data["rigs"]}
+    lsp_cars = data["oracle"]["lsp_heights"]
+    assert list(lsp_cars) == [r["rig"] for r in data["rigs"]]
+    fields = {"cars", "distinct_heights", "median_ratio", "mean_abs_rel"}
+    assert all(set(e) == fields for e in lsp_cars.values())
     text = (proof / "fumet_proof.md").read_text()
-    assert "## Where the H* error comes from" in text
+    assert "## Where the H* error comes from" in text and "median LSP / true" in text
     assert "## Targets" in text and "trivial: constant depth" in text and "Per-epoch diagnostics" in text
     copy = proof / "copy"
     assert (copy / "fumet_proof.md").is_file() and (copy / "fumet_proof_h_star.png").is_file()
