@@ -356,17 +356,24 @@ class AugmentConfig:
     saturation: float = 0.3
     hue: float = 0.05
     blur_limit: tuple[int, int] = (3, 7)
+    # Ours, off by default: down- then up-sampling (albumentations' Downscale), so the LSP sees the
+    # resolution of the cars FUMET asks it about (29-60 px tall in the 320x96 proof world).
+    lowres: bool = False
+    lowres_p: float = 0.5
+    lowres_scale: tuple[float, float] = (0.1, 0.4)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["blur_limit"] = list(self.blur_limit)
+        d["lowres_scale"] = list(self.lowres_scale)
         return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> AugmentConfig:
         kw = {k: v for k, v in d.items() if k in cls.__dataclass_fields__}
-        if "blur_limit" in kw:
-            kw["blur_limit"] = tuple(kw["blur_limit"])
+        for key in ("blur_limit", "lowres_scale"):
+            if key in kw:
+                kw[key] = tuple(kw[key])
         return cls(**kw)
 
 
@@ -392,9 +399,9 @@ def reseed(pipeline: A.Compose, seed: int) -> None:
 def build_augmentations(config: AugmentConfig | None = None, seed: int | None = None) -> A.Compose | None:
     """The training pipeline on ``(image, mask)``; None when every switch is off.
 
-    Order: colour jitter, blur (image only), truncation, instance occlusion, beam occlusion (last, so
-    its split of the mask into >= 2 regions holds in the output). Use ``reseed`` (not
-    ``set_random_seed``) to replay a draw.
+    Order: colour jitter, blur and low resolution (``lowres``, off by default; image only),
+    truncation, instance occlusion, beam occlusion (last, so its split of the mask into >= 2
+    regions holds in the output). Use ``reseed`` (not ``set_random_seed``) to replay a draw.
     """
     cfg = config or AugmentConfig()
     transforms: list[A.BasicTransform] = []
@@ -410,6 +417,14 @@ def build_augmentations(config: AugmentConfig | None = None, seed: int | None = 
         )
     if cfg.blur:
         transforms.append(A.GaussianBlur(blur_limit=cfg.blur_limit, p=cfg.blur_p))
+    if cfg.lowres:
+        transforms.append(
+            A.Downscale(
+                scale_range=cfg.lowres_scale,
+                interpolation_pair={"downscale": cv2.INTER_AREA, "upscale": cv2.INTER_LINEAR},
+                p=cfg.lowres_p,
+            )
+        )
     if cfg.truncation:
         transforms.append(Truncation(p=cfg.truncation_p))
     if cfg.instance:

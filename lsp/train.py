@@ -662,6 +662,13 @@ def build_parser(defaults: TrainConfig | None = None) -> argparse.ArgumentParser
         default=d.tensorboard,
         help="write TensorBoard events to <out>/tb (losses, val AbsRel per dim, learning rate)",
     )
+    p.add_argument(
+        "--lowres",
+        action=argparse.BooleanOptionalAction,
+        default=d.augment.lowres,
+        help="augment with down- then up-sampling to 0.1-0.4 of the photo's size (ours; "
+        "FUMET's cars are small crops)",
+    )
     for name in _AUG_SWITCHES:
         p.add_argument(
             f"--no-{name}",
@@ -685,7 +692,10 @@ def parse_config(argv: list[str] | None = None) -> TrainConfig:
         base = TrainConfig.from_dict(json.loads(known.config.read_text()))
     args = build_parser(base).parse_args(argv)
     aug = AugmentConfig.from_dict(
-        {**(base.augment.to_dict() if base else {}), **{k: getattr(args, k) for k in _AUG_SWITCHES}}
+        {
+            **(base.augment.to_dict() if base else {}),
+            **{k: getattr(args, k) for k in (*_AUG_SWITCHES, "lowres")},
+        }
     )
     return TrainConfig(
         data_root=str(args.data_root),

@@ -112,3 +112,29 @@ def test_reseeded_transforms_decide_independently() -> None:
         pipeline(image=image, mask=mask)
         combos.add(tuple(bool(t.get_applied_params()) for t in pipeline.transforms))
     assert {(True, False), (False, True)} <= combos
+
+
+def test_lowres_is_off_by_default_and_blurs_fine_detail_without_moving_the_mask() -> None:
+    """``lowres`` (ours) down- then up-samples: a one-pixel checkerboard turns grey, the mask stays."""
+    off = [type(t).__name__ for t in build_augmentations(AugmentConfig()).transforms]
+    assert "Downscale" not in off
+    cfg = AugmentConfig(
+        color=False, blur=False, beam=False, instance=False, truncation=False, lowres=True, lowres_p=1.0
+    )
+    pipeline = build_augmentations(cfg, seed=0)
+    assert [type(t).__name__ for t in pipeline.transforms] == ["Downscale"]
+    image = ((np.indices((120, 200)).sum(0) % 2) * 255).astype(np.uint8)[..., None].repeat(3, axis=2)
+    mask = np.zeros((120, 200), np.uint8)
+    mask[30:90, 40:160] = 1
+    out = pipeline(image=image, mask=mask)
+    assert out["image"].shape == image.shape
+    assert out["image"][10:-10, 10:-10].std() < 0.2 * image.std()  # the detail is gone
+    assert np.array_equal(out["mask"], mask)
+    assert AugmentConfig.from_dict(cfg.to_dict()) == cfg  # lowres_scale round-trips as a tuple
+
+
+def test_lsp_train_lowres_flag() -> None:
+    from lsp.train import parse_config
+
+    assert parse_config(["--data-root", "d", "--out", "o"]).augment.lowres is False
+    assert parse_config(["--data-root", "d", "--out", "o", "--lowres"]).augment.lowres is True
