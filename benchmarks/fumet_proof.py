@@ -26,7 +26,10 @@ project's real CLIs and reused when its output is already there:
    by depth and pose translation (``--scale-parameter``: the photometric loss cannot see it, so the
    networks learn exactly what the baseline's learn), and scale samples only from cars at least 0.3
    of the image height tall and whole in the image (``--min-car-height-px``, ``--skip-border-cars``).
-   On CPU the two runs share the cores, one thread each.
+   One H* per rig, i.e. per date folder (``--rig-mode rig``): the world's sequences of one date share
+   one camera mount, as KITTI's drives of one date share one calibration; ``--rig-mode sequence``
+   learns one per drive (half the cars behind each H*). On CPU the two runs share the cores, one
+   thread each.
 5. ``fumet-eval`` scores both on the proof world's held-out test frames (chunks across every
    sequence, all with cars, never trained on) without and with per-image median scaling; the
    benchmark scores two trivial predictions the same way: a constant depth, and the per-pixel mean
@@ -66,7 +69,7 @@ from benchmarks.pipeline import (
     plot_h_star,
     true_camera_heights,
 )
-from fumet.data.splits import read_split_lines, resolve_split_dir
+from fumet.data.splits import RigMode, read_split_lines, resolve_split_dir
 from fumet.depth_metrics import evaluate_image, summarise
 from lsp.cli import HelpFormatter, configure_logging
 
@@ -97,6 +100,9 @@ class TrainSpec:
     seed: int = 0
     max_steps_per_epoch: int | None = None
     cpu_bf16: bool = False  # bf16 autocast of the forward pass on the CPU, both runs (ours)
+    # One H* per rig = camera mount: the world's sequences of one date share it (KITTI's calibration
+    # is per date too); "sequence" learns one per drive, as the proofs before 2026-12-18 did.
+    rig_mode: RigMode = "rig"
     # FUMET only, our options (official: per-pixel, 0, False; measured in the ablation):
     scale_losses: str = "global"
     scale_parameter: bool = True
@@ -230,6 +236,7 @@ def train_argv(
         str(t.tau_mid),
     ]
     argv += ["--seed", str(t.seed), "--num-workers", "0", "--log-every", "0", "--device", device]
+    argv += ["--rig-mode", t.rig_mode]
     argv += ["--init-depth", str(pretrained / "depth.pt"), "--pretrained", str(pretrained / "encoder.pth")]
     argv += ["--pose-lr-scale", str(t.pose_lr_scale), "--freeze-depth-epochs", str(t.freeze_depth_epochs)]
     if t.max_steps_per_epoch is not None:
@@ -437,6 +444,9 @@ def _abs_pct(v: float | None) -> str:
     return "–" if v is None else f"{100 * v:.1f} %"
 
 
+#: What one H* covers under each ``--rig-mode`` (runs before the option recorded ``sequence``).
+_RIG_UNITS = {"rig": "rig (date folder: its sequences share one camera mount)", "sequence": "sequence"}
+
 NETWORK_LABELS = {"fumet": "FUMET", "baseline": "plain Monodepth2", "init": "pretrained init"}
 
 
@@ -447,7 +457,7 @@ def render_decomposition(r: dict[str, Any]) -> list[str]:
         return []
     learned = {x["rig"]: x["rel_error"] for x in r["rigs"]}
     names = [n for n in ("fumet", "baseline", "init") if n in nets]
-    header = ["sequence", "true (m)", "exact depth, LSP", "exact depth, true heights"]
+    header = ["rig", "true (m)", "exact depth, LSP", "exact depth, true heights"]
     header += [f"{NETWORK_LABELS[n]} depth, {src}" for n in names for src in ("true heights", "LSP")]
     header += ["learned H* (training)"]
     by_rig = {n: {x["rig"]: x for x in nets[n]["rows"]} for n in names}
@@ -465,7 +475,7 @@ def render_decomposition(r: dict[str, Any]) -> list[str]:
             ratios = [g["road_height_ratio"], g["silhouette_ratio"], g["cam_over_sil_ratio"]]
             geo_rows.append([NETWORK_LABELS[n], rig, *ratios, g["cars"]])
     geo = md_table(
-        ["network", "sequence", "road height", "silhouette", "(h_road/H_sil) / (H_cam/H_car)", "cars"],
+        ["network", "rig", "road height", "silhouette", "(h_road/H_sil) / (H_cam/H_car)", "cars"],
         geo_rows,
     )
     band_rows = []
@@ -504,7 +514,7 @@ def render_markdown(r: dict[str, Any]) -> str:
     ok = {True: "met", False: "**MISSED**"}
     w, tr = r["world"], r["spec"]["train"]
     rigs = md_table(
-        ["sequence (rig)", "true camera height (m)", "learned H* (m)", "error"],
+        ["rig", "true camera height (m)", "learned H* (m)", "error"],
         [
             [x["rig"], x["true_camera_height_m"], x["learned_camera_height_m"], _pct(x["rel_error"])]
             for x in r["rigs"]
@@ -624,14 +634,14 @@ def render_markdown(r: dict[str, Any]) -> str:
         for x in r["oracle"]["rows"]
     ]
     oracle_tab = md_table(
-        ["sequence", "true (m)", "H* with LSP heights (m)", "error", "H* with true heights (m)", "error"],
+        ["rig", "true (m)", "H* with LSP heights (m)", "error", "H* with true heights (m)", "error"],
         oracle_rows,
     )
     decomposition = render_decomposition(r)
     lsp_cars = r["oracle"].get("lsp_heights") or {}
 
     lsp_tab = md_table(
-        ["sequence", "car-frames", "distinct true heights", "median LSP / true", "mean abs(LSP / true - 1)"],
+        ["rig", "car-frames", "distinct true heights", "median LSP / true", "mean abs(LSP / true - 1)"],
         [
             [rig, e["cars"], e["distinct_heights"],
              "–" if e["median_ratio"] is None else f"{e['median_ratio']:.3f}",
@@ -677,6 +687,7 @@ def render_markdown(r: dict[str, Any]) -> str:
         f"epoch {tr['lr_step_epochs']}), pose lr x{tr['pose_lr_scale']:g}, the first "
         f"{tr['freeze_depth_epochs']} epoch(s) training the pose only, road pixels auto-masked in the first "
         f"{tr.get('road_masking_epochs', 0)} epoch(s) only (official afterwards), tau_mid {tr['tau_mid']}, "
+        f"one H* per {_RIG_UNITS[tr.get('rig_mode', 'sequence')]}, "
         "twice from "
         f"the same initialisation and seed"
         + (", forward pass in bf16 autocast (`--cpu-bf16`)" if tr.get("cpu_bf16") else ", fp32")
@@ -785,7 +796,7 @@ def run_ablations(args: argparse.Namespace, spec: ProofSpec, out: Path) -> dict[
     cache = out / "runs" / "fumet" / "lsp_cache"
     runs = out / "ablation"
     runs.mkdir(parents=True, exist_ok=True)
-    truth = true_camera_heights(world)
+    truth = true_camera_heights(world, spec.train.rig_mode)
     t0 = time.perf_counter()
     with LspService(lsp_model, logs / "lsp-serve-ablation.log", threads=1) as service:
         jobs = {
@@ -883,6 +894,10 @@ def build_spec(args: argparse.Namespace) -> ProofSpec:
         train = replace(train, max_steps_per_epoch=args.max_steps_per_epoch)
     if getattr(args, "cpu_bf16", False):
         train = replace(train, cpu_bf16=True)
+    if getattr(args, "rig_mode", None) is not None:
+        train = replace(train, rig_mode=args.rig_mode)
+    if getattr(args, "seed", None) is not None:
+        train = replace(train, seed=args.seed)
     return replace(spec, train=train)
 
 
@@ -961,7 +976,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     pre_world = make_world(out / "pretrain_world", spec.pretrain_world, logs, workers=workers)
     world = make_world(out / "world", spec.world, logs, workers=workers)
     seconds["render"] = time.perf_counter() - t0
-    truth = true_camera_heights(world)
+    truth = true_camera_heights(world, spec.train.rig_mode)
 
     t0 = time.perf_counter()
     pretrained = run_pretrain(pre_world, out / "pretrain", spec, args.device, logs)
@@ -1086,6 +1101,20 @@ def build_parser() -> argparse.ArgumentParser:
         "--cpu-bf16",
         action="store_true",
         help="train both runs with bf16 autocast of the forward pass (CPUs with AMX / AVX-512 BF16)",
+    )
+    ap.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help="seed of both training runs and of an LSP trained here (default 0); the worlds and the "
+        "pretraining keep theirs. A seed study with one LSP: pass it with --lsp-model",
+    )
+    ap.add_argument(
+        "--rig-mode",
+        choices=("rig", "sequence"),
+        default=None,
+        help="which frames share one H*: rig (the date folder: one camera mount, the default) or sequence "
+        "(one per drive, a stricter test with half the cars per H*)",
     )
     ap.add_argument(
         "--report", type=Path, default=None, help="also copy the report to REPORT.md/.json and its PNG"

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.common import run_cli
+from fumet.data.splits import RigMode, rig_id_for
 from lsp.utils.state import RUN_MARKERS
 
 log = logging.getLogger("benchmarks.pipeline")
@@ -63,11 +64,23 @@ def make_world(out: Path, spec: WorldSpec, logs: Path, workers: int = 1) -> Path
     return out
 
 
-def true_camera_heights(world: Path) -> dict[str, float]:
-    """{'<date>/<drive>': camera height in metres} from each sequence's ``camera_height.txt``."""
-    out = {}
+def true_camera_heights(world: Path, rig_mode: RigMode = "sequence") -> dict[str, float]:
+    """{rig id: camera height in metres} from each sequence's ``camera_height.txt``.
+
+    ``rig_mode`` keys them as the trainer's ``--rig-mode`` does (``fumet.data.splits.rig_id_for``):
+    ``sequence`` by ``<date>/<drive>``, ``rig`` by ``<date>``; sequences of one rig whose heights
+    differ raise ``ValueError``.
+    """
+    out: dict[str, float] = {}
     for path in sorted(world.glob("*/*/camera_height.txt")):
-        out[f"{path.parent.parent.name}/{path.parent.name}"] = float(path.read_text().split()[0])
+        folder = f"{path.parent.parent.name}/{path.parent.name}"
+        rig, height_m = rig_id_for(folder, rig_mode), float(path.read_text().split()[0])
+        if rig in out and abs(out[rig] - height_m) > 1e-6:
+            raise ValueError(
+                f"{world}: rig {rig!r} has camera heights {out[rig]} and {height_m} m "
+                "(one H* per sequence: --rig-mode sequence)"
+            )
+        out[rig] = height_m
     if not out:
         raise FileNotFoundError(f"{world}: no <date>/<drive>/camera_height.txt")
     return out

@@ -344,8 +344,10 @@ class PredictionCache:
 class ClientStats:
     """Counters of one predictor: HTTP requests sent (retries included; ``predict_requests`` only
     those to the predict route, the rest fetch ``/v1/model``), retries, cache hits/misses, damaged
-    cache rows dropped (``cache_damaged``), damaged cache files rebuilt (``cache_rebuilds``) and crops
-    below the model's shortest side, skipped with NaN (``crops_too_small``)."""
+    cache rows dropped (``cache_damaged``), damaged cache files rebuilt (``cache_rebuilds``), crops
+    below the model's shortest side, skipped with NaN (``crops_too_small``), retries after an
+    overload answer (``overload_retries``, counted in ``retries`` too) and the smallest number of
+    requests the client allowed in flight after them (``lowest_window``; None: never lowered)."""
 
     requests_sent: int = 0
     predict_requests: int = 0
@@ -356,6 +358,8 @@ class ClientStats:
     cache_damaged: int = 0
     cache_rebuilds: int = 0
     crops_too_small: int = 0
+    overload_retries: int = 0
+    lowest_window: int | None = None
     status_counts: dict[int, int] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
@@ -369,6 +373,8 @@ class ClientStats:
             "cache_damaged": self.cache_damaged,
             "cache_rebuilds": self.cache_rebuilds,
             "crops_too_small": self.crops_too_small,
+            "overload_retries": self.overload_retries,
+            "lowest_window": self.lowest_window,
             "status_counts": dict(self.status_counts),
         }
 
@@ -498,6 +504,33 @@ def _run_sync(coro: Coroutine[Any, Any, T]) -> T:
         return pool.submit(asyncio.run, coro).result()
 
 
+class _AdaptiveWindow:
+    """How many requests a client allows in flight, adapted like TCP's congestion window (AIMD).
+
+    An overload answer (503/429: the service refused to queue the request) halves the window, to
+    at least 1; each answer served grows it by 1/window, up to ``limit``. A client that starts more
+    requests than a busy service will queue so backs off to what it serves, instead of collecting
+    a refusal on every request, and grows back once the refusals stop. Kept across passes (the
+    passes' gates live on their own event loops).
+    """
+
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+        self.size = float(limit)
+
+    @property
+    def allowed(self) -> int:
+        return max(1, int(self.size))
+
+    def overloaded(self) -> int:
+        """Halve the window (an overload answer); returns the requests now allowed."""
+        self.size = max(1.0, self.size / 2)
+        return self.allowed
+
+    def served(self) -> None:
+        self.size = min(float(self.limit), self.size + 1.0 / self.size)
+
+
 class LSPClient(_CachedPredictor):
     """HTTP client of the LSP service (``POST /v1/predict_dims``, ``GET /v1/model``).
 
@@ -511,7 +544,9 @@ class LSPClient(_CachedPredictor):
         base_url: service root, e.g. ``http://127.0.0.1:8000``.
         token: bearer token, if the service requires one.
         batch_size: crops per request.
-        max_concurrency: requests in flight at once.
+        max_concurrency: requests in flight at once, at most: an overload answer (503/429) halves
+            what the client allows, each answer served grows it back by one over as many answers
+            (AIMD, ``_AdaptiveWindow``), so a busy service is not asked faster than it serves.
         retries: extra attempts after a 5xx answer or a connection error (tenacity).
         backoff_s: first retry delay, seconds; doubled each attempt up to 30 s (a ``Retry-After``
             header, capped at 30 s, wins when longer), times a random 1-1.5 so that concurrent
@@ -562,6 +597,7 @@ class LSPClient(_CachedPredictor):
         self.request_format = request_format
         self._model_info: dict[str, Any] | None = None
         self._backoff = tenacity.wait_exponential(multiplier=backoff_s, max=MAX_DELAY_S)
+        self._window = _AdaptiveWindow(max_concurrency)
 
     def _headers(self) -> dict[str, str]:
         return {"Authorization": f"Bearer {self.token}"} if self.token else {}
@@ -641,6 +677,17 @@ class LSPClient(_CachedPredictor):
         def before_sleep(state: tenacity.RetryCallState) -> None:
             self.stats.retries += 1
             exc = state.outcome.exception() if state.outcome is not None else None
+            if isinstance(exc, _RetryableHTTPError) and exc.overload:
+                # The service said "not now" and served nothing: expected under load, so one line
+                # when the window shrinks and a summary per pass, not a warning per request.
+                self.stats.overload_retries += 1
+                before, after = self._window.allowed, self._window.overloaded()
+                if after < before:
+                    self.stats.lowest_window = min(after, self.stats.lowest_window or after)
+                    log.info("LSP service busy (HTTP %d): %d request(s) in flight at most", exc.status, after)
+                log.debug("LSP %s %s: %s; retry %d in %.2fs", method, url, _describe(exc),
+                          state.attempt_number, state.upcoming_sleep)  # fmt: skip
+                return
             log.warning(
                 "LSP %s %s failed (%s); retry %d in %.2fs",
                 method,
@@ -707,14 +754,24 @@ class LSPClient(_CachedPredictor):
         )
 
     async def _gather_batches(self, batches: Sequence[Any], work: Callable[[Any], Awaitable[None]]) -> None:
-        """Run ``work`` on every batch with bounded concurrency; on the first failure cancel the rest
-        (what finished stays done) and raise it."""
-        semaphore = asyncio.Semaphore(self.max_concurrency)
+        """Run ``work`` on every batch, at most ``self._window.allowed`` at once; on the first failure
+        cancel the rest (what finished stays done) and raise it."""
+        window, gate, in_flight = self._window, asyncio.Condition(), 0
+        overloads_before = self.stats.overload_retries
         bar = tqdm(total=len(batches), desc="LSP requests", unit="req", disable=not self.show_progress)
 
         async def one(batch: Any) -> None:
-            async with semaphore:
+            nonlocal in_flight
+            async with gate:
+                await gate.wait_for(lambda: in_flight < window.allowed)
+                in_flight += 1
+            try:
                 await work(batch)
+                window.served()
+            finally:
+                async with gate:
+                    in_flight -= 1
+                    gate.notify_all()
             bar.update(1)
 
         tasks = [asyncio.ensure_future(one(b)) for b in batches]
@@ -730,6 +787,12 @@ class LSPClient(_CachedPredictor):
             for task in tasks:
                 task.cancel()
             bar.close()
+            if (overloads := self.stats.overload_retries - overloads_before) > 0:
+                log.info(
+                    "LSP %s: %d request(s) retried after the service said it was busy (503/429); "
+                    "%d in flight at most by the end (of %d)",
+                    self.base_url, overloads, window.allowed, window.limit,
+                )  # fmt: skip
 
     # -- predictions ---------------------------------------------------------------------------
 

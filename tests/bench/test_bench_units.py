@@ -80,6 +80,13 @@ def test_true_camera_heights(tmp_path: Path) -> None:
     assert pipeline.true_camera_heights(tmp_path) == {"2030_01_01/d1": 1.35, "2030_01_01/d2": 1.85}
     with pytest.raises(FileNotFoundError):
         pipeline.true_camera_heights(tmp_path / "2030_01_01" / "d1")
+    # Keyed by rig (the date), as `fumet-train --rig-mode rig` keys its H*: one height per rig.
+    with pytest.raises(ValueError, match=r"rig '2030_01_01' has camera heights 1\.35 and 1\.85 m"):
+        pipeline.true_camera_heights(tmp_path, rig_mode="rig")
+    (tmp_path / "2030_01_01" / "d2" / "camera_height.txt").write_text("1.35\n")
+    (tmp_path / "2030_01_02" / "d1").mkdir(parents=True)
+    (tmp_path / "2030_01_02" / "d1" / "camera_height.txt").write_text("1.9\n")
+    assert pipeline.true_camera_heights(tmp_path, rig_mode="rig") == {"2030_01_01": 1.35, "2030_01_02": 1.9}
 
 
 def test_md_table_formats() -> None:

@@ -22,7 +22,9 @@ def proof(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_report_carries_the_contract(proof: Path) -> None:
     data = json.loads((proof / "fumet_proof.json").read_text())
-    assert [r["rig"].split("/")[0] for r in data["rigs"]] == ["2030_01_01", "2030_01_02", "2030_01_03"]
+    # One H* per rig = date folder (--rig-mode rig, the proof's default), its truth keyed the same.
+    assert [r["rig"] for r in data["rigs"]] == ["2030_01_01", "2030_01_02", "2030_01_03"]
+    assert data["spec"]["train"]["rig_mode"] == "rig"
     for row in data["rigs"]:
         assert set(row) >= {"rig", "true_camera_height_m", "learned_camera_height_m"}
     for name in ("fumet", "baseline"):
@@ -75,6 +77,7 @@ def test_ablation_rows(proof: Path) -> None:
     configs = {n: json.loads((runs / n / "config.json").read_text()) for n in fumet_proof.ABLATIONS}
     reference = configs["proof"]
     assert reference["aux_normalisation"] == "official" and reference["first_update_epoch"] == 1
+    assert all(c["rig_mode"] == "rig" for c in configs.values())
     assert configs["aux_cars"]["aux_normalisation"] == "cars"
     assert configs["first_update_0"]["first_update_epoch"] == 0
     assert reference["road_masking"] is False and reference["road_masking_epochs"] == 1

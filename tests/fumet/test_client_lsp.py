@@ -192,6 +192,66 @@ def test_overload_answers_are_retried_past_the_attempt_limit(
     assert 2 <= impatient.stats.status_counts[503] < 50  # stopped by its patience, not the list
 
 
+def test_adaptive_window_halves_on_overload_and_grows_back() -> None:
+    from fumet.lsp_client import _AdaptiveWindow
+
+    window = _AdaptiveWindow(4)
+    assert window.allowed == 4
+    assert [window.overloaded() for _ in range(4)] == [2, 1, 1, 1]  # halved, never below one
+    grown = []
+    for _ in range(6):
+        window.served()  # + 1/size per answer: 1 -> 2 -> 2.5 -> 2.9 -> 3.24 -> 3.55 -> 3.83
+        grown.append(window.allowed)
+    assert grown == [2, 2, 2, 3, 3, 3]
+    for _ in range(10):
+        window.served()
+    assert window.size == 4.0  # capped at max_concurrency
+
+
+def test_requests_in_flight_follow_the_window() -> None:
+    """A pass starts no more requests than the window allows, and the window grows as they are served."""
+    client = LSPClient("http://127.0.0.1:9", max_concurrency=4)
+    client._window.size = 1.0  # as after refusals
+    running, at_start = 0, []
+
+    async def work(_: int) -> None:
+        nonlocal running
+        running += 1
+        at_start.append(running)
+        await asyncio.sleep(0.02)
+        running -= 1
+
+    asyncio.run(client._gather_batches(list(range(12)), work))
+    # One alone (window 1), then one as the window reaches 2 while the second still runs, ...
+    assert at_start[:3] == [1, 1, 2] and max(at_start) <= 4
+    assert client._window.allowed == 4
+
+
+def test_overload_lowers_concurrency_and_logs_one_summary(
+    service: tuple[LiveServer, FaultInjector], caplog: pytest.LogCaptureFixture
+) -> None:
+    """Refusals (503/429) halve the requests in flight and are logged once per pass, not one
+    warning each; other 5xx still warn."""
+    live, app = service
+    client = LSPClient(live.url, batch_size=2, max_concurrency=4, backoff_s=0.01)
+    _ = client.model_version
+    app.fail_next = [503, 503]
+    with caplog.at_level(logging.DEBUG, logger="fumet.lsp_client"):
+        dims = client.predict(crops(16, seed=11))
+    assert np.isfinite(dims).all()
+    assert client.stats.overload_retries == 2 and client.stats.retries == 2
+    assert client.stats.lowest_window == 1 and client._window.allowed >= 2  # grown back while served
+    records = [r for r in caplog.records if r.name == "fumet.lsp_client"]
+    assert not [r for r in records if r.levelno >= logging.WARNING]
+    summary = [r.getMessage() for r in records if r.levelno == logging.INFO and "retried" in r.getMessage()]
+    assert len(summary) == 1 and "2 request(s) retried" in summary[0]
+    caplog.clear()
+    app.fail_next = [502]
+    with caplog.at_level(logging.WARNING, logger="fumet.lsp_client"):
+        client.predict(crops(2, seed=12))
+    assert any("HTTP 502" in r.getMessage() for r in caplog.records if r.levelno == logging.WARNING)
+
+
 def test_no_retry_after_4xx(service: tuple[LiveServer, FaultInjector]) -> None:
     live, app = service
     client = LSPClient(live.url, batch_size=8, backoff_s=0.01)
