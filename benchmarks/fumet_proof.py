@@ -676,6 +676,7 @@ def render_markdown(r: dict[str, Any]) -> str:
         f" (baseline) and {_min(sc.get('train_fumet_epochs'))} (FUMET), the two runs side by "
         "side on one core each.",
         "",
+        *[line for note in r.get("notes", []) for line in (f"Note: {note}", "")],
         f"Proof world `{w['path']}`: {w['sequences']} sequences x {w['frames']} frames at "
         f"{w['width']}x{w['height']}, 2x2 supersampled, camera heights {heights} m, seed {w['seed']}; "
         f"{r['split']['train_frames']} training and {r['split']['test_frames']} test frames (test = chunks "
@@ -770,7 +771,16 @@ ABLATIONS: dict[str, tuple[str, list[str]]] = {
     "road_masked": ("road pixels auto-masked in every epoch (Monodepth2's rule)", ["--road-masking"]),
     "cpu_bf16": ("bf16 autocast of the forward pass on the CPU (ours)", ["--cpu-bf16"]),
     "top_silhouette": ("Silhouette Projector from the road plane (ours; diverged)", ["--silhouette", "top"]),
+    # Not a difference: the reference again with the next seed, the spread the other rows must beat.
+    "next_seed": ("the reference with the next training seed (run-to-run spread)", ["--seed", "<seed + 1>"]),
 }
+
+
+def ablation_flags(name: str, spec: ProofSpec) -> list[str]:
+    """The ``fumet-train`` flags of one ablation row (``next_seed``: the spec's seed + 1)."""
+    if name == "next_seed":
+        return ["--seed", str(spec.train.seed + 1)]
+    return list(ABLATIONS[name][1])
 
 
 def selected_ablations(only: list[str] | None) -> dict[str, tuple[str, list[str]]]:
@@ -788,6 +798,8 @@ def run_ablations(args: argparse.Namespace, spec: ProofSpec, out: Path) -> dict[
 
     Needs the proof's worlds, pretrained network, LSP and FUMET run (for its LSP cache); with
     ``--ablation-steps`` every run (the reference included) is capped to that many steps an epoch.
+    At the full budget the reference row is the proof's own FUMET run (the same arguments), not a
+    second copy of it.
     """
     logs, world, pretrained = out / "logs", out / "world", out / "pretrain"
     spec = replace(spec, train=replace(spec.train, max_steps_per_epoch=args.ablation_steps))
@@ -798,31 +810,37 @@ def run_ablations(args: argparse.Namespace, spec: ProofSpec, out: Path) -> dict[
     runs.mkdir(parents=True, exist_ok=True)
     truth = true_camera_heights(world, spec.train.rig_mode)
     t0 = time.perf_counter()
+    run_dirs = {name: runs / name for name in ablations}
+    if args.ablation_steps is None and _finished(out / "runs" / "fumet", spec.train.epochs):
+        run_dirs["proof"] = out / "runs" / "fumet"
     with LspService(lsp_model, logs / "lsp-serve-ablation.log", threads=1) as service:
         jobs = {
             name: [
-                *train_argv(world, runs / name, service.url, spec, pretrained, args.device, fumet=True),
+                *train_argv(world, run_dirs[name], service.url, spec, pretrained, args.device, fumet=True),
                 "--lsp-cache",
                 str(cache),
-                *extra,
+                *ablation_flags(name, spec),
             ]
-            for name, (_, extra) in ablations.items()
+            for name in ablations
+            if run_dirs[name].parent == runs
         }
         train_runs(jobs, runs, logs, spec.train.epochs, parallel=args.device == "cpu")
     rows = []
-    for name, (label, extra) in ablations.items():
-        ev = evaluate_depth(world, runs / name / "last.pt", runs / f"eval_{name}", logs)
-        learned = fumet_history(runs / name)[-1]["camera_height_m"]
+    for name, (label, _) in ablations.items():
+        run_dir = run_dirs[name]
+        ev = evaluate_depth(world, run_dir / "last.pt", runs / f"eval_{name}", logs)
+        learned = fumet_history(run_dir)[-1]["camera_height_m"]
         heights = camera_height_rows(learned, truth)
         errs = [r["rel_error"] for r in heights]
         rows.append(
             {
                 "variant": name,
                 "label": label,
-                "flags": " ".join(extra) or "(none)",
+                "flags": " ".join(ablation_flags(name, spec)) or "(none)",
+                "run": str(run_dir.relative_to(out)),
                 "h_star_rel_errors": errs,
                 "h_star_max_abs_rel_error": max((abs(e) for e in errs if e is not None), default=None),
-                **_eval_summary(ev, runs / name / "last.pt", out),
+                **_eval_summary(ev, run_dir / "last.pt", out),
             }
         )
     return {
@@ -833,6 +851,37 @@ def run_ablations(args: argparse.Namespace, spec: ProofSpec, out: Path) -> dict[
         "wall_s": time.perf_counter() - t0,
         "machine": machine_description(),
     }
+
+
+def seed_spread(rows: list[dict[str, Any]]) -> dict[str, float] | None:
+    """How far the reference and its ``next_seed`` twin differ: the noise floor of one-seed rows.
+
+    Returns the largest per-rig difference of the H* errors (over the rigs that learned an H* in
+    both) and the difference of the median-scaled AbsRel; None without both rows or such a rig.
+    """
+    by = {r["variant"]: r for r in rows}
+    if "proof" not in by or "next_seed" not in by:
+        return None
+    pairs = zip(by["proof"]["h_star_rel_errors"], by["next_seed"]["h_star_rel_errors"], strict=True)
+    diffs = [abs(x - y) for x, y in pairs if x is not None and y is not None]
+    if not diffs:
+        return None
+    return {
+        "h_star_max_abs_diff": max(diffs),
+        "abs_rel_median_abs_diff": abs(by["proof"]["abs_rel_median"] - by["next_seed"]["abs_rel_median"]),
+    }
+
+
+def seed_spread_sentence(rows: list[dict[str, Any]]) -> str:
+    spread = seed_spread(rows)
+    if spread is None:
+        return "One seed each: differences below the run-to-run spread (unmeasured here) are not evidence."
+    return (
+        "One seed each; the reference and the same settings with the next seed differ by up to "
+        f"{100 * spread['h_star_max_abs_diff']:.1f} points of H* error on a rig and by "
+        f"{spread['abs_rel_median_abs_diff']:.3f} in median-scaled AbsRel: a row that differs from the "
+        "reference by less than that is not evidence."
+    )
 
 
 def render_ablation(data: dict[str, Any]) -> str:
@@ -871,8 +920,7 @@ def render_ablation(data: dict[str, Any]) -> str:
                 f"Machine: {data['machine']}. Each row is one FUMET run from the proof's "
                 f"initialisation and seed ({budget}), changing one setting from the official default; "
                 f"evaluated on the proof world's test frames. Wall time {data['wall_s'] / 60:.1f} min. "
-                "One seed each: differences smaller than the run-to-run spread (unmeasured here) are "
-                "not evidence.",
+                + seed_spread_sentence(data["rows"]),
                 "",
                 table,
                 "",

@@ -246,7 +246,7 @@ def plot_h_star(history: list[dict[str, Any]], truth: dict[str, float], path: Pa
         ax.set_xticks(range(1, max(epochs) + 1))
     ax.set_xlabel("epoch (H* after it; none before the first update)")
     ax.set_ylabel("camera height (m)")
-    ax.set_title("FUMET: learned camera height H* per sequence (solid) vs the truth (dashed)")
+    ax.set_title("FUMET: learned camera height H* per rig (solid) vs the truth (dashed)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
     fig.tight_layout()

@@ -38,6 +38,9 @@ def test_report_carries_the_contract(proof: Path) -> None:
     verdicts = {k: v for k, v in data["targets"].items() if k not in figures}
     assert len(verdicts) == 8 and all(isinstance(v, bool) for v in verdicts.values()), verdicts
     assert "## Targets" in fumet_proof.render_markdown(data)  # the report renders again from its JSON
+    assert "Note: trained beside other runs" in fumet_proof.render_markdown(
+        {**data, "notes": ["trained beside other runs"]}
+    )
     assert len(data["fumet_history"]) == data["spec"]["train"]["epochs"]
     assert all("diagnostics" in h for h in data["fumet_history"])
     assert (proof / "h_star.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -83,7 +86,38 @@ def test_ablation_rows(proof: Path) -> None:
     assert reference["road_masking"] is False and reference["road_masking_epochs"] == 1
     assert configs["official_road"]["road_masking_epochs"] == 0
     assert configs["road_masked"]["road_masking"] is True
-    assert "where we differ from the official code" in (proof / "fumet_ablation.md").read_text()
+    assert flags["next_seed"] == "--seed 1" and configs["next_seed"]["seed"] == 1
+    assert reference["seed"] == 0
+    text = (proof / "fumet_ablation.md").read_text()
+    assert "where we differ from the official code" in text
+    assert fumet_proof.seed_spread_sentence(data["rows"]) in text  # measured or, at this size, unmeasured
+
+
+def test_full_budget_ablation_reuses_the_proof_run(proof: Path) -> None:
+    """Without --ablation-steps the reference row is the proof's own FUMET run, not a second copy."""
+    argv = ["--out", str(proof), "--preset", "smoke", "--ablations", "--ablation-only", "next_seed"]
+    assert fumet_proof.main(argv) == 0
+    rows = {r["variant"]: r for r in json.loads((proof / "fumet_ablation.json").read_text())["rows"]}
+    assert list(rows) == ["proof", "next_seed"]
+    assert rows["proof"]["run"] == "runs/fumet" and rows["next_seed"]["run"] == "ablation/next_seed"
+    proof_json = json.loads((proof / "fumet_proof.json").read_text())
+    assert rows["proof"]["h_star_rel_errors"] == [r["rel_error"] for r in proof_json["rigs"]]
+
+
+def test_seed_spread_closed_form() -> None:
+    def row(name: str, errs: list[float | None], abs_rel: float) -> dict:
+        return {"variant": name, "h_star_rel_errors": errs, "abs_rel_median": abs_rel}
+
+    rows = [row("proof", [0.01, -0.03], 0.120), row("aux_cars", [0.2, 0.1], 0.2)]
+    rows.append(row("next_seed", [-0.01, 0.0], 0.125))
+    spread = fumet_proof.seed_spread(rows)
+    assert spread == pytest.approx({"h_star_max_abs_diff": 0.03, "abs_rel_median_abs_diff": 0.005})
+    assert "3.0 points" in fumet_proof.seed_spread_sentence(rows)
+    assert fumet_proof.seed_spread(rows[:2]) is None  # no twin: the spread is unmeasured
+    # A rig that learned nothing in either run is left out; none left: unmeasured.
+    assert fumet_proof.seed_spread([row("proof", [None, 0.02], 0.1), rows[2]])["h_star_max_abs_diff"] == 0.02
+    assert fumet_proof.seed_spread([row("proof", [None, None], 0.1), rows[2]]) is None
+    assert "unmeasured" in fumet_proof.seed_spread_sentence(rows[:2])
 
 
 def test_parallel_runs_stop_at_the_first_failure(tmp_path: Path) -> None:
