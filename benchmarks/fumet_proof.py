@@ -762,7 +762,11 @@ ABLATIONS: dict[str, tuple[str, list[str]]] = {
         "every car gives samples and L_aux (official)",
         ["--min-car-height-px", "0", "--no-skip-border-cars"],
     ),
-    "aux_cars": ("L_aux averaged over cars only (ours)", ["--aux-normalisation", "cars"]),
+    # L_aux's normalisation exists in the per-pixel form only: compare with official_scale_losses.
+    "aux_cars": (
+        "per-pixel L_cam and L_aux, L_aux averaged over cars only (ours; vs the official per-pixel row)",
+        ["--scale-losses", "per-pixel", "--no-scale-parameter", "--aux-normalisation", "cars"],
+    ),
     "first_update_0": ("first epoch's samples kept in H* (ours)", ["--first-update-epoch", "0"]),
     "official_road": (
         "road pixels never auto-masked, warm-up included (official)",
@@ -903,7 +907,7 @@ def render_ablation(data: dict[str, Any]) -> str:
                 r["label"],
                 f"`{r['flags']}`",
                 " / ".join(_pct(e) for e in r["h_star_rel_errors"]),
-                _pct(r["h_star_max_abs_rel_error"]),
+                _abs_pct(r["h_star_max_abs_rel_error"]),
                 r["abs_rel_raw"],
                 r["abs_rel_median"],
                 r["abs_rel_raw"] / r["abs_rel_median"],
@@ -918,10 +922,13 @@ def render_ablation(data: dict[str, Any]) -> str:
                 "# FUMET: where we differ from the official code, measured",
                 "",
                 f"Machine: {data['machine']}. Each row is one FUMET run from the proof's "
-                f"initialisation and seed ({budget}), changing one setting from the official default; "
-                f"evaluated on the proof world's test frames. Wall time {data['wall_s'] / 60:.1f} min. "
+                f"initialisation and seed ({budget}), changing one setting of the reference (the "
+                "proof's settings; each row's label says whether its setting is the official form or "
+                "ours); evaluated on the proof world's test frames. Wall time "
+                f"{data['wall_s'] / 60:.1f} min (runs already finished are reused and count 0). "
                 + seed_spread_sentence(data["rows"]),
                 "",
+                *[line for note in data.get("notes", []) for line in (f"Note: {note}", "")],
                 table,
                 "",
             ]

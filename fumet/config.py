@@ -149,6 +149,9 @@ class TrainConfig:
             raise ValueError(f"min_car_height_px must be >= 0, got {self.min_car_height_px}")
         if self.aux_normalisation not in ("official", "cars"):
             raise ValueError(f"aux_normalisation must be official or cars, got {self.aux_normalisation!r}")
+        if self.aux_normalisation != "official" and self.scale_losses == "global":
+            # The global form is one log-scale error per frame: nothing is averaged over cars there.
+            raise ValueError("--aux-normalisation cars needs --scale-losses per-pixel (global has no mean)")
         if self.pose_lr_scale <= 0 or self.freeze_depth_epochs < 0:
             raise ValueError("pose_lr_scale must be > 0 and freeze_depth_epochs >= 0")
         if self.road_masking_epochs < 0:

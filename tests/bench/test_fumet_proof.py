@@ -91,6 +91,7 @@ def test_ablation_rows(proof: Path) -> None:
     text = (proof / "fumet_ablation.md").read_text()
     assert "where we differ from the official code" in text
     assert fumet_proof.seed_spread_sentence(data["rows"]) in text  # measured or, at this size, unmeasured
+    assert "Note: trained apart" in fumet_proof.render_ablation({**data, "notes": ["trained apart"]})
 
 
 def test_full_budget_ablation_reuses_the_proof_run(proof: Path) -> None:

@@ -432,6 +432,9 @@ def test_scale_parameter_learns_the_metre_and_checkpoints_carry_it(world: Path, 
     assert loaded.max_depth_m == pytest.approx(cfg.max_depth_m * np.exp(log_s), rel=1e-6)
     with pytest.raises(ValueError, match="--scale-parameter needs --scale-losses global"):
         config(world, tmp_path, scale_parameter=True).validate()
+    # An option that would change nothing is refused (a 2026-12-18 ablation row trained it for nothing).
+    with pytest.raises(ValueError, match="--aux-normalisation cars needs --scale-losses per-pixel"):
+        config(world, tmp_path, scale_losses="global", aux_normalisation="cars").validate()
 
 
 @pytest.mark.skipif(not torch.ops.mkldnn._is_mkldnn_bf16_supported(), reason="needs a CPU with native bf16")
