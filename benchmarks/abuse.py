@@ -426,7 +426,9 @@ def abuse_markdown(data: dict[str, Any], machine: str) -> str:
             "",
             f"{m['name']} at {m['input_size']} px; {machine}; `lsp-serve` subprocess on loopback "
             f"(HTTP parser {data.get('http_parser', 'h11')}) with default limits "
-            f"(max_pixels {m['max_pixels']}, max_request_pixels {m['max_request_pixels']}). "
+            f"(max_pixels {m['max_pixels']}, max_request_pixels {m['max_request_pixels']})"
+            + (f", inference workers {data['inference_workers']}" if data.get("inference_workers") else "")
+            + ". "
             f"A normal client ({data['normal_concurrency']} closed-loop connection(s)) runs "
             f"{data['seconds_per_phase']:g} s alone, then the same beside each attack. Attacker, client and "
             "server share the machine's cores: on a loaded machine these timings say little. The attacker "

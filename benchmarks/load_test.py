@@ -90,6 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--http", choices=["auto", "httptools", "h11"], default="auto", help="lsp-serve --http (abuse run)"
     )
     p.add_argument(
+        "--inference-workers", type=int, default=None, help="lsp-serve --inference-workers (abuse run)"
+    )
+    p.add_argument(
         "--abuse-out", type=Path, default=REPO / "reports" / "load_test_abuse", help="abuse report path stem"
     )
     return p
@@ -102,6 +105,8 @@ def abuse_main(args: argparse.Namespace) -> int:
         work = Path(tmp)
         model = args.model or prepare_models(work, None, args.backbone, args.input_size)[1]
         extra = ["--log-level", "warning", "--http", args.http]
+        if args.inference_workers is not None:
+            extra += ["--inference-workers", str(args.inference_workers)]
         load_before = os.getloadavg()[0]
         with LspService(model, work / "serve.log", extra_args=extra) as svc:
             pid = svc._proc.pid  # type: ignore[union-attr]  # the lsp-serve process we started
@@ -115,6 +120,7 @@ def abuse_main(args: argparse.Namespace) -> int:
             )
     data["machine"] = machine_description()
     data["http_parser"] = http_implementation(args.http)
+    data["inference_workers"] = args.inference_workers
     data["load_average"] = [load_before, os.getloadavg()[0]]
     markdown = abuse_markdown(data, data["machine"])
     md, js = write_report(args.abuse_out, markdown, data)

@@ -23,6 +23,7 @@ import argparse
 import logging
 import os
 import tempfile
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -80,6 +81,54 @@ def images_per_s(
     return iters * batch.shape[0] / (time.perf_counter() - t0)
 
 
+def concurrent_images_per_s(
+    fn: Callable[[np.ndarray], Any], batch: np.ndarray, workers: int, min_seconds: float, min_iters: int = 3
+) -> float:
+    """Throughput of ``workers`` threads calling ``fn`` on ``batch`` side by side (how the service's
+    inference workers share one session): one warm-up call each, then each thread times its own calls
+    from a common start to its last finished call; the threads' rates add up."""
+    rates = [0.0] * workers
+
+    def loop(i: int) -> None:
+        fn(batch)
+        start.wait()
+        iters, t0 = 0, time.perf_counter()
+        while iters < min_iters or time.perf_counter() - t0 < min_seconds:
+            fn(batch)
+            iters += 1
+        rates[i] = iters * batch.shape[0] / (time.perf_counter() - t0)
+
+    start = threading.Barrier(workers)
+    threads = [threading.Thread(target=loop, args=(i,), daemon=True) for i in range(workers)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return sum(rates)
+
+
+Timer = Callable[[np.ndarray, float], float]  # (batch, min seconds) -> images/s
+
+
+def timed(fn: Callable[[np.ndarray], Any]) -> Timer:
+    """``fn`` called in a loop on one thread (``images_per_s``)."""
+    return lambda batch, seconds: images_per_s(fn, batch, seconds)
+
+
+def inprocess_fp32(fp32: Path, threads: int, max_batch: int) -> dict[str, Timer]:
+    """The in-process fp32 arrangements the service is compared with: one session on ``threads``
+    threads and, with more than one thread, ``threads`` concurrent runs of one thread each (what
+    ``lsp-serve --inference-workers`` does)."""
+    one = SizePrior(fp32, threads=threads, max_batch=max_batch).predict_prepared
+    timers = {"ONNX Runtime fp32": timed(one)}
+    if threads > 1:
+        single = SizePrior(fp32, threads=1, max_batch=max_batch).predict_prepared
+        timers[f"ONNX Runtime fp32, {threads} runs x 1 thread"] = lambda batch, seconds: (
+            concurrent_images_per_s(single, batch, threads, seconds)
+        )
+    return timers
+
+
 def network_speed(
     checkpoint: Path,
     fp32: Path,
@@ -93,22 +142,29 @@ def network_speed(
     torch.set_num_threads(threads)
     spec = model.crop_spec
     big = prepare_batch(crops[: max(batches)], spec)
-    engines: dict[str, Callable[[np.ndarray], Any]] = {}
 
     def torch_eager(x: np.ndarray) -> Any:
         with torch.inference_mode():
             return model(torch.from_numpy(x))
 
-    engines["torch eager"] = torch_eager
-    engines["ONNX Runtime fp32"] = SizePrior(fp32, threads=threads, max_batch=max(batches)).predict_prepared
-    engines["ONNX Runtime int8"] = SizePrior(int8, threads=threads, max_batch=max(batches)).predict_prepared
+    int8_run = SizePrior(int8, threads=threads, max_batch=max(batches)).predict_prepared
+    timers = {"torch eager": timed(torch_eager), **inprocess_fp32(fp32, threads, max(batches))}
+    timers["ONNX Runtime int8"] = timed(int8_run)
     out: dict[str, dict[int, float]] = {}
-    for name, fn in engines.items():
+    for name, timer in timers.items():
         out[name] = {}
         for b in batches:
-            out[name][b] = images_per_s(fn, big[:b], seconds)
-            log.info("%-18s batch %3d: %7.1f img/s", name, b, out[name][b])
+            out[name][b] = timer(big[:b], seconds)
+            log.info("%-32s batch %3d: %7.1f img/s", name, b, out[name][b])
     return out
+
+
+def fp32_best(network: dict[str, dict[int, float]]) -> tuple[str, int]:
+    """(engine, batch) of the fastest in-process fp32 figure: the service's reference."""
+    fp32 = [
+        (name, b) for name, speeds in network.items() if name.startswith("ONNX Runtime fp32") for b in speeds
+    ]
+    return max(fp32, key=lambda nb: network[nb[0]][nb[1]])
 
 
 def parse_batch_stats(metrics: str) -> dict[str, float]:
@@ -133,10 +189,11 @@ def _measured(before: dict[str, float], after: dict[str, float], summary: dict[s
 
 
 def service_speed(
-    fp32: Path, crops: list[Crop], args: argparse.Namespace, workdir: Path
-) -> tuple[dict[str, Any], dict[str, Any]]:
-    """(``/predict_dims`` with server-side decoding, v2 ``infer`` with client-side preprocessing): the
-    same server, model and clients, one after the other."""
+    fp32: Path, crops: list[Crop], args: argparse.Namespace, workdir: Path, workers: int | None, v2: bool
+) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """(``/predict_dims`` with server-side decoding, then with ``v2`` the v2 ``infer`` route with
+    client-side preprocessing): the same server, model and clients, one after the other. ``workers``:
+    the server's ``--inference-workers`` (None: its default)."""
     extra = [
         "--max-batch",
         str(args.max_batch),
@@ -151,6 +208,8 @@ def service_speed(
     extra += ["--max-queue-delay-s", "600"]
     if args.service_threads:
         extra += ["--threads", str(args.service_threads)]
+    if workers is not None:
+        extra += ["--inference-workers", str(workers)]
     request_crops = crops[: args.crops_per_request]
     spec = SizePrior(fp32).spec
     with LspService(fp32, workdir / "serve.log", extra_args=extra) as svc:
@@ -159,11 +218,13 @@ def service_speed(
         result = run_load(svc.url, request_crops, concurrency=args.clients, duration_s=args.service_seconds)
         after = parse_batch_stats(svc.metrics_text())
         v1 = _measured(before, after, result.summary())
+        if not v2:
+            return v1, None
         v2_result = run_v2_load(
             svc.url, request_crops, spec, concurrency=args.clients, duration_s=args.service_seconds
         )
-        v2 = _measured(after, parse_batch_stats(svc.metrics_text()), v2_result.summary())
-    return v1, v2
+        v2_summary = _measured(after, parse_batch_stats(svc.metrics_text()), v2_result.summary())
+    return v1, v2_summary
 
 
 def render(data: dict[str, Any]) -> str:
@@ -188,31 +249,44 @@ def render(data: dict[str, Any]) -> str:
         f"{data['service_config']['max_wait_ms']} ms, ONNX Runtime threads "
         f"{data['service_config']['threads'] or 'default'}), {data['service_config']['clients']} concurrent "
         f"clients x {data['service_config']['crops_per_request']} crops per multipart request, "
-        f"{svc['elapsed_s']:.0f} s, {svc['requests']} requests, {svc['failures']} failed. Clients share the "
+        f"{svc['elapsed_s']:.0f} s a row, one fresh service per row, one after the other. Clients share the "
         "machine's cores with the server; the service also decodes PNGs and prepares crops.",
         "",
         md_table(
-            ["images/s", "p50 ms", "p99 ms", "mean batch", "in-process best (fp32)", "ratio"],
+            [
+                "inference workers",
+                "requests (failed)",
+                "images/s",
+                "p50 ms",
+                "p99 ms",
+                "mean batch",
+                "in-process best (fp32)",
+                "ratio",
+            ],
             [
                 [
-                    svc["crops_per_s"],
-                    svc["p50_ms"],
-                    svc["p99_ms"],
-                    svc["mean_batch"],
+                    row.get("inference_workers") or "default",
+                    f"{row['requests']} ({row['failures']})",
+                    row["crops_per_s"],
+                    row["p50_ms"],
+                    row["p99_ms"],
+                    row["mean_batch"],
                     f"{data['inprocess_best']:.1f} (batch {data['inprocess_best_batch']})",
-                    data["ratio"],
+                    row.get("ratio", data["ratio"]),
                 ]
+                for row in data.get("service_by_workers", [svc])
             ],
             ".2f",
         ),
         "",
-        f"In-process best = mean of the ONNX Runtime fp32 figure at batch {data['inprocess_best_batch']} "
+        f"In-process best = mean of the fastest fp32 arrangement "
+        f"({data.get('inprocess_best_engine', 'ONNX Runtime fp32')}) at batch {data['inprocess_best_batch']} "
         f"before and right after the service run ({data['inprocess_best_before_after'][0]:.1f}, "
         f"{data['inprocess_best_before_after'][1]:.1f} img/s). 1-min load average of the machine: "
         f"{data['load_average_1min']['before_service']:.1f} before, "
         f"{data['load_average_1min']['after_service']:.1f} after the service run ({os.cpu_count()} cores).",
         "",
-        f"Target ratio >= {SERVICE_RATIO_TARGET:g} (issue 14): "
+        f"Target ratio >= {SERVICE_RATIO_TARGET:g} (issue 14), first row: "
         f"{'reached' if data['ratio'] >= SERVICE_RATIO_TARGET else 'not reached'} ({data['ratio']:.3f}).",
         "",
     ]
@@ -272,6 +346,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-batch", type=int, default=SERVICE_MAX_BATCH, help="service --max-batch")
     p.add_argument("--max-wait-ms", type=float, default=5.0, help="service --max-wait-ms")
     p.add_argument("--service-threads", type=int, default=None, help="service --threads (default: cores)")
+    p.add_argument(
+        "--service-workers",
+        type=int,
+        nargs="+",
+        default=None,
+        help="service --inference-workers, one service run each, side by side (default: its own); the "
+        "first is the one the ratio and the v2 run use",
+    )
     p.add_argument("--out", type=Path, default=REPO / "reports" / "lsp_speed", help="report path stem")
     return p
 
@@ -288,19 +370,22 @@ def main(argv: list[str] | None = None) -> int:
             np.abs(SizePrior(int8).predict(crops[:8]) - SizePrior(fp32).predict(crops[:8])).max()
         )
         network = network_speed(ckpt, fp32, int8, crops, args.batches, args.threads, args.seconds)
-        best_batch = max(network["ONNX Runtime fp32"], key=network["ONNX Runtime fp32"].get)
+        best_engine, best_batch = fp32_best(network)
         load_before = os.getloadavg()[0]
-        service, service_v2 = service_speed(fp32, crops, args, work)
+        by_workers = []
+        service_v2 = None
+        for i, workers in enumerate(args.service_workers or [None]):
+            run, v2 = service_speed(fp32, crops, args, work, workers, v2=i == 0)
+            by_workers.append({"inference_workers": workers, **run})
+            service_v2 = service_v2 or v2
+        service = by_workers[0]
         load_during = os.getloadavg()[0]
         # The machine is shared: measure the in-process baseline again right after the service run
         # and compare against the mean of both, so a change of background load hits both sides.
         spec = SizePrior(fp32).spec
-        again = images_per_s(
-            SizePrior(fp32, threads=args.threads, max_batch=best_batch).predict_prepared,
-            prepare_batch(crops[:best_batch], spec),
-            args.seconds,
-        )
-    best_before = network["ONNX Runtime fp32"][best_batch]
+        timer = inprocess_fp32(fp32, args.threads, best_batch)[best_engine]
+        again = timer(prepare_batch(crops[:best_batch], spec), args.seconds)
+    best_before = network[best_engine][best_batch]
     best = (best_before + again) / 2
     data = {
         "machine": machine_description(),
@@ -315,10 +400,12 @@ def main(argv: list[str] | None = None) -> int:
             "max_batch": args.max_batch,
             "max_wait_ms": args.max_wait_ms,
             "threads": args.service_threads,
+            "inference_workers": service["inference_workers"],
             "clients": args.clients,
             "crops_per_request": args.crops_per_request,
         },
         "service": service,
+        "service_by_workers": by_workers,
         "service_v2": service_v2,
         "inprocess_best": round(best, 2),
         "inprocess_best_before_after": [round(best_before, 2), round(again, 2)],
@@ -327,8 +414,11 @@ def main(argv: list[str] | None = None) -> int:
             "after_service": round(load_during, 2),
         },
         "inprocess_best_batch": best_batch,
+        "inprocess_best_engine": best_engine,
         "ratio": round(service["crops_per_s"] / best, 3),
     }
+    for row in by_workers:
+        row["ratio"] = round(row["crops_per_s"] / best, 3)
     markdown = render(data)
     md, js = write_report(args.out, markdown, data)
     print(markdown)

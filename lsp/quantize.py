@@ -218,9 +218,14 @@ def inline_shared_initializers(model: onnx.ModelProto) -> onnx.ModelProto:
 
 
 class _BatchReader(CalibrationDataReader):
-    """A ``CalibrationDataReader``: the calibration batch in chunks of ``chunk`` crops."""
+    """A ``CalibrationDataReader``: the calibration batch in equal chunks of at most ``chunk`` crops.
+
+    Equal, because ONNX Runtime's histogram calibrators (Percentile, Entropy) stack the activations
+    of every chunk into one array and fail on a shorter last chunk; min-max does not care.
+    """
 
     def __init__(self, batch: np.ndarray, chunk: int = 8) -> None:
+        chunk = max(d for d in range(1, max(1, min(chunk, len(batch))) + 1) if len(batch) % d == 0)
         self._items: Iterator[dict[str, np.ndarray]] = iter(
             [{INPUT_NAME: batch[i : i + chunk]} for i in range(0, len(batch), chunk)]
         )

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
 import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -46,10 +47,19 @@ def load_predictor(settings: Settings) -> SizePrior:
         raise ValueError("no model: pass --model MODEL.onnx or set LSP_MODEL_PATH")
     return SizePrior(
         settings.model_path,
-        threads=settings.threads,
+        threads=intra_op_threads(settings),
         max_batch=settings.max_batch,
         spin_wait=settings.spin_wait,
     )
+
+
+def intra_op_threads(settings: Settings) -> int | None:
+    """ONNX Runtime threads of each inference worker: ``settings.threads``, else the cores shared out
+    among the workers (None with one worker: ONNX Runtime's own default, one per core)."""
+    if settings.threads is not None or settings.inference_workers == 1:
+        return settings.threads
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return max(1, cores // settings.inference_workers)
 
 
 def decode_limits(settings: Settings, predictor: Predictor) -> DecodeLimits:
@@ -124,6 +134,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
         max_queue_delay_s=settings.max_queue_delay_s,
         metrics=m,
         client_load=app.state.client_limiter.in_flight,  # a flood's many requests in flight go last
+        workers=settings.inference_workers,
     )
     batcher.start()
     app.state.batcher = batcher

@@ -3,8 +3,12 @@
 A request submits its prepared crops (n, 3, S, S) and awaits its (n, D) answer. The worker takes
 queued requests in arrival order while they fit in ``max_batch`` crops, waits at most ``max_wait_s``
 after the oldest one arrived for more, runs the merged batch in a dedicated inference thread and
-hands each request its own rows. While one batch runs, the next one fills. The queue is bounded in
-crops: a request that does not fit is refused at once (``QueueFullError``), which the API answers 503.
+hands each request its own rows. While one batch runs, the next one fills. With ``workers`` N, up to
+N batches run at once, each in its own inference thread (like Triton's model instance count): ONNX
+Runtime sessions may be run from several threads, and N single-threaded runs keep the cores busy
+when decoding takes one of them for a while, where one N-threaded run waits for its slowest thread.
+The queue is bounded in crops: a request that does not fit is refused at once (``QueueFullError``),
+which the API answers 503.
 It is also bounded in time: once the service's speed is known (crops per second over the recent
 batches, from taking a batch to handing out its answers, so a busy event loop or a contended core
 counts), a request whose crops would wait longer than ``max_queue_delay_s`` behind the queue is
@@ -74,6 +78,8 @@ class DynamicBatcher:
             before the less loaded ones (None: twice ``max_queue_delay_s``, or 2 s without one).
         client_load: a client's load (requests in flight, say); light clients are served before
             heavy ones (``_ranks``). None: every client alike (plain round-robin).
+        workers: most batches running at once (``run`` is then called from that many threads
+            at once, so it must be thread-safe; ONNX Runtime's ``InferenceSession.run`` is).
     """
 
     def __init__(
@@ -87,9 +93,12 @@ class DynamicBatcher:
         metrics: ServiceMetrics | None = None,
         starvation_s: float | None = None,
         client_load: Callable[[str], float] | None = None,
+        workers: int = 1,
     ) -> None:
         if max_batch < 1 or queue_size < 1 or max_wait_s < 0:
             raise ValueError("need max_batch >= 1, queue_size >= 1, max_wait_s >= 0")
+        if workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
         if max_queue_delay_s is not None and max_queue_delay_s <= 0:
             raise ValueError(f"max_queue_delay_s must be > 0 or None, got {max_queue_delay_s}")
         if starvation_s is not None and starvation_s <= 0:
@@ -108,7 +117,12 @@ class DynamicBatcher:
         self._wakeup = asyncio.Event()
         self._closing = False
         self._worker: asyncio.Task[None] | None = None
-        self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="lsp-infer")
+        self.workers = workers
+        self._running: set[asyncio.Task[None]] = set()  # batches in their inference threads
+        self._slot_free = asyncio.Event()  # set when a running batch ends
+        self._executor = concurrent.futures.ThreadPoolExecutor(
+            max_workers=workers, thread_name_prefix="lsp-infer"
+        )
 
     @property
     def pending(self) -> int:
@@ -118,7 +132,8 @@ class DynamicBatcher:
     @property
     def crops_per_s(self) -> float | None:
         """The measured speed (moving average over batches, each from being taken off the queue to its
-        answers being handed out on the event loop); None before the first batch."""
+        answers being handed out on the event loop, times the batches running beside it); None
+        before the first batch."""
         return self._crops_per_s
 
     def expected_wait_s(self, n: int, client: str | None = None) -> float | None:
@@ -216,6 +231,8 @@ class DynamicBatcher:
                     self._pending,
                 )
                 self._worker.cancel()
+                for task in self._running:
+                    task.cancel()
                 for job in self._jobs:
                     if not job.future.done():
                         job.future.set_exception(QueueFullError("the service stopped"))
@@ -296,13 +313,18 @@ class DynamicBatcher:
         return sum(job.n for job in self._next_batch())
 
     async def _loop(self) -> None:
-        loop = asyncio.get_running_loop()
         while True:
             if not self._jobs:
                 if self._closing:
+                    if self._running:  # drain: the batches still running hand out their answers
+                        await asyncio.wait(set(self._running))
                     return
                 self._wakeup.clear()
                 await self._wakeup.wait()
+                continue
+            if len(self._running) >= self.workers:  # every worker busy: the queue keeps filling
+                self._slot_free.clear()
+                await self._slot_free.wait()
                 continue
             deadline = self._jobs[0].enqueued + self.max_wait_s
             while not self._closing and self._queued_fill() < self.max_batch:
@@ -317,27 +339,47 @@ class DynamicBatcher:
             jobs = self._take()
             if not jobs:
                 continue
-            taken_at = time.perf_counter()
-            batch = jobs[0].batch if len(jobs) == 1 else np.concatenate([j.batch for j in jobs], axis=0)
-            try:
-                out = await loop.run_in_executor(self._executor, self._infer, batch)
-            except Exception as exc:  # a model fault: every waiting request gets it (answered 500)
-                log.exception("inference failed on a batch of %d crops", batch.shape[0])
-                for job in jobs:
-                    if not job.future.done():
-                        job.future.set_exception(exc)
-                continue
-            start = 0
+            # The batches already running share the cores with this one (see _measure).
+            beside = len(self._running)
+            task = asyncio.get_running_loop().create_task(self._run_batch(jobs, beside), name="lsp-batch")
+            self._running.add(task)
+            task.add_done_callback(self._batch_done)
+
+    def _batch_done(self, task: asyncio.Task[None]) -> None:
+        self._running.discard(task)
+        self._slot_free.set()
+
+    async def _run_batch(self, jobs: list[_Job], beside: int) -> None:
+        """One batch in an inference thread; each job gets its rows (or the model's exception)."""
+        taken_at = time.perf_counter()
+        batch = jobs[0].batch if len(jobs) == 1 else np.concatenate([j.batch for j in jobs], axis=0)
+        try:
+            out = await asyncio.get_running_loop().run_in_executor(self._executor, self._infer, batch)
+        except asyncio.CancelledError:  # the drain timed out (stop): nobody waits for the answers
             for job in jobs:
                 if not job.future.done():
-                    job.future.set_result(out[start : start + job.n])
-                start += job.n
-            self._measure(batch.shape[0], time.perf_counter() - taken_at)
+                    job.future.set_exception(QueueFullError("the service stopped"))
+            raise
+        except Exception as exc:  # a model fault: every waiting request gets it (answered 500)
+            log.exception("inference failed on a batch of %d crops", batch.shape[0])
+            for job in jobs:
+                if not job.future.done():
+                    job.future.set_exception(exc)
+            return
+        start = 0
+        for job in jobs:
+            if not job.future.done():
+                job.future.set_result(out[start : start + job.n])
+            start += job.n
+        # Beside it: the batches running when it started or still running now (itself excluded).
+        beside = max(beside, len(self._running) - 1)
+        self._measure(batch.shape[0] * (1 + beside), time.perf_counter() - taken_at)
 
     def _measure(self, crops: int, seconds: float) -> None:
         """Fold one batch into the speed estimate. Timed on the event loop, not in the inference
         thread: the wait for the loop to resume after the network (long when the loop is busy with
-        a flood of requests) is part of every queued crop's wait."""
+        a flood of requests) is part of every queued crop's wait. ``crops`` counts the batches that
+        ran beside it as if of the same size: the rate the queue drains at, not one batch's."""
         if seconds > 0:
             rate = crops / seconds
             prev = self._crops_per_s

@@ -33,6 +33,7 @@ FLAGS: dict[str, str] = {  # flag -> Settings field
     "--host": "host",
     "--port": "port",
     "--threads": "threads",
+    "--inference-workers": "inference_workers",
     "--decode-threads": "decode_threads",
     "--max-batch": "max_batch",
     "--max-wait-ms": "max_wait_ms",

@@ -14,8 +14,8 @@ class Predictor(Protocol):
     """A batch predictor of car dimensions.
 
     ``predict_prepared`` takes float32 (N, 3, S, S) crops prepared by ``lsp.preprocess`` with
-    S = ``spec.input_size`` and returns float32 (N, len(dims)) metres. It is called from one worker
-    thread at a time.
+    S = ``spec.input_size`` and returns float32 (N, len(dims)) metres. It is called from as many
+    threads at once as the service has inference workers (``--inference-workers``): thread-safe.
     """
 
     @property

@@ -39,7 +39,14 @@ class Settings(BaseModel):
     )
     host: str = Field("127.0.0.1", description="interface to bind (0.0.0.0 inside a container)")
     port: int = Field(8000, ge=0, le=65535, description="TCP port (0: any free port)")
-    threads: int | None = Field(None, ge=1, description="ONNX Runtime intra-op threads (None: one per core)")
+    threads: int | None = Field(
+        None, ge=1, description="ONNX Runtime threads of each inference worker (None: cores / workers)"
+    )
+    inference_workers: int = Field(
+        1,
+        ge=1,
+        description="batches the network runs at once, each in its own thread, on one ONNX Runtime session",
+    )
     decode_threads: int = Field(2, ge=1, description="threads decoding and preparing crops")
     spin_wait: bool = Field(
         False, description="let idle ONNX Runtime threads spin (they compete with decoding)"

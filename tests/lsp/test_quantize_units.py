@@ -48,3 +48,40 @@ def test_variant_description_names_what_stays_float_and_the_calibration() -> Non
     assert "first conv and last 4 convs left fp32" in described
     assert "percentile calibration" in described
     assert "calibration" not in Variant("plain").describe()
+
+
+def _conv_model(path, input_name: str) -> None:
+    """One 3x3 conv (3 -> 4 channels) with random weights and a dynamic batch axis."""
+    import numpy as np
+    from onnx import numpy_helper
+
+    rng = np.random.default_rng(0)
+    w = numpy_helper.from_array(rng.normal(size=(4, 3, 3, 3)).astype(np.float32), "w")
+    node = helper.make_node("Conv", [input_name, "w"], ["y"], name="conv", pads=[1, 1, 1, 1])
+    graph = helper.make_graph(
+        [node],
+        "g",
+        [helper.make_tensor_value_info(input_name, onnx.TensorProto.FLOAT, ["N", 3, 8, 8])],
+        [helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, ["N", 4, 8, 8])],
+        [w],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.save(model, str(path))
+
+
+def test_calibration_chunks_are_equal_so_histogram_calibration_takes_any_count(tmp_path) -> None:
+    import numpy as np
+
+    from lsp.quantize import INPUT_NAME, _BatchReader, quantize_variant
+
+    for n, size in ((46, 2), (13, 1), (32, 8), (5, 5)):
+        reader = _BatchReader(np.zeros((n, 3, 8, 8), np.float32))
+        chunks = [item[INPUT_NAME].shape[0] for item in iter(reader.get_next, None)]
+        assert set(chunks) == {size} and sum(chunks) == n
+    fp32 = tmp_path / "conv.onnx"
+    _conv_model(fp32, INPUT_NAME)
+    calib = np.random.default_rng(1).random((13, 3, 8, 8), dtype=np.float32)
+    out = tmp_path / "conv.int8.onnx"
+    quantize_variant(fp32, out, Variant("pct", calibration="Percentile"), calib)  # 13 crops: chunks of 1
+    assert any(n.op_type in ("QuantizeLinear", "QLinearConv") for n in onnx.load(str(out)).graph.node)

@@ -231,6 +231,7 @@ def test_the_delay_bound_is_each_clients_own_wait_under_round_robin() -> None:
         b.start()
         hold.set()
         await b.submit(_crops(4, 0), "greedy")  # the speed is known
+        b._crops_per_s = 50.0  # pinned to the network's nominal speed: the arithmetic, not the timer
         hold.clear()  # the next batch blocks: what follows stays queued
         running = asyncio.ensure_future(b.submit(_crops(4, 0), "greedy"))
         await asyncio.sleep(0.05)
@@ -267,6 +268,7 @@ def test_the_delay_bound_counts_only_the_crops_served_before_a_less_loaded_clien
         b.start()
         hold.set()
         await b.submit(_crops(4, 0), "flood")  # the speed is known
+        b._crops_per_s = 50.0  # pinned to the network's nominal speed: the arithmetic, not the timer
         hold.clear()
         running = asyncio.ensure_future(b.submit(_crops(4, 0), "flood"))
         await asyncio.sleep(0.05)
@@ -300,3 +302,100 @@ def test_a_request_cancelled_while_its_batch_fills_leaves_the_batcher_working() 
 
     assert float(asyncio.run(main())[0, 0]) == 7
     assert calls == [[7]]
+
+
+def _overlap_network(active: list[int], peak: list[int], seconds: float):
+    """A fake network that records how many of its calls run at once."""
+    import threading
+
+    lock = threading.Lock()
+
+    def run(batch: np.ndarray) -> np.ndarray:
+        with lock:
+            active[0] += 1
+            peak[0] = max(peak[0], active[0])
+        time.sleep(seconds)
+        with lock:
+            active[0] -= 1
+        return batch.reshape(batch.shape[0], -1)[:, :3].copy()
+
+    return run
+
+
+@pytest.mark.parametrize("workers", [1, 2, 3])
+def test_workers_bound_the_batches_running_at_once(workers: int) -> None:
+    active, peak = [0], [0]
+
+    async def main() -> tuple[list[np.ndarray], float]:
+        b = DynamicBatcher(
+            _overlap_network(active, peak, 0.1), max_batch=1, max_wait_s=0.0, queue_size=64, workers=workers
+        )
+        b.start()
+        t0 = time.perf_counter()
+        outs = await asyncio.gather(*(b.submit(_crops(1, i)) for i in range(6)))
+        took = time.perf_counter() - t0
+        await b.stop()
+        return list(outs), took
+
+    outs, took = asyncio.run(main())
+    assert peak[0] == workers  # six one-crop batches: as many at once as there are workers
+    assert [float(o[0, 0]) for o in outs] == [0, 1, 2, 3, 4, 5]  # each request its own rows
+    assert took < 0.1 * (6 / workers) + 0.25  # they really overlapped (6 x 0.1 s of work)
+
+
+def test_stop_drains_every_running_batch_with_workers() -> None:
+    active, peak = [0], [0]
+
+    async def main() -> list[object]:
+        b = DynamicBatcher(
+            _overlap_network(active, peak, 0.15), max_batch=2, max_wait_s=0.0, queue_size=64, workers=2
+        )
+        b.start()
+        tasks = [asyncio.ensure_future(b.submit(_crops(2, 10 * i))) for i in range(4)]
+        await asyncio.sleep(0.05)  # two batches running, two queued
+        await b.stop(timeout_s=5)
+        return await asyncio.gather(*tasks, return_exceptions=True)
+
+    results = asyncio.run(main())
+    assert all(isinstance(r, np.ndarray) for r in results) and peak[0] == 2
+    assert [float(r[0, 0]) for r in results] == [0, 10, 20, 30]  # type: ignore[index]
+
+
+def test_a_drain_that_times_out_fails_the_running_batches_with_a_queue_error() -> None:
+    active, peak = [0], [0]
+
+    async def main() -> list[object]:
+        b = DynamicBatcher(
+            _overlap_network(active, peak, 1.0), max_batch=1, max_wait_s=0.0, queue_size=64, workers=2
+        )
+        b.start()
+        tasks = [asyncio.ensure_future(b.submit(_crops(1, i))) for i in range(3)]
+        await asyncio.sleep(0.05)
+        await b.stop(timeout_s=0.2)
+        return await asyncio.wait_for(asyncio.gather(*tasks, return_exceptions=True), 2)
+
+    results = asyncio.run(main())
+    assert [type(r).__name__ for r in results] == ["QueueFullError"] * 3  # none left hanging
+
+
+def test_the_speed_estimate_counts_the_batches_running_beside() -> None:
+    active, peak = [0], [0]
+
+    async def main() -> float | None:
+        b = DynamicBatcher(
+            _overlap_network(active, peak, 0.1), max_batch=1, max_wait_s=0.0, queue_size=64, workers=2
+        )
+        b.start()
+        for _ in range(3):  # pairs of one-crop batches, side by side: 2 crops per 0.1 s
+            await asyncio.gather(b.submit(_crops(1, 0)), b.submit(_crops(1, 1)))
+        rate = b.crops_per_s
+        await b.stop()
+        return rate
+
+    rate = asyncio.run(main())
+    assert rate is not None and 16 < rate < 22  # 20 crops/s, not one batch's 10
+
+
+def test_bad_workers_are_refused() -> None:
+    with pytest.raises(ValueError, match="workers"):
+        DynamicBatcher(lambda b: b, max_batch=1, max_wait_s=0.0, queue_size=1, workers=0)

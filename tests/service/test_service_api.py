@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import base64
 import io
+import os
 import re
 import struct
 import threading
@@ -106,21 +107,26 @@ def test_kitti_batch_matches_in_process_prior(server, prior, kitti_crops) -> Non
         np.testing.assert_allclose(got, expected, atol=1e-5, rtol=0)
 
 
-def test_concurrent_requests_are_answered_in_order(server, prior) -> None:
-    crops = [good_item(s) for s in range(12)]
-    expected = prior.predict(crops)
+def ask_concurrently(url: str, crops: list, clients: int) -> np.ndarray:
+    """Each crop in its own JSON request, ``clients`` at a time; (N, 3) answers in the crops' order."""
 
     def ask(i: int) -> np.ndarray:
         data = {"instances": [{"image": b64(png(rgba(*crops[i]))), "id": str(i)}]}
-        resp = httpx.post(server.url + "/predict_dims", json=data, timeout=60)
+        resp = httpx.post(url + "/predict_dims", json=data, timeout=60)
         assert resp.status_code == 200, resp.text
         p = resp.json()["predictions"][0]
         assert p["id"] == str(i)
         return np.array([p["height_m"], p["width_m"], p["length_m"]])
 
-    with ThreadPoolExecutor(8) as pool:
-        got = np.stack(list(pool.map(ask, range(len(crops)))))
-    np.testing.assert_allclose(got, expected, atol=1e-5, rtol=0)
+    with ThreadPoolExecutor(clients) as pool:
+        return np.stack(list(pool.map(ask, range(len(crops)))))
+
+
+def test_concurrent_requests_are_answered_in_order(server, prior) -> None:
+    crops = [good_item(s) for s in range(12)]
+    np.testing.assert_allclose(
+        ask_concurrently(server.url, crops, 8), prior.predict(crops), atol=1e-5, rtol=0
+    )
 
 
 def test_bad_items_are_named_by_index(server) -> None:
@@ -348,3 +354,18 @@ def test_docs_pages_need_no_cdn(server) -> None:
             assert url.startswith("/"), f"{page} loads {url} from another host"
             got = httpx.get(server.url + url, timeout=10)
             assert got.status_code == 200 and len(got.content) > 10_000, url
+
+
+def test_two_inference_workers_answer_each_request_its_own_rows(serve, exported, prior) -> None:
+    from service.app import intra_op_threads
+
+    settings = Settings(model_path=exported["onnx"], inference_workers=2, max_batch=1, max_wait_ms=0)
+    assert intra_op_threads(settings) == max(1, len(os.sched_getaffinity(0)) // 2)
+    assert intra_op_threads(settings.model_copy(update={"threads": 3})) == 3
+    assert intra_op_threads(settings.model_copy(update={"inference_workers": 1})) is None
+    live = serve(settings)
+    crops = [good_item(s) for s in range(10)]
+    np.testing.assert_allclose(ask_concurrently(live.url, crops, 6), prior.predict(crops), atol=1e-5, rtol=0)
+    # Both workers ran: the batcher's executor has two threads and ran the network in both.
+    names = {t.name for t in threading.enumerate() if t.name.startswith("lsp-infer")}
+    assert len(names) == 2, names
