@@ -289,6 +289,17 @@ def render(data: dict[str, Any]) -> str:
         f"Target ratio >= {SERVICE_RATIO_TARGET:g} (issue 14), first row: "
         f"{'reached' if data['ratio'] >= SERVICE_RATIO_TARGET else 'not reached'} ({data['ratio']:.3f}).",
         "",
+        *(
+            [
+                f"Against one session on all {data['threads']} threads at its best batch "
+                f"({data['one_session_best']['images_per_s']:.1f} img/s at batch "
+                f"{data['one_session_best']['batch']}, before the service run only), the first row is "
+                f"{data['ratio_vs_one_session']:.2f}x.",
+                "",
+            ]
+            if "one_session_best" in data and data.get("inprocess_best_engine") != "ONNX Runtime fp32"
+            else []
+        ),
     ]
     v2 = data.get("service_v2")
     if v2:
@@ -419,6 +430,11 @@ def main(argv: list[str] | None = None) -> int:
     }
     for row in by_workers:
         row["ratio"] = round(row["crops_per_s"] / best, 3)
+    one = network["ONNX Runtime fp32"]
+    one_batch = max(one, key=one.get)
+    # The older reference, one session on every thread at its best batch (before the service run only).
+    data["one_session_best"] = {"batch": one_batch, "images_per_s": round(one[one_batch], 2)}
+    data["ratio_vs_one_session"] = round(service["crops_per_s"] / one[one_batch], 3)
     markdown = render(data)
     md, js = write_report(args.out, markdown, data)
     print(markdown)
