@@ -43,6 +43,7 @@ from starlette.routing import BaseRoute, Match
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from lsp.preprocess import CropError, CropSpec
+from service.batcher import SHUTTING_DOWN
 from service.decoding import ItemRefusedError, Opened, item_error, prepare_opened
 from service.errors import ItemError, ProblemError, problem_for_path
 
@@ -63,7 +64,12 @@ class ClientLimitMiddleware:
     the server's work: the refused request never reaches FastAPI, and its answer is held
     ``refusal_delay_s`` (a client that retries at once sends that much less). The client is the ASGI scope's
     (uvicorn's proxy-headers rewrite applied). Inside the metrics middleware, so 429s are counted
-    under their route."""
+    under their route.
+
+    ``door(route, client)``, when given, is asked next: a reason (str) refuses the request with 503
+    ``queue-full`` + Retry-After the same way (``on_busy`` counts it; held ``refusal_delay_s`` unless
+    the service is shutting down), so an overload's 503s cost no more than its 429s; None lets it in.
+    """
 
     def __init__(
         self,
@@ -73,10 +79,13 @@ class ClientLimitMiddleware:
         on_refused: Callable[[], None],
         retry_after_s: int,
         refusal_delay_s: float = 0.0,
+        door: Callable[[BaseRoute, str], str | None] | None = None,
+        on_busy: Callable[[], None] | None = None,
     ) -> None:
         self.app, self.limiter, self.guarded = app, limiter, guarded
         self.on_refused, self.retry_after_s = on_refused, retry_after_s
         self.refusal_delay_s = refusal_delay_s
+        self.door, self.on_busy = door, on_busy
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         route = None
@@ -102,7 +111,19 @@ class ClientLimitMiddleware:
             await answer(scope, receive, send)
             return
         try:
-            await self.app(scope, receive, send)
+            reason = self.door(route, key) if self.door is not None else None
+            if reason is None:
+                await self.app(scope, receive, send)
+                return
+            scope["route"] = route
+            if self.on_busy is not None:
+                self.on_busy()
+            if self.refusal_delay_s and reason != SHUTTING_DOWN:
+                await asyncio.sleep(self.refusal_delay_s)
+            answer = problem_for_path(
+                scope["path"], 503, "queue-full", reason, headers={"Retry-After": str(self.retry_after_s)}
+            )
+            await answer(scope, receive, send)
         finally:
             self.limiter.leave(key)
 

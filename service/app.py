@@ -173,6 +173,9 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
 
 # The routes that do work for a client (and count against its max_client_requests).
 LIMITED_ROUTES = frozenset({"predict_dims", "predict_dims_v1", "v2_infer", "v2_infer_version"})
+# Refused at the door by the middleware; the v2 routes check there once their model name is known
+# (a 404 for a wrong name comes first).
+DOOR_ROUTES = frozenset({"predict_dims", "predict_dims_v1"})
 
 
 def create_app(settings: Settings, predictor: Predictor | None = None, warmed: bool = False) -> FastAPI:
@@ -226,6 +229,10 @@ def create_app(settings: Settings, predictor: Predictor | None = None, warmed: b
         on_refused=app.state.metrics.client_limited.inc,
         retry_after_s=settings.retry_after_s,
         refusal_delay_s=settings.refusal_delay_s,
+        door=lambda route, client: (
+            predict.door_refusal(app.state, client) if getattr(route, "name", "") in DOOR_ROUTES else None
+        ),
+        on_busy=app.state.metrics.queue_full.inc,
     )
     app.add_middleware(CutoffMiddleware, retry_after_s=settings.retry_after_s)
     app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)

@@ -12,6 +12,7 @@ import asyncio
 import functools
 from collections.abc import Iterator
 from contextlib import contextmanager
+from typing import Any
 
 import numpy as np
 from fastapi import APIRouter, Depends, Request
@@ -119,25 +120,33 @@ def client_key(request: Request) -> str:
     return client_address(request.scope)
 
 
+def door_refusal(state: Any, client: str, *, check_decode_gate: bool = True) -> str | None:
+    """Why a request of ``client`` is refused before its body is read (None: let it in): the decode
+    gate is full (``check_decode_gate``: a request that is sure to need decoding), or even one more
+    crop would wait longer than ``max_queue_delay_s`` for the network. Under overload a refusal then
+    costs next to nothing instead of a parse and a decode whose result the batcher would refuse
+    anyway. ``state``: the app's; before the batcher exists (not ready) it lets the request in, to be
+    answered ``not-ready`` by the route."""
+    batcher: DynamicBatcher | None = state.batcher
+    if batcher is None:
+        return None
+    gate: DecodeGate = state.decode_gate
+    if check_decode_gate and not gate.admits(client):
+        return f"{gate.admitted} requests are decoding or waiting to; try again later"
+    return batcher.refusal(1, client)
+
+
 async def refuse_at_the_door(
     request: Request,
     settings: Settings,
-    batcher: DynamicBatcher,
     metrics: ServiceMetrics,
     *,
     check_decode_gate: bool = True,
 ) -> None:
-    """503 before the body is read when the decode gate is full (``check_decode_gate``: a request
-    that is sure to need decoding) or even one more crop would wait longer than
-    ``max_queue_delay_s`` for the network: under overload a refusal costs next to nothing instead of
-    a parse and a decode whose result the batcher would refuse anyway. The answer is held
-    ``refusal_delay_s`` first, as a 429's is, unless the service is shutting down."""
-    gate: DecodeGate = request.app.state.decode_gate
-    reason = (
-        f"{gate.admitted} requests are decoding or waiting to; try again later"
-        if check_decode_gate and not gate.admits(client_key(request))
-        else batcher.refusal(1, client_key(request))
-    )
+    """503 ``queue-full`` when ``door_refusal`` says so, held ``refusal_delay_s`` first, as a 429's
+    is, unless the service is shutting down. The ``/predict_dims`` routes get the same check from
+    ``ClientLimitMiddleware``, before FastAPI; the v2 routes call this once the model is known."""
+    reason = door_refusal(request.app.state, client_key(request), check_decode_gate=check_decode_gate)
     if reason is not None:
         metrics.queue_full.inc()
         if settings.refusal_delay_s and reason != SHUTTING_DOWN:  # the tarpit (see Settings)
@@ -189,8 +198,8 @@ async def predict_dims(
     batcher: DynamicBatcher = Depends(get_batcher),
     metrics: ServiceMetrics = Depends(get_metrics),
 ) -> Response:
-    """Dimensions (height, width, length, metres) of each car crop, in request order."""
-    await refuse_at_the_door(request, settings, batcher, metrics)
+    """Dimensions (height, width, length, metres) of each car crop, in request order (the door's
+    503, before the body, is ``ClientLimitMiddleware``'s: ``door_refusal``)."""
     try:
         return await _answer(request, settings, predictor, batcher, metrics, client_key(request))
     finally:  # the body's bytes leave memory with the request

@@ -401,7 +401,7 @@ async def _infer(
 ) -> Response:
     predictor = check_model(request, name, version)
     # FP32 crops need no decoding: the decode gate is checked once the request's inputs are known.
-    await refuse_at_the_door(request, settings, batcher, metrics, check_decode_gate=False)
+    await refuse_at_the_door(request, settings, metrics, check_decode_gate=False)
     try:
         with refusals_counted(metrics, settings):
             body = await read_body(

@@ -984,3 +984,61 @@ def test_startup_errors_are_one_line(tmp_path, exported) -> None:
     assert "nope.onnx" in cases["missing"].stderr and "corrupt.onnx" in cases["corrupt"].stderr
     assert "LSP_LOG_LEVEL" in cases["log-level"].stderr
     assert f":{port}" in cases["port"].stderr and "startup complete" not in cases["port"].stderr
+
+
+def test_the_door_refuses_before_the_app_and_frees_the_clients_slot() -> None:
+    """``ClientLimitMiddleware``'s door: a refusal is a 503 problem+json with Retry-After that never
+    reaches the app, counted, held ``refusal_delay_s`` (not when shutting down), slot given back."""
+    import asyncio
+
+    from starlette.routing import Route
+
+    from service.admission import ClientLimiter, ClientLimitMiddleware
+    from service.batcher import SHUTTING_DOWN
+
+    route = Route("/predict_dims", endpoint=lambda request: None, methods=["POST"], name="predict_dims")
+    reached, busy, reasons = [], [], ["the queue is full", SHUTTING_DOWN, None]
+
+    async def app(scope, receive, send) -> None:
+        reached.append(scope["path"])
+        await send({"type": "http.response.start", "status": 200, "headers": []})
+        await send({"type": "http.response.body", "body": b"{}"})
+
+    limiter = ClientLimiter(per_client=1)
+    middleware = ClientLimitMiddleware(
+        app,
+        limiter,
+        [route],
+        on_refused=lambda: None,
+        retry_after_s=7,
+        refusal_delay_s=0.3,
+        door=lambda r, client: reasons.pop(0),
+        on_busy=lambda: busy.append(1),
+    )
+
+    async def call() -> tuple[int, dict[bytes, bytes], bytes, float]:
+        scope = {"type": "http", "method": "POST", "path": "/predict_dims", "client": ("10.0.0.1", 5),
+                 "headers": [], "query_string": b"", "root_path": ""}  # fmt: skip
+        sent: list[dict] = []
+
+        async def receive() -> dict:
+            return {"type": "http.request", "body": b"", "more_body": False}
+
+        async def send(message: dict) -> None:
+            sent.append(message)
+
+        t0 = time.perf_counter()
+        await middleware(scope, receive, send)
+        took = time.perf_counter() - t0
+        start = next(m for m in sent if m["type"] == "http.response.start")
+        body = b"".join(m.get("body", b"") for m in sent if m["type"] == "http.response.body")
+        return start["status"], dict(start["headers"]), body, took
+
+    status, headers, body, took = asyncio.run(call())
+    assert status == 503 and headers[b"retry-after"] == b"7" and took >= 0.3
+    assert json.loads(body)["detail"] == "the queue is full" and reached == [] and busy == [1]
+    assert limiter.in_flight("10.0.0.1") == 0  # the slot is free again: the next call is not a 429
+    status, _, body, took = asyncio.run(call())
+    assert status == 503 and took < 0.2 and json.loads(body)["detail"] == SHUTTING_DOWN  # no tarpit
+    status, _, _, _ = asyncio.run(call())
+    assert status == 200 and reached == ["/predict_dims"] and busy == [1, 1]
