@@ -39,7 +39,7 @@ from PIL import Image
 from prometheus_client.parser import text_string_to_metric_families
 
 from benchmarks.common import md_table
-from benchmarks.http_load import build_request, rss_mb, run_load
+from benchmarks.http_load import build_request, cpu_seconds, rss_mb, run_load
 from lsp.preprocess import Crop
 
 P99_FACTOR = 3.0
@@ -285,6 +285,35 @@ def server_latency(before: str, after: str, route: str = "/predict_dims") -> dic
     return result
 
 
+class CpuMeter:
+    """Cores each process used from construction to ``cores()``: CPU seconds over wall seconds.
+
+    ``pids`` names the processes to watch; this process (the normal client's load generator) is
+    always counted as ``normal_client``. On a machine whose cores the attacker, the client and the
+    server share, these say how much of the machine the attack took from the server.
+    """
+
+    def __init__(self, pids: dict[str, int | None]) -> None:
+        self._pids = {name: pid for name, pid in pids.items() if pid is not None}
+        self._t0 = time.perf_counter()
+        self._start = self._sample({})
+
+    def _sample(self, fallback: dict[str, float]) -> dict[str, float]:
+        out = {"normal_client": time.process_time()}
+        for name, pid in self._pids.items():
+            try:
+                out[name] = cpu_seconds(pid)
+            except OSError:  # the process is gone: it used nothing since the fallback's sample
+                out[name] = fallback.get(name, 0.0)
+        return out
+
+    def cores(self) -> dict[str, float]:
+        """Cores used per process since construction (1.0: one core busy the whole time)."""
+        wall = max(time.perf_counter() - self._t0, 1e-9)
+        end = self._sample(self._start)
+        return {name: round((end[name] - self._start[name]) / wall, 2) for name in self._start}
+
+
 def _sample_rss(pid: int, stop: threading.Event, samples: list[float]) -> threading.Thread:
     def run() -> None:
         while not stop.wait(0.25):
@@ -326,7 +355,9 @@ def run_abuse(
     model = httpx.get(url + "/v1/model", timeout=30).json()
     run_load(url, crops, concurrency=concurrency, duration_s=warmup_s)
     idle_rss = rss_mb(pid)
+    meter = CpuMeter({"server": pid})
     baseline = run_load(url, crops, concurrency=concurrency, duration_s=seconds).summary()
+    baseline["cpu_cores"] = meter.cores()
     attacks = {k: v for k, v in attacks_for(model, crops).items() if only is None or k in only}
     phases: dict[str, Any] = {}
     ctx = multiprocessing.get_context("spawn")  # a fresh interpreter: no threads of ours forked
@@ -340,7 +371,9 @@ def run_abuse(
         sampler_stop = threading.Event()
         sampler = _sample_rss(pid, sampler_stop, samples)
         time.sleep(0.5)  # let the attack reach its steady state
+        meter = CpuMeter({"server": pid, "attacker": child.pid})
         normal = run_load(url, crops, concurrency=concurrency, duration_s=seconds).summary()
+        cores = meter.cores()
         stop.set()
         sampler_stop.set()
         attacker = results.get(timeout=60)
@@ -355,6 +388,7 @@ def run_abuse(
             "attacker": attacker,
             "server_latency": server_latency(before, after),
             "rss_peak_mb": round(max(samples), 1),
+            "cpu_cores": cores,
         }
         time.sleep(1.0)  # let the service settle before the next attack
     return {
@@ -392,11 +426,19 @@ def _checks(baseline: dict[str, Any], phases: dict[str, Any], idle_rss: float) -
     return checks
 
 
+def _cores(cores: dict[str, float] | None) -> str:
+    if not cores:
+        return "–"
+    names = ("server", "attacker", "normal_client")
+    return " / ".join(f"{cores[k]:.2f}" if k in cores else "–" for k in names)
+
+
 def abuse_markdown(data: dict[str, Any], machine: str) -> str:
     """The abuse report as markdown."""
     base = data["baseline"]
     idle = data["idle_rss_mb"]
     rows = [["no attack", "–", base["p50_ms"], base["p99_ms"], base["statuses"], "–", "–", idle]]
+    rows[0].append(_cores(base.get("cpu_cores")))
     for name, phase in data["attacks"].items():
         n = phase["normal_client"]
         rows.append(
@@ -417,6 +459,7 @@ def abuse_markdown(data: dict[str, Any], machine: str) -> str:
             6,
             " ".join(f"{k}: {v['p50_le_ms']:g}/{v['p99_le_ms']:g}" for k, v in sorted(server.items())) or "–",
         )
+        rows[-1].append(_cores(phase.get("cpu_cores")))
     details = [f"- {name}: {phase['attack']}" for name, phase in data["attacks"].items()]
     checks = [f"- {'PASS' if ok else 'FAIL'}: {name}" for name, ok in data["checks"].items()]
     m = data["model"]
@@ -433,7 +476,9 @@ def abuse_markdown(data: dict[str, Any], machine: str) -> str:
             f"{data['seconds_per_phase']:g} s alone, then the same beside each attack. Attacker, client and "
             "server share the machine's cores: on a loaded machine these timings say little. The attacker "
             "runs in its own process; the server-side column is the service's own latency histogram for "
-            "every /predict_dims request of the phase (attacker's and normal client's), as bucket bounds."
+            "every /predict_dims request of the phase (attacker's and normal client's), as bucket bounds; "
+            "the cores column is each process's CPU time over the phase's wall time (what the attack took "
+            "from the server on the shared cores)."
             + (
                 " 1-minute load average {:.2f} before, {:.2f} after.".format(*data["load_average"])
                 if "load_average" in data
@@ -452,6 +497,7 @@ def abuse_markdown(data: dict[str, Any], machine: str) -> str:
                     "attacker 429/503 p50 / p99 ms",
                     "server-side p50/p99 ms by status (≤ bucket)",
                     "server RSS MiB (peak)",
+                    "cores used: server / attacker / normal client",
                 ],
                 rows,
                 ".1f",

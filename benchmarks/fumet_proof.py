@@ -243,9 +243,9 @@ def train_argv(
         argv += ["--max-steps-per-epoch", str(t.max_steps_per_epoch)]
     if t.cpu_bf16:
         argv.append("--cpu-bf16")
-    # Road pixels are auto-masked in the pose warm-up only, in both runs: with the official
-    # --disable_road_masking from the start the warm-up diverged, while auto-masking them once the
-    # depth network trains let the far road bend (see the README).
+    # Road pixels are auto-masked in the pose warm-up only, in both runs: a pose-only probe with the
+    # official --disable_road_masking diverged, while auto-masking them once the depth trains let the
+    # far road bend (see the README; a full run with the official handling did as well).
     argv += ["--no-road-masking", "--road-masking-epochs", str(t.road_masking_epochs)]
     if not fumet:
         argv += ["--alpha", "0", "--beta", "0"]  # plain Monodepth2 losses
@@ -797,17 +797,31 @@ def selected_ablations(only: list[str] | None) -> dict[str, tuple[str, list[str]
     return {name: row for name, row in ABLATIONS.items() if name == "proof" or name in only}
 
 
+def skipped_ablations(device: str) -> dict[str, str]:
+    """Rows that cannot measure their option on this machine, each with the reason."""
+    from fumet.train import cpu_has_native_bf16
+
+    if device == "cpu" and not cpu_has_native_bf16():
+        return {"cpu_bf16": "this CPU has no AMX or AVX-512 BF16, so `--cpu-bf16` trains in fp32: the row "
+                "would repeat the reference"}  # fmt: skip
+    return {}
+
+
 def run_ablations(args: argparse.Namespace, spec: ProofSpec, out: Path) -> dict[str, Any]:
     """FUMET once per option of ``ABLATIONS``, same init, seed and budget; returns the table's data.
 
     Needs the proof's worlds, pretrained network, LSP and FUMET run (for its LSP cache); with
     ``--ablation-steps`` every run (the reference included) is capped to that many steps an epoch.
     At the full budget the reference row is the proof's own FUMET run (the same arguments), not a
-    second copy of it.
+    second copy of it. The reference and ``next_seed`` also get a plain Monodepth2 run of their own
+    seed and budget (at the full budget the reference's is the proof's baseline), so that FUMET's
+    geometry cost (its median-scaled AbsRel over the baseline's) is read per seed.
     """
     logs, world, pretrained = out / "logs", out / "world", out / "pretrain"
     spec = replace(spec, train=replace(spec.train, max_steps_per_epoch=args.ablation_steps))
     ablations = selected_ablations(getattr(args, "ablation_only", None))
+    skipped = {k: v for k, v in skipped_ablations(args.device).items() if k in ablations}
+    ablations = {k: v for k, v in ablations.items() if k not in skipped}
     lsp_model = args.lsp_model.resolve() if args.lsp_model is not None else out / "lsp" / "lsp.onnx"
     cache = out / "runs" / "fumet" / "lsp_cache"
     runs = out / "ablation"
@@ -815,8 +829,12 @@ def run_ablations(args: argparse.Namespace, spec: ProofSpec, out: Path) -> dict[
     truth = true_camera_heights(world, spec.train.rig_mode)
     t0 = time.perf_counter()
     run_dirs = {name: runs / name for name in ablations}
-    if args.ablation_steps is None and _finished(out / "runs" / "fumet", spec.train.epochs):
+    baseline_dirs = {name: runs / f"{name}_baseline" for name in ("proof", "next_seed") if name in ablations}
+    full_budget = args.ablation_steps is None
+    if full_budget and _finished(out / "runs" / "fumet", spec.train.epochs):
         run_dirs["proof"] = out / "runs" / "fumet"
+    if full_budget and _finished(out / "runs" / "baseline", spec.train.epochs) and "proof" in baseline_dirs:
+        baseline_dirs["proof"] = out / "runs" / "baseline"
     with LspService(lsp_model, logs / "lsp-serve-ablation.log", threads=1) as service:
         jobs = {
             name: [
@@ -828,11 +846,23 @@ def run_ablations(args: argparse.Namespace, spec: ProofSpec, out: Path) -> dict[
             for name in ablations
             if run_dirs[name].parent == runs
         }
+        for name, run_dir in baseline_dirs.items():
+            if run_dir.parent == runs:
+                seed = ablation_flags(name, spec) if name == "next_seed" else []
+                argv = train_argv(world, run_dir, service.url, spec, pretrained, args.device, fumet=False)
+                jobs[run_dir.name] = [*argv, *seed]
         train_runs(jobs, runs, logs, spec.train.epochs, parallel=args.device == "cpu")
     rows = []
     for name, (label, _) in ablations.items():
         run_dir = run_dirs[name]
         ev = evaluate_depth(world, run_dir / "last.pt", runs / f"eval_{name}", logs)
+        baseline = None
+        if name in baseline_dirs:
+            bev = evaluate_depth(world, baseline_dirs[name] / "last.pt", runs / f"eval_{name}_baseline", logs)
+            baseline = {
+                "run": str(baseline_dirs[name].relative_to(out)),
+                **_eval_summary(bev, baseline_dirs[name] / "last.pt", out),
+            }
         learned = fumet_history(run_dir)[-1]["camera_height_m"]
         heights = camera_height_rows(learned, truth)
         errs = [r["rel_error"] for r in heights]
@@ -845,10 +875,12 @@ def run_ablations(args: argparse.Namespace, spec: ProofSpec, out: Path) -> dict[
                 "h_star_rel_errors": errs,
                 "h_star_max_abs_rel_error": max((abs(e) for e in errs if e is not None), default=None),
                 **_eval_summary(ev, run_dir / "last.pt", out),
+                "baseline": baseline,
             }
         )
     return {
         "rows": rows,
+        "skipped": skipped,
         "rigs": sorted(truth),
         "steps_per_epoch_cap": args.ablation_steps,
         "epochs": spec.train.epochs,
@@ -901,6 +933,7 @@ def render_ablation(data: dict[str, Any]) -> str:
             "AbsRel median",
             "raw / median",
             "median GT/pred",
+            "AbsRel median / same seed's baseline",
         ],
         [
             [
@@ -912,10 +945,15 @@ def render_ablation(data: dict[str, Any]) -> str:
                 r["abs_rel_median"],
                 r["abs_rel_raw"] / r["abs_rel_median"],
                 r["scale_ratio_median"],
+                f"{r['abs_rel_median'] / r['baseline']['abs_rel_median']:.3f} "
+                f"({r['baseline']['abs_rel_median']:.3f})"
+                if r.get("baseline")
+                else "–",
             ]
             for r in data["rows"]
         ],
     )
+    skipped = [f"Not run: `{name}`: {why}." for name, why in data.get("skipped", {}).items()]
     return (
         "\n".join(
             [
@@ -931,6 +969,11 @@ def render_ablation(data: dict[str, Any]) -> str:
                 *[line for note in data.get("notes", []) for line in (f"Note: {note}", "")],
                 table,
                 "",
+                "The last column is FUMET's cost to geometry: its median-scaled AbsRel over that of plain "
+                "Monodepth2 trained from the same initialisation, seed and budget (in brackets; the target "
+                "is at most 1.05).",
+                "",
+                *[line for note in skipped for line in (note, "")],
             ]
         )
         + "\n"

@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import io
 import json
+import os
 import time
 from collections import Counter
 from collections.abc import Awaitable, Callable
@@ -196,6 +197,13 @@ def run_v2_load(
         return outputs[0]["name"] == out_name and outputs[0]["shape"][0] == n
 
     return asyncio.run(_run(send, n, concurrency, n_requests, duration_s))
+
+
+def cpu_seconds(pid: int) -> float:
+    """CPU time (user + system, every thread) process ``pid`` has used so far, seconds (Linux /proc)."""
+    # The command name (field 2) may hold spaces: the fields after its closing bracket are fixed.
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def rss_mb(pid: int) -> float:

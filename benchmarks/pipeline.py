@@ -7,6 +7,7 @@ already there (so an interrupted run continues), and returns plain paths and num
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 from dataclasses import dataclass
@@ -202,12 +203,28 @@ def fumet_history(run: Path) -> list[dict[str, Any]]:
     return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
 
 
+EVAL_SOURCE = "eval_source.json"  # what an eval.json was computed from: its arguments and checkpoint
+
+
 def evaluate_depth(world: Path, ckpt: Path, out: Path, logs: Path, part: str = "test") -> dict[str, Any]:
-    """``fumet-eval`` on the world's split against ``depth_gt_02``; returns its summary (eval.json)."""
+    """``fumet-eval`` on the world's split against ``depth_gt_02``; returns its summary (eval.json).
+
+    An ``out`` already holding the evaluation of the same arguments and the same checkpoint bytes
+    (sha256, in ``eval_source.json``) is reused, so a report rebuilt from finished runs does not
+    evaluate them again; anything else (no stamp, another checkpoint) is evaluated afresh.
+    """
     argv = ["fumet-eval", "--data-path", str(world), "--checkpoint", str(ckpt), "--split", "synth"]
     argv += ["--part", part, "--out", str(out)]
+    with ckpt.open("rb") as fh:
+        source = {"argv": argv[1:], "checkpoint_sha256": hashlib.file_digest(fh, "sha256").hexdigest()}
+    stamp, summary = out / EVAL_SOURCE, out / "eval.json"
+    if summary.is_file() and stamp.is_file() and json.loads(stamp.read_text()) == source:
+        log.info("reusing %s (same checkpoint and arguments)", summary)
+        return json.loads(summary.read_text())
+    stamp.unlink(missing_ok=True)
     run_cli(argv, logs / f"fumet-eval-{out.name}.log")
-    return json.loads((out / "eval.json").read_text())
+    stamp.write_text(json.dumps(source, indent=1) + "\n")
+    return json.loads(summary.read_text())
 
 
 def camera_height_rows(learned: dict[str, float], truth: dict[str, float]) -> list[dict[str, Any]]:

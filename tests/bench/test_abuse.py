@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import os
 import pickle
 
 import numpy as np
+import pytest
 from prometheus_client import generate_latest
 
 from benchmarks.abuse import decode_amplification, overload, server_latency, slow_clients
@@ -81,3 +83,60 @@ def test_attacks_can_be_chosen_by_name() -> None:
         build_parser().parse_args(["--abuse", "--abuse-attacks", "overlaod"])
     with pytest.raises(ValueError, match="unknown attack"):  # before any request is sent
         run_abuse("http://127.0.0.1:9", 0, [crop], seconds=1, concurrency=1, only=("overlaod",))
+
+
+def test_cpu_meter_counts_a_busy_child_as_about_one_core() -> None:
+    """A child spinning one core reads near 1.0, an idle one near 0; a finished one stops counting."""
+    import subprocess
+    import sys
+    import time
+
+    from benchmarks.abuse import CpuMeter
+    from benchmarks.http_load import cpu_seconds
+
+    busy = subprocess.Popen(
+        [sys.executable, "-c", "import time\nt = time.time()\nwhile time.time() - t < 30: pass"]
+    )
+    idle = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        time.sleep(0.5)  # past the interpreter's start-up
+        meter = CpuMeter({"server": busy.pid, "attacker": idle.pid})
+        time.sleep(2.0)
+        cores = meter.cores()
+    finally:
+        busy.kill()
+        idle.kill()
+        busy.wait()
+        idle.wait()
+    assert set(cores) == {"server", "attacker", "normal_client"}
+    # On a loaded machine the spinner gets less than a core; it still reads far above the sleeper.
+    assert 0.15 < cores["server"] <= 1.1 and cores["attacker"] < 0.05
+    assert cores["normal_client"] < 0.5  # this process only slept
+    assert cpu_seconds(os.getpid()) >= time.process_time() - 0.05  # /proc agrees with the process clock
+    with pytest.raises(OSError):
+        cpu_seconds(busy.pid)  # reaped: gone from /proc
+
+
+def test_abuse_report_shows_the_cores_each_process_used() -> None:
+    from benchmarks.abuse import abuse_markdown
+
+    phase = {
+        "attack": "flood",
+        "normal_client": {"p50_ms": 200.0, "p99_ms": 400.0, "statuses": {"200": 5}},
+        "attacker": {"statuses": {"429": 9}, "refused_latency_ms": {"p50": 500.0, "p99": 600.0}},
+        "server_latency": {},
+        "rss_peak_mb": 250.0,
+        "cpu_cores": {"server": 1.21, "attacker": 0.64, "normal_client": 0.1},
+    }
+    data = {
+        "baseline": {"p50_ms": 100.0, "p99_ms": 150.0, "statuses": {"200": 10}, "cpu_cores": {"server": 1.5}},
+        "idle_rss_mb": 200.0,
+        "attacks": {"overload": phase},
+        "checks": {},
+        "model": {"name": "m", "input_size": 64, "max_pixels": 1, "max_request_pixels": 2},
+        "normal_concurrency": 2,
+        "seconds_per_phase": 30.0,
+    }
+    text = abuse_markdown(data, "test machine")
+    assert "cores used: server / attacker / normal client" in text
+    assert "1.21 / 0.64 / 0.10" in text and "1.50 / – / –" in text

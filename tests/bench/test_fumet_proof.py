@@ -73,11 +73,23 @@ def test_fumet_eval_reproduces_the_json(proof: Path, tmp_path: Path) -> None:
 
 def test_ablation_rows(proof: Path) -> None:
     data = json.loads((proof / "fumet_ablation.json").read_text())
-    assert [r["variant"] for r in data["rows"]] == list(fumet_proof.ABLATIONS)
+    skipped = fumet_proof.skipped_ablations("cpu")
+    assert data["skipped"] == skipped
+    ran = [n for n in fumet_proof.ABLATIONS if n not in skipped]
+    assert [r["variant"] for r in data["rows"]] == ran
     flags = {r["variant"]: r["flags"] for r in data["rows"]}
     assert flags["proof"] == "(none)" and flags["official_road"] == "--road-masking-epochs 0"
     runs = proof / "ablation"
-    configs = {n: json.loads((runs / n / "config.json").read_text()) for n in fumet_proof.ABLATIONS}
+    configs = {n: json.loads((runs / n / "config.json").read_text()) for n in ran}
+    # The reference and next_seed each get plain Monodepth2 of their own seed and budget.
+    by = {r["variant"]: r for r in data["rows"]}
+    assert by["proof"]["baseline"]["run"] == "ablation/proof_baseline"
+    assert by["next_seed"]["baseline"]["run"] == "ablation/next_seed_baseline"
+    assert all(r["baseline"] is None for n, r in by.items() if n not in ("proof", "next_seed"))
+    for name, seed in (("proof_baseline", 0), ("next_seed_baseline", 1)):
+        cfg = json.loads((runs / name / "config.json").read_text())
+        assert cfg["seed"] == seed and cfg["alpha"] == 0 and cfg["beta"] == 0
+        assert cfg["max_steps_per_epoch"] == 1
     reference = configs["proof"]
     assert reference["aux_normalisation"] == "official" and reference["first_update_epoch"] == 1
     assert all(c["rig_mode"] == "rig" for c in configs.values())
@@ -92,6 +104,20 @@ def test_ablation_rows(proof: Path) -> None:
     assert "where we differ from the official code" in text
     assert fumet_proof.seed_spread_sentence(data["rows"]) in text  # measured or, at this size, unmeasured
     assert "Note: trained apart" in fumet_proof.render_ablation({**data, "notes": ["trained apart"]})
+    with_skip = fumet_proof.render_ablation({**data, "skipped": {"cpu_bf16": "no bf16 here"}})
+    assert "Not run: `cpu_bf16`: no bf16 here." in with_skip
+    ratio = by["next_seed"]["abs_rel_median"] / by["next_seed"]["baseline"]["abs_rel_median"]
+    assert f"{ratio:.3f} ({by['next_seed']['baseline']['abs_rel_median']:.3f})" in text
+
+
+def test_skipped_ablations_follow_the_cpu(monkeypatch: pytest.MonkeyPatch) -> None:
+    from fumet import train
+
+    monkeypatch.setattr(train, "cpu_has_native_bf16", lambda: False)
+    assert list(fumet_proof.skipped_ablations("cpu")) == ["cpu_bf16"]
+    assert fumet_proof.skipped_ablations("cuda") == {}
+    monkeypatch.setattr(train, "cpu_has_native_bf16", lambda: True)
+    assert fumet_proof.skipped_ablations("cpu") == {}
 
 
 def test_full_budget_ablation_reuses_the_proof_run(proof: Path) -> None:
@@ -101,6 +127,8 @@ def test_full_budget_ablation_reuses_the_proof_run(proof: Path) -> None:
     rows = {r["variant"]: r for r in json.loads((proof / "fumet_ablation.json").read_text())["rows"]}
     assert list(rows) == ["proof", "next_seed"]
     assert rows["proof"]["run"] == "runs/fumet" and rows["next_seed"]["run"] == "ablation/next_seed"
+    assert rows["proof"]["baseline"]["run"] == "runs/baseline"  # the proof's own, not a copy
+    assert rows["next_seed"]["baseline"]["run"] == "ablation/next_seed_baseline"
     proof_json = json.loads((proof / "fumet_proof.json").read_text())
     assert rows["proof"]["h_star_rel_errors"] == [r["rel_error"] for r in proof_json["rigs"]]
 
@@ -136,3 +164,28 @@ def test_parallel_runs_stop_at_the_first_failure(tmp_path: Path) -> None:
     with pytest.raises(RuntimeError, match=r"fumet-train broken failed with exit code 3(.|\n)*no LSP"):
         fumet_proof.train_runs(jobs, runs, logs, epochs=1, parallel=True)
     assert time.perf_counter() - t0 < 30
+
+
+def test_evaluation_is_reused_only_for_the_same_checkpoint(
+    proof: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A report rebuilt from finished runs reuses their evaluations, never another checkpoint's."""
+    import shutil
+
+    from benchmarks import pipeline
+
+    data = json.loads((proof / "fumet_proof.json").read_text())
+    world, ckpt, out, logs = proof / data["world"]["path"], tmp_path / "last.pt", tmp_path / "eval", tmp_path
+    shutil.copy(proof / data["fumet"]["checkpoint"], ckpt)
+    first = pipeline.evaluate_depth(world, ckpt, out, logs)
+    assert first["raw"]["abs_rel"] == pytest.approx(data["fumet"]["abs_rel_raw"], rel=1e-9)
+    calls: list[list[str]] = []
+    real = pipeline.run_cli
+    monkeypatch.setattr(pipeline, "run_cli", lambda argv, log: (calls.append(argv), real(argv, log))[1])
+    assert pipeline.evaluate_depth(world, ckpt, out, logs) == first and calls == []
+    shutil.copy(proof / data["baseline"]["checkpoint"], ckpt)  # other weights under the same path
+    second = pipeline.evaluate_depth(world, ckpt, out, logs)
+    assert len(calls) == 1
+    assert second["raw"]["abs_rel"] == pytest.approx(data["baseline"]["abs_rel_raw"], rel=1e-9)
+    assert pipeline.evaluate_depth(world, ckpt, out, logs, part="val") != second  # other arguments
+    assert len(calls) == 2
