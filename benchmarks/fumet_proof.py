@@ -775,15 +775,19 @@ ABLATIONS: dict[str, tuple[str, list[str]]] = {
     "road_masked": ("road pixels auto-masked in every epoch (Monodepth2's rule)", ["--road-masking"]),
     "cpu_bf16": ("bf16 autocast of the forward pass on the CPU (ours)", ["--cpu-bf16"]),
     "top_silhouette": ("Silhouette Projector from the road plane (ours; diverged)", ["--silhouette", "top"]),
-    # Not a difference: the reference again with the next seed, the spread the other rows must beat.
+    # Not differences: the reference again with other seeds, the spread the other rows must beat.
     "next_seed": ("the reference with the next training seed (run-to-run spread)", ["--seed", "<seed + 1>"]),
+    "third_seed": ("the reference with the seed after that (run-to-run spread)", ["--seed", "<seed + 2>"]),
 }
+
+# The rows that repeat the reference with another seed: their offset from the spec's seed.
+SEED_ROWS = {"next_seed": 1, "third_seed": 2}
 
 
 def ablation_flags(name: str, spec: ProofSpec) -> list[str]:
-    """The ``fumet-train`` flags of one ablation row (``next_seed``: the spec's seed + 1)."""
-    if name == "next_seed":
-        return ["--seed", str(spec.train.seed + 1)]
+    """The ``fumet-train`` flags of one ablation row (a seed row: the spec's seed + its offset)."""
+    if name in SEED_ROWS:
+        return ["--seed", str(spec.train.seed + SEED_ROWS[name])]
     return list(ABLATIONS[name][1])
 
 
@@ -813,9 +817,9 @@ def run_ablations(args: argparse.Namespace, spec: ProofSpec, out: Path) -> dict[
     Needs the proof's worlds, pretrained network, LSP and FUMET run (for its LSP cache); with
     ``--ablation-steps`` every run (the reference included) is capped to that many steps an epoch.
     At the full budget the reference row is the proof's own FUMET run (the same arguments), not a
-    second copy of it. The reference and ``next_seed`` also get a plain Monodepth2 run of their own
-    seed and budget (at the full budget the reference's is the proof's baseline), so that FUMET's
-    geometry cost (its median-scaled AbsRel over the baseline's) is read per seed.
+    second copy of it. The reference and the seed rows (``SEED_ROWS``) also get a plain Monodepth2
+    run of their own seed and budget (at the full budget the reference's is the proof's baseline),
+    so that FUMET's geometry cost (its median-scaled AbsRel over the baseline's) is read per seed.
     """
     logs, world, pretrained = out / "logs", out / "world", out / "pretrain"
     spec = replace(spec, train=replace(spec.train, max_steps_per_epoch=args.ablation_steps))
@@ -829,7 +833,7 @@ def run_ablations(args: argparse.Namespace, spec: ProofSpec, out: Path) -> dict[
     truth = true_camera_heights(world, spec.train.rig_mode)
     t0 = time.perf_counter()
     run_dirs = {name: runs / name for name in ablations}
-    baseline_dirs = {name: runs / f"{name}_baseline" for name in ("proof", "next_seed") if name in ablations}
+    baseline_dirs = {name: runs / f"{name}_baseline" for name in ("proof", *SEED_ROWS) if name in ablations}
     full_budget = args.ablation_steps is None
     if full_budget and _finished(out / "runs" / "fumet", spec.train.epochs):
         run_dirs["proof"] = out / "runs" / "fumet"
@@ -848,7 +852,7 @@ def run_ablations(args: argparse.Namespace, spec: ProofSpec, out: Path) -> dict[
         }
         for name, run_dir in baseline_dirs.items():
             if run_dir.parent == runs:
-                seed = ablation_flags(name, spec) if name == "next_seed" else []
+                seed = ablation_flags(name, spec) if name in SEED_ROWS else []
                 argv = train_argv(world, run_dir, service.url, spec, pretrained, args.device, fumet=False)
                 jobs[run_dir.name] = [*argv, *seed]
         train_runs(jobs, runs, logs, spec.train.epochs, parallel=args.device == "cpu")
@@ -889,34 +893,65 @@ def run_ablations(args: argparse.Namespace, spec: ProofSpec, out: Path) -> dict[
     }
 
 
-def seed_spread(rows: list[dict[str, Any]]) -> dict[str, float] | None:
-    """How far the reference and its ``next_seed`` twin differ: the noise floor of one-seed rows.
+def _seed_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The reference and the rows that repeat it with another seed, in table order."""
+    return [r for r in rows if r["variant"] == "proof" or r["variant"] in SEED_ROWS]
 
-    Returns the largest per-rig difference of the H* errors (over the rigs that learned an H* in
-    both) and the difference of the median-scaled AbsRel; None without both rows or such a rig.
+
+def seed_spread(rows: list[dict[str, Any]]) -> dict[str, float] | None:
+    """How far the reference and its seed twins (``SEED_ROWS``) differ: the noise floor of one-seed rows.
+
+    Returns the largest per-rig range (max - min over the seeds) of the H* errors, over the rigs
+    that learned an H* in at least two of them, and the range of the median-scaled AbsRel; None
+    without the reference and a twin, or without such a rig.
     """
-    by = {r["variant"]: r for r in rows}
-    if "proof" not in by or "next_seed" not in by:
+    seeds = _seed_rows(rows)
+    if len(seeds) < 2 or seeds[0]["variant"] != "proof":
         return None
-    pairs = zip(by["proof"]["h_star_rel_errors"], by["next_seed"]["h_star_rel_errors"], strict=True)
-    diffs = [abs(x - y) for x, y in pairs if x is not None and y is not None]
-    if not diffs:
+    ranges = []
+    for errs in zip(*(r["h_star_rel_errors"] for r in seeds), strict=True):
+        learned = [e for e in errs if e is not None]
+        if len(learned) >= 2:
+            ranges.append(max(learned) - min(learned))
+    if not ranges:
         return None
-    return {
-        "h_star_max_abs_diff": max(diffs),
-        "abs_rel_median_abs_diff": abs(by["proof"]["abs_rel_median"] - by["next_seed"]["abs_rel_median"]),
-    }
+    abs_rel = [r["abs_rel_median"] for r in seeds]
+    return {"h_star_max_abs_diff": max(ranges), "abs_rel_median_abs_diff": max(abs_rel) - min(abs_rel)}
 
 
 def seed_spread_sentence(rows: list[dict[str, Any]]) -> str:
     spread = seed_spread(rows)
     if spread is None:
         return "One seed each: differences below the run-to-run spread (unmeasured here) are not evidence."
+    n = len(_seed_rows(rows))
     return (
-        "One seed each; the reference and the same settings with the next seed differ by up to "
+        f"One seed each; the reference's settings with {n} seeds differ by up to "
         f"{100 * spread['h_star_max_abs_diff']:.1f} points of H* error on a rig and by "
         f"{spread['abs_rel_median_abs_diff']:.3f} in median-scaled AbsRel: a row that differs from the "
         "reference by less than that is not evidence."
+    )
+
+
+def seed_summary_sentence(rows: list[dict[str, Any]], raw_over_median_target: float = 1.10) -> str:
+    """The reference's settings over its seeds, the figures a reader checks for "reliably": each
+    seed's largest |H* error|, raw / median AbsRel (and how many meet the target) and FUMET's cost
+    over its own baseline. Empty with fewer than two seeds."""
+    seeds = _seed_rows(rows)
+    if len(seeds) < 2:
+        return ""
+    ratios = [r["abs_rel_raw"] / r["abs_rel_median"] for r in seeds]
+    met = sum(x <= raw_over_median_target for x in ratios)
+    costs = [
+        f"{r['abs_rel_median'] / r['baseline']['abs_rel_median']:.3f}" if r.get("baseline") else "–"
+        for r in seeds
+    ]
+    names = ", ".join(f"`{r['variant']}`" for r in seeds)
+    worst = " / ".join(_abs_pct(r["h_star_max_abs_rel_error"]) for r in seeds)
+    return (
+        f"The reference's settings over {len(seeds)} seeds ({names}): largest |H* error| {worst}; "
+        f"raw / median AbsRel {' / '.join(f'{x:.3f}' for x in ratios)} (at most "
+        f"{raw_over_median_target:.2f} in {met} of {len(seeds)}); FUMET's cost over the same seed's "
+        f"baseline {' / '.join(costs)}."
     )
 
 
@@ -973,6 +1008,7 @@ def render_ablation(data: dict[str, Any]) -> str:
                 "Monodepth2 trained from the same initialisation, seed and budget (in brackets; the target "
                 "is at most 1.05).",
                 "",
+                *([seed_summary_sentence(data["rows"]), ""] if seed_summary_sentence(data["rows"]) else []),
                 *[line for note in skipped for line in (note, "")],
             ]
         )

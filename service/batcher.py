@@ -9,21 +9,27 @@ Runtime sessions may be run from several threads, and N single-threaded runs kee
 when decoding takes one of them for a while, where one N-threaded run waits for its slowest thread.
 The queue is bounded in crops: a request that does not fit is refused at once (``QueueFullError``),
 which the API answers 503.
-It is also bounded in time: once the service's speed is known (crops per second over the recent
-batches, from taking a batch to handing out its answers, so a busy event loop or a contended core
-counts), a request whose crops would wait longer than ``max_queue_delay_s`` behind the queue is
-refused the same way, so under overload the requests that are admitted are served within about that
-delay instead of queueing for the whole ``queue_size`` (512 crops at 50 crops/s: ten seconds).
+It is also bounded in time: once the service's speed is known (crops per second, see
+``crops_per_s``), a request whose crops would wait longer than ``max_queue_delay_s`` behind the queue
+is refused the same way, so under overload the requests that are admitted are served within about
+that delay instead of queueing for the whole ``queue_size`` (512 crops at 50 crops/s: ten seconds).
+While the queue stays non-empty the speed is the rate it drains at, timed between the batches'
+hand-outs: that counts the event loop's delay in taking the next batch, which under a flood of
+requests is a large part of a crop's wait. Timing each batch alone left it out: with the loop
+hogged in 20-ms slices that read 2.5x the real drain rate (a test), and under an 8-address flood
+requests admitted on a 1-s estimate waited past ``starvation_s``.
 
-Each request names its client (the service passes the client's address). A batch is filled
-round-robin over the clients with queued crops, each client's own requests in arrival order: a
-client's request waits for at most about one request of every other client, not for every request
-another client has queued. With ``client_load`` (the service passes each client's requests in
-flight), light clients (a load at most half the mean of the clients with crops queued) go before
-heavy ones: a client with a request or two in flight rides in the next batch while the clients that
-keep many in flight (a flood, from one address or several) take turns with what is left; a client
-whose oldest request has waited longer than ``starvation_s`` goes before them all, so a heavy client
-is still served under a steady stream of light ones. With one client it is plain FIFO.
+Each request names its client (the service passes the client's address). Batches are filled
+round-robin over the clients with queued crops (least recently served first), each client's own
+requests in arrival order: a client's request waits for at most about one request of every other
+client, not for every request another client has queued. With ``client_load`` (the service passes
+each client's requests in flight), light clients (a load at most half the mean of the clients with
+crops queued) go before heavy ones: a client with a request or two in flight rides in the next batch
+while the clients that keep many in flight (a flood, from one address or several) take turns with
+what is left; a heavy
+client whose oldest request has waited longer than ``starvation_s`` takes turns with the light ones
+(one request a round each), so it is still served under a steady stream of light clients, and a light
+client never waits behind more than one request of each. With one client it is plain FIFO.
 """
 
 from __future__ import annotations
@@ -41,6 +47,13 @@ import numpy as np
 from service.metrics import ServiceMetrics
 
 log = logging.getLogger("service.batcher")
+
+# Hand-outs over which the draining queue's speed is timed: enough to smooth the hand-outs' jitter
+# (a batch of 2 crops takes ~50 ms), few enough to follow a change of load within a second or two.
+_DRAIN_WINDOW = 16
+# Clients whose last batch is remembered before those with nothing queued are forgotten (a
+# forgotten client counts as never served: it goes first in its group, as a new client does).
+_SERVED_MEMORY = 4096
 
 
 SHUTTING_DOWN = "the service is shutting down"
@@ -74,8 +87,8 @@ class DynamicBatcher:
             this, estimated as queued crops / measured crops per second; None: no time bound. An
             empty queue always admits.
         metrics: where batch sizes, queue depth and inference time go (optional).
-        starvation_s: a client whose oldest queued request has waited longer than this is served
-            before the less loaded ones (None: twice ``max_queue_delay_s``, or 2 s without one).
+        starvation_s: a heavy client whose oldest queued request has waited longer than this takes
+            turns with the light ones (None: twice ``max_queue_delay_s``, or 2 s without one).
         client_load: a client's load (requests in flight, say); light clients are served before
             heavy ones (``_ranks``). None: every client alike (plain round-robin).
         workers: most batches running at once (``run`` is then called from that many threads
@@ -107,18 +120,25 @@ class DynamicBatcher:
         self.starvation_s = starvation_s or (2.0 * max_queue_delay_s if max_queue_delay_s else 2.0)
         self._client_load = client_load
         self._crops_per_s: float | None = None  # EWMA over batches, on the event loop
+        # Hand-outs (time, crops) since the queue last ran dry; the first is the stretch's start.
+        self._drained: collections.deque[tuple[float, int]] = collections.deque(maxlen=_DRAIN_WINDOW)
         self._run = run
         self.max_batch = max_batch
         self.max_wait_s = max_wait_s
         self.queue_size = queue_size
         self._metrics = metrics
         self._jobs: collections.deque[_Job] = collections.deque()
+        self._batches_taken = 0
+        self._last_served: dict[str, int] = {}  # client -> number of the last batch it rode in
         self._pending = 0
         self._wakeup = asyncio.Event()
         self._closing = False
         self._worker: asyncio.Task[None] | None = None
         self.workers = workers
         self._running: set[asyncio.Task[None]] = set()  # batches in their inference threads
+        # Batches taken whose answers are not handed out yet: unlike _running (left by a task's
+        # done-callback, later), exact at the moment a batch hands out.
+        self._unfinished = 0
         self._slot_free = asyncio.Event()  # set when a running batch ends
         self._executor = concurrent.futures.ThreadPoolExecutor(
             max_workers=workers, thread_name_prefix="lsp-infer"
@@ -131,19 +151,21 @@ class DynamicBatcher:
 
     @property
     def crops_per_s(self) -> float | None:
-        """The measured speed (moving average over batches, each from being taken off the queue to its
-        answers being handed out on the event loop, times the batches running beside it); None
-        before the first batch."""
+        """The measured speed, a moving average over batches (None before the first): while the queue
+        has stayed non-empty for more than ``workers`` hand-outs, the rate it drained at over the last
+        ``_DRAIN_WINDOW`` of them; otherwise one batch's crops over its time from being taken off
+        the queue to its answers being handed out, times the batches running beside it."""
         return self._crops_per_s
 
     def expected_wait_s(self, n: int, client: str | None = None) -> float | None:
         """Seconds ``n`` more crops would wait behind the queue (None while the speed is unknown).
 
-        With ``client``, in the service's order (``_fair_order``): the crops of clients served before
-        it count in full (an overdue client's, a less loaded client's), an equally loaded client's
-        count up to this client's own queued crops plus ``n`` (they take turns), a more loaded
-        client's not at all; so a client with little queued or in flight waits little behind a
-        client with much.
+        With ``client``, in the service's order (``_fair_order``), the client ranked by its load alone
+        (its new crops are not overdue): the crops of clients served before it count in full (a light
+        or overdue client's, for a heavy one), a client's of the same rank (``_ranks``)
+        count up to this client's own queued crops plus ``n`` (they take turns), a heavy client's
+        not at all for a light one; so a client with little queued or in flight waits little behind
+        a client with much.
         """
         rate = self._crops_per_s
         if rate is None or rate <= 0:
@@ -151,9 +173,12 @@ class DynamicBatcher:
         if client is None:
             return (self._pending + n) / rate
         per_client = self._queues()
-        own_jobs = per_client.get(client, [])
-        own = sum(job.n for job in own_jobs) + n
-        ranks = self._ranks({**per_client, client: own_jobs})
+        own = sum(job.n for job in per_client.get(client, [])) + n
+        # The client ranked as if not overdue: being overdue moves up its oldest job, not the new
+        # one, which takes its turn with the clients of its load. Else an overdue flooder's
+        # estimate would leave out the other flooders and admit it past the bound (its queue grows,
+        # its jobs stay overdue: under an 8-address flood the queue held twice the bound).
+        ranks = self._ranks({**per_client, client: []})
         mine = ranks.pop(client)
         ahead = 0
         for other, rank in ranks.items():
@@ -254,31 +279,35 @@ class DynamicBatcher:
             per_client.setdefault(job.client, []).append(job)
         return per_client
 
-    def _ranks(self, queues: dict[str, list[_Job]]) -> dict[str, tuple[bool, bool]]:
-        """Each client's place in a round, lower first: (not overdue, heavy). Overdue: its oldest
-        job has waited longer than ``starvation_s``. Heavy: its load is more than half the mean load
-        of the clients with jobs queued; half the mean, not the mean, so that clients flooding alike
-        stay in one class as their loads go up and down, taking turns instead of overtaking each
-        other."""
+    def _ranks(self, queues: dict[str, list[_Job]]) -> dict[str, bool]:
+        """Each client's place in a round, lower first: heavy and not overdue. Heavy: its load is
+        more than half the mean load of the clients with jobs queued; half the mean, not the mean, so
+        that clients flooding alike stay in one class as their loads go up and down, taking turns
+        instead of overtaking each other. Overdue: its oldest job has waited longer than
+        ``starvation_s``; it then takes turns with the light clients rather than going before them,
+        so that a flood whose requests wait long cannot push a light client's request back."""
         overdue_since = time.perf_counter() - self.starvation_s
         loads = {client: self._load(client) for client in queues}
         mean = sum(loads.values()) / max(1, len(loads))
         return {
-            client: (not (jobs and jobs[0].enqueued <= overdue_since), 2 * loads[client] > mean)
+            client: 2 * loads[client] > mean and not (jobs and jobs[0].enqueued <= overdue_since)
             for client, jobs in queues.items()
         }
 
     def _fair_order(self) -> list[_Job]:
         """The queued jobs in serving order: round-robin over clients, each client's jobs in arrival
-        order. Within a round: first the clients with a job older than ``starvation_s``, then the
-        light clients, then the heavy ones (``_ranks``), each group in the order of its clients'
-        oldest jobs. Recomputed for every batch, so a light client is served before a heavy one
-        until its queue is empty (or the other's oldest job is overdue)."""
+        order. Within a round: first the light clients and the overdue heavy ones, then the other
+        heavy ones (``_ranks``), each group least recently served first (ties: oldest job first), so
+        that clients of one group take turns across batches too, not only within one. Recomputed for
+        every batch, so a light client is served before a heavy one until its queue is empty (or,
+        once the other's oldest job is overdue, they take turns)."""
         per_client = self._queues()
         if len(per_client) <= 1:  # one client (plain FIFO), or none (its jobs were cancelled)
             return list(self._jobs)
         ranks = self._ranks(per_client)
-        queues = sorted(per_client.items(), key=lambda kv: ranks[kv[0]])  # stable: oldest-job order
+        served = self._last_served
+        # Stable sort: ties keep the oldest-job order of _queues. Never served: 0, first.
+        queues = sorted(per_client.items(), key=lambda kv: (ranks[kv[0]], served.get(kv[0], 0)))
         return [q[i] for i in range(max(len(q) for _, q in queues)) for _, q in queues if i < len(q)]
 
     def _next_batch(self) -> list[_Job]:
@@ -303,6 +332,12 @@ class DynamicBatcher:
     def _take(self) -> list[_Job]:
         """Remove and return the next batch's jobs (at least one)."""
         taken = self._next_batch()
+        self._batches_taken += 1
+        if len(self._last_served) >= _SERVED_MEMORY:  # forget the clients with nothing queued
+            queued = {job.client for job in self._jobs}
+            self._last_served = {c: b for c, b in self._last_served.items() if c in queued}
+        for job in taken:
+            self._last_served[job.client] = self._batches_taken
         chosen = {id(job) for job in taken}
         self._jobs = collections.deque(job for job in self._jobs if id(job) not in chosen)
         self._set_pending(self._pending - sum(job.n for job in taken))
@@ -341,7 +376,10 @@ class DynamicBatcher:
                 continue
             # The batches already running share the cores with this one (see _measure).
             beside = len(self._running)
-            task = asyncio.get_running_loop().create_task(self._run_batch(jobs, beside), name="lsp-batch")
+            self._unfinished += 1
+            task = asyncio.get_running_loop().create_task(
+                self._run_batch(jobs, beside, self._batches_taken), name="lsp-batch"
+            )
             self._running.add(task)
             task.add_done_callback(self._batch_done)
 
@@ -349,19 +387,22 @@ class DynamicBatcher:
         self._running.discard(task)
         self._slot_free.set()
 
-    async def _run_batch(self, jobs: list[_Job], beside: int) -> None:
-        """One batch in an inference thread; each job gets its rows (or the model's exception)."""
+    async def _run_batch(self, jobs: list[_Job], beside: int, number: int) -> None:
+        """One batch in an inference thread; each job gets its rows (or the model's exception).
+        ``beside``: batches running when it was taken; ``number``: its place in ``_batches_taken``."""
         taken_at = time.perf_counter()
         batch = jobs[0].batch if len(jobs) == 1 else np.concatenate([j.batch for j in jobs], axis=0)
         try:
             out = await asyncio.get_running_loop().run_in_executor(self._executor, self._infer, batch)
         except asyncio.CancelledError:  # the drain timed out (stop): nobody waits for the answers
+            self._unfinished -= 1
             for job in jobs:
                 if not job.future.done():
                     job.future.set_exception(QueueFullError("the service stopped"))
             raise
         except Exception as exc:  # a model fault: every waiting request gets it (answered 500)
             log.exception("inference failed on a batch of %d crops", batch.shape[0])
+            self._unfinished -= 1
             for job in jobs:
                 if not job.future.done():
                     job.future.set_exception(exc)
@@ -371,19 +412,47 @@ class DynamicBatcher:
             if not job.future.done():
                 job.future.set_result(out[start : start + job.n])
             start += job.n
-        # Beside it: the batches running when it started or still running now (itself excluded).
-        beside = max(beside, len(self._running) - 1)
-        self._measure(batch.shape[0] * (1 + beside), time.perf_counter() - taken_at)
+        self._unfinished -= 1
+        # Beside it: the batches running when it was taken, or taken since (they may be done).
+        beside = min(self.workers - 1, max(beside, self._batches_taken - number))
+        now = time.perf_counter()
+        # Work left at this hand-out: crops queued, or other batches still running.
+        left = self._pending > 0 or self._unfinished > 0
+        rate = self._drain_rate(now, int(batch.shape[0]), busy=left)
+        if rate is None and now > taken_at:
+            rate = batch.shape[0] * (1 + beside) / (now - taken_at)
+        if rate is not None:
+            self._measure(rate)
 
-    def _measure(self, crops: int, seconds: float) -> None:
-        """Fold one batch into the speed estimate. Timed on the event loop, not in the inference
-        thread: the wait for the loop to resume after the network (long when the loop is busy with
-        a flood of requests) is part of every queued crop's wait. ``crops`` counts the batches that
-        ran beside it as if of the same size: the rate the queue drains at, not one batch's."""
-        if seconds > 0:
-            rate = crops / seconds
+    def _drain_rate(self, now: float, crops: int, busy: bool) -> float | None:
+        """Note a hand-out of ``crops`` at ``now``; the rate the queue drained at over the recent
+        hand-outs while it stayed non-empty, or None while there are too few of them. ``busy``: work
+        was left (queued, or running beside) at this hand-out, so the next one follows without the
+        service waiting for requests. Timed on the event loop, not in the inference thread: the
+        wait for the loop to take the next batch and to resume after the network (long when it is
+        busy with a flood of requests) is part of every queued crop's wait. With several workers a
+        stretch's first hand-outs include batches taken before it began, hence more than
+        ``workers`` of them before the rate counts."""
+        if self._drained:
+            self._drained.append((now, crops))
+        elif busy:
+            self._drained.append((now, 0))  # the stretch starts: nothing drained yet
+        rate = None
+        if len(self._drained) > self.workers + 1:
+            start = self._drained[0][0]
+            drained = sum(n for _, n in list(self._drained)[1:])
+            rate = drained / (now - start) if now > start else None
+        if not busy:
+            self._drained.clear()  # the queue ran dry: the next stretch starts afresh
+        return rate
+
+    def _measure(self, rate: float) -> None:
+        """Fold one batch's rate (crops per second) into the speed estimate."""
+        if rate > 0:
             prev = self._crops_per_s
             self._crops_per_s = rate if prev is None else 0.7 * prev + 0.3 * rate
+            if self._metrics is not None:
+                self._metrics.crops_per_s.set(self._crops_per_s)
 
     def _infer(self, batch: np.ndarray) -> np.ndarray:
         t0 = time.perf_counter()

@@ -52,6 +52,11 @@ class ServiceMetrics:
             registry=r,
         )
         self.queue_depth = Gauge("lsp_queue_depth", "crops waiting for the network", registry=r)
+        self.crops_per_s = Gauge(
+            "lsp_batcher_crops_per_second",
+            "the batcher's measured speed, which --max-queue-delay-s divides by (0: not yet known)",
+            registry=r,
+        )
         self.items = Counter("lsp_predicted_items", "crops answered with dimensions", registry=r)
         self.refused_items = Counter("lsp_refused_items", "crops refused, by reason", ["reason"], registry=r)
         self.queue_full = Counter(

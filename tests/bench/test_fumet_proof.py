@@ -81,12 +81,13 @@ def test_ablation_rows(proof: Path) -> None:
     assert flags["proof"] == "(none)" and flags["official_road"] == "--road-masking-epochs 0"
     runs = proof / "ablation"
     configs = {n: json.loads((runs / n / "config.json").read_text()) for n in ran}
-    # The reference and next_seed each get plain Monodepth2 of their own seed and budget.
+    # The reference and the seed rows each get plain Monodepth2 of their own seed and budget.
     by = {r["variant"]: r for r in data["rows"]}
     assert by["proof"]["baseline"]["run"] == "ablation/proof_baseline"
     assert by["next_seed"]["baseline"]["run"] == "ablation/next_seed_baseline"
-    assert all(r["baseline"] is None for n, r in by.items() if n not in ("proof", "next_seed"))
-    for name, seed in (("proof_baseline", 0), ("next_seed_baseline", 1)):
+    assert by["third_seed"]["baseline"]["run"] == "ablation/third_seed_baseline"
+    assert all(r["baseline"] is None for n, r in by.items() if n not in ("proof", "next_seed", "third_seed"))
+    for name, seed in (("proof_baseline", 0), ("next_seed_baseline", 1), ("third_seed_baseline", 2)):
         cfg = json.loads((runs / name / "config.json").read_text())
         assert cfg["seed"] == seed and cfg["alpha"] == 0 and cfg["beta"] == 0
         assert cfg["max_steps_per_epoch"] == 1
@@ -99,10 +100,13 @@ def test_ablation_rows(proof: Path) -> None:
     assert configs["official_road"]["road_masking_epochs"] == 0
     assert configs["road_masked"]["road_masking"] is True
     assert flags["next_seed"] == "--seed 1" and configs["next_seed"]["seed"] == 1
+    assert flags["third_seed"] == "--seed 2" and configs["third_seed"]["seed"] == 2
     assert reference["seed"] == 0
     text = (proof / "fumet_ablation.md").read_text()
     assert "where we differ from the official code" in text
     assert fumet_proof.seed_spread_sentence(data["rows"]) in text  # measured or, at this size, unmeasured
+    assert fumet_proof.seed_summary_sentence(data["rows"]) in text
+    assert "over 3 seeds (`proof`, `next_seed`, `third_seed`)" in text
     assert "Note: trained apart" in fumet_proof.render_ablation({**data, "notes": ["trained apart"]})
     with_skip = fumet_proof.render_ablation({**data, "skipped": {"cpu_bf16": "no bf16 here"}})
     assert "Not run: `cpu_bf16`: no bf16 here." in with_skip
@@ -147,6 +151,31 @@ def test_seed_spread_closed_form() -> None:
     assert fumet_proof.seed_spread([row("proof", [None, 0.02], 0.1), rows[2]])["h_star_max_abs_diff"] == 0.02
     assert fumet_proof.seed_spread([row("proof", [None, None], 0.1), rows[2]]) is None
     assert "unmeasured" in fumet_proof.seed_spread_sentence(rows[:2])
+    # Three seeds: the range per rig, over the seeds that learned it.
+    three = [*rows, row("third_seed", [0.04, None], 0.118)]
+    spread = fumet_proof.seed_spread(three)
+    assert spread == pytest.approx({"h_star_max_abs_diff": 0.05, "abs_rel_median_abs_diff": 0.007})
+    assert "with 3 seeds differ by up to 5.0 points" in fumet_proof.seed_spread_sentence(three)
+
+
+def test_seed_summary_counts_the_seeds_meeting_the_raw_over_median_target() -> None:
+    def row(name: str, raw: float, worst: float, baseline: float | None) -> dict:
+        return {
+            "variant": name,
+            "abs_rel_raw": raw,
+            "abs_rel_median": 0.1,
+            "h_star_max_abs_rel_error": worst,
+            "baseline": {"abs_rel_median": baseline} if baseline else None,
+        }
+
+    rows = [row("proof", 0.116, 0.045, 0.1), row("all_cars", 0.3, 0.1, None)]
+    rows.append(row("next_seed", 0.1007, 0.012, 0.08))
+    text = fumet_proof.seed_summary_sentence(rows)
+    assert "over 2 seeds (`proof`, `next_seed`)" in text
+    assert "largest |H* error| 4.5 % / 1.2 %" in text
+    assert "raw / median AbsRel 1.160 / 1.007 (at most 1.10 in 1 of 2)" in text
+    assert "baseline 1.000 / 1.250." in text
+    assert fumet_proof.seed_summary_sentence(rows[:2]) == ""  # one seed: nothing to summarise
 
 
 def test_parallel_runs_stop_at_the_first_failure(tmp_path: Path) -> None:

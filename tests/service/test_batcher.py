@@ -156,9 +156,59 @@ def test_the_less_loaded_client_goes_first() -> None:
     assert _served_after_a_blocked_batch(starvation_s=10.0) == [[100], [0], [1], [2]]
 
 
-def test_a_client_waiting_longer_than_starvation_s_goes_before_lighter_ones() -> None:
-    # greedy's crops have waited 0.15 s > 0.1 s: all served before polite's (less loaded, not overdue).
-    assert _served_after_a_blocked_batch(starvation_s=0.1) == [[0], [1], [2], [100]]
+def test_a_heavy_client_waiting_longer_than_starvation_s_takes_turns_with_lighter_ones() -> None:
+    # greedy's crops have waited 0.15 s > 0.1 s: it is served (its oldest first), then the polite
+    # client, then greedy again; not all of greedy's before polite's, nor all after.
+    assert _served_after_a_blocked_batch(starvation_s=0.1) == [[0], [100], [1], [2]]
+
+
+def test_clients_take_turns_across_batches_least_recently_served_first() -> None:
+    """Two clients alike, each three one-crop requests, "a"'s all queued first: one batch each in
+    turn, not "a"'s three first because they are older."""
+    calls: list[list[float]] = []
+
+    async def main() -> None:
+        b = DynamicBatcher(_recording_network(calls), max_batch=1, max_wait_s=0.0, queue_size=64)
+        b.start()
+        jobs = [b.submit(_crops(1, i), "a") for i in range(3)]
+        jobs += [b.submit(_crops(1, 10 + i), "b") for i in range(3)]
+        await asyncio.gather(*jobs)
+        await b.stop()
+
+    asyncio.run(main())
+    assert calls == [[0], [10], [1], [11], [2], [12]]
+
+
+def test_the_speed_under_a_busy_event_loop_is_the_rate_the_queue_drains_at() -> None:
+    """A task hogging the event loop (20 ms slices, as a flood's request parsing does) delays every
+    step between two batches; the estimate must be the queue's real drain rate, which timing each
+    batch alone overstates (it leaves out the wait for the loop to take the next batch)."""
+    calls: list[int] = []
+
+    async def main() -> tuple[float | None, float]:
+        b = DynamicBatcher(_slow_network(0.01, calls), max_batch=1, max_wait_s=0.0, queue_size=512)
+        b.start()
+        stop = False
+
+        async def hog() -> None:
+            while not stop:
+                time.sleep(0.02)
+                await asyncio.sleep(0)
+
+        hogging = asyncio.ensure_future(hog())
+        await asyncio.sleep(0)
+        t0 = time.perf_counter()
+        await asyncio.gather(*(b.submit(_crops(1, i)) for i in range(40)))
+        drained_per_s = 40 / (time.perf_counter() - t0)
+        rate = b.crops_per_s
+        stop = True
+        await hogging
+        await b.stop()
+        return rate, drained_per_s
+
+    rate, drained_per_s = asyncio.run(main())
+    assert rate is not None
+    assert 0.75 * drained_per_s < rate < 1.3 * drained_per_s, (rate, drained_per_s)
 
 
 @pytest.mark.parametrize(
@@ -284,6 +334,52 @@ def test_the_delay_bound_counts_only_the_crops_served_before_a_less_loaded_clien
     assert polite is not None and flood is not None
     assert polite < 0.03  # its own crop only (round-robin would count min(6, 1) more)
     assert 0.12 < flood < 0.16 and refusal is not None  # 7 crops: beyond the 0.13 s bound
+
+
+def test_being_overdue_does_not_shorten_a_clients_own_estimated_wait() -> None:
+    """A heavy client whose oldest job is overdue has that job served early, but a new request of
+    its own would wait its turn with the other heavy clients: the estimate counts them, so being
+    overdue cannot let its queue grow past the delay bound (under a flood it did: the queue reached
+    twice the bound)."""
+    import threading
+
+    hold = threading.Event()
+    load = {"a": 16, "b": 16}
+
+    def network(batch: np.ndarray) -> np.ndarray:
+        hold.wait(10)
+        return batch.reshape(batch.shape[0], -1)[:, :3].copy()
+
+    async def main() -> float | None:
+        batcher = DynamicBatcher(
+            network,
+            max_batch=4,
+            max_wait_s=0.0,
+            queue_size=512,
+            max_queue_delay_s=10.0,
+            starvation_s=0.1,
+            client_load=load.get,
+        )
+        batcher.start()
+        hold.set()
+        await batcher.submit(_crops(4, 0), "a")  # the speed is known
+        batcher._crops_per_s = 50.0  # pinned: the arithmetic, not the timer
+        hold.clear()
+        running = asyncio.ensure_future(batcher.submit(_crops(4, 0), "b"))  # holds the worker
+        await asyncio.sleep(0.05)
+        queued = [asyncio.ensure_future(batcher.submit(_crops(1, i), "a")) for i in range(3)]
+        await asyncio.sleep(0.15)  # a's jobs are now overdue (0.1 s)
+        queued += [asyncio.ensure_future(batcher.submit(_crops(1, i), "b")) for i in range(6)]
+        await asyncio.sleep(0.01)
+        wait = batcher.expected_wait_s(1, "a")
+        hold.set()
+        await asyncio.gather(running, *queued)
+        await batcher.stop()
+        return wait
+
+    wait = asyncio.run(main())
+    # a's 3 + 1 crops and b's turns, min(6, 4): 8 crops at 50 crops/s (b left out: 0.08 s).
+    assert wait is not None and 0.15 < wait < 0.17
 
 
 def test_a_request_cancelled_while_its_batch_fills_leaves_the_batcher_working() -> None:

@@ -280,6 +280,7 @@ def test_metrics_move_with_traffic(server) -> None:
     assert _sample(after, "lsp_inference_seconds_count") > _sample(before, "lsp_inference_seconds_count")
     assert _sample(after, "lsp_http_request_duration_seconds_count", **ok_200) >= 3
     assert "lsp_queue_depth" in after
+    assert _sample(after, "lsp_batcher_crops_per_second") > 0  # the speed the delay bound divides by
 
 
 def test_full_queue_answers_503_with_retry_after(serve, prior) -> None:
