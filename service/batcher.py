@@ -24,12 +24,13 @@ round-robin over the clients with queued crops (least recently served first), ea
 requests in arrival order: a client's request waits for at most about one request of every other
 client, not for every request another client has queued. With ``client_load`` (the service passes
 each client's requests in flight), light clients (a load at most half the mean of the clients with
-crops queued) go before heavy ones: a client with a request or two in flight rides in the next batch
-while the clients that keep many in flight (a flood, from one address or several) take turns with
-what is left; a heavy
-client whose oldest request has waited longer than ``starvation_s`` takes turns with the light ones
-(one request a round each), so it is still served under a steady stream of light clients, and a light
-client never waits behind more than one request of each. With one client it is plain FIFO.
+crops queued) go before heavy ones: a client with a request or two in flight rides in the next batch,
+and that batch takes no heavy client's crops (its answer waits for the whole batch), while the
+clients that keep many in flight (a flood, from one address or several) take turns with the batches
+left; a heavy client whose oldest request has waited longer than ``starvation_s`` takes turns with
+the light ones (one request a round each), so it is still served under a steady stream of light
+clients, and a light client never waits behind more than one request of each. With one client it
+is plain FIFO.
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import concurrent.futures
+import contextlib
 import logging
 import time
 from collections.abc import Callable
@@ -135,11 +137,12 @@ class DynamicBatcher:
         self._closing = False
         self._worker: asyncio.Task[None] | None = None
         self.workers = workers
-        self._running: set[asyncio.Task[None]] = set()  # batches in their inference threads
-        # Batches taken whose answers are not handed out yet: unlike _running (left by a task's
-        # done-callback, later), exact at the moment a batch hands out.
-        self._unfinished = 0
+        # Batches taken whose answers are not handed out yet (batch number -> its jobs).
+        self._running: dict[int, list[_Job]] = {}
         self._slot_free = asyncio.Event()  # set when a running batch ends
+        self._all_done = asyncio.Event()  # set while no batch runs
+        self._all_done.set()
+        self._event_loop: asyncio.AbstractEventLoop | None = None
         self._executor = concurrent.futures.ThreadPoolExecutor(
             max_workers=workers, thread_name_prefix="lsp-infer"
         )
@@ -198,7 +201,8 @@ class DynamicBatcher:
 
     def start(self) -> None:
         if self._worker is None:
-            self._worker = asyncio.get_running_loop().create_task(self._loop(), name="lsp-batcher")
+            self._event_loop = asyncio.get_running_loop()
+            self._worker = self._event_loop.create_task(self._loop(), name="lsp-batcher")
 
     def refusal(self, n: int, client: str = "") -> str | None:
         """Why ``n`` more crops of ``client`` would be refused now (None: they would be queued).
@@ -256,11 +260,12 @@ class DynamicBatcher:
                     self._pending,
                 )
                 self._worker.cancel()
-                for task in self._running:
-                    task.cancel()
-                for job in self._jobs:
+                # The running batches' answers come for nobody (_finished finds them gone).
+                for job in [*(j for jobs in self._running.values() for j in jobs), *self._jobs]:
                     if not job.future.done():
                         job.future.set_exception(QueueFullError("the service stopped"))
+                self._running.clear()
+                self._all_done.set()
                 self._jobs.clear()
                 # The batch running now finishes in its thread, for nobody: do not wait for it.
                 self._executor.shutdown(wait=False, cancel_futures=True)
@@ -294,31 +299,41 @@ class DynamicBatcher:
             for client, jobs in queues.items()
         }
 
-    def _fair_order(self) -> list[_Job]:
-        """The queued jobs in serving order: round-robin over clients, each client's jobs in arrival
-        order. Within a round: first the light clients and the overdue heavy ones, then the other
-        heavy ones (``_ranks``), each group least recently served first (ties: oldest job first), so
-        that clients of one group take turns across batches too, not only within one. Recomputed for
-        every batch, so a light client is served before a heavy one until its queue is empty (or,
-        once the other's oldest job is overdue, they take turns)."""
+    def _fair_order(self) -> tuple[list[_Job], set[str]]:
+        """The queued jobs in serving order, and the clients ranked heavy (``_ranks``) among them.
+
+        Round-robin over clients, each client's jobs in arrival order. Within a round: first the light
+        clients and the overdue heavy ones, then the other heavy ones, each group least recently
+        served first (ties: oldest job first), so that clients of one group take turns across batches
+        too, not only within one. Recomputed for every batch, so a light client is served before a
+        heavy one until its queue is empty (or, once the other's oldest job is overdue, they take
+        turns)."""
         per_client = self._queues()
         if len(per_client) <= 1:  # one client (plain FIFO), or none (its jobs were cancelled)
-            return list(self._jobs)
+            return list(self._jobs), set()
         ranks = self._ranks(per_client)
         served = self._last_served
         # Stable sort: ties keep the oldest-job order of _queues. Never served: 0, first.
         queues = sorted(per_client.items(), key=lambda kv: (ranks[kv[0]], served.get(kv[0], 0)))
-        return [q[i] for i in range(max(len(q) for _, q in queues)) for _, q in queues if i < len(q)]
+        order = [q[i] for i in range(max(len(q) for _, q in queues)) for _, q in queues if i < len(q)]
+        return order, {client for client, heavy in ranks.items() if heavy}
 
     def _next_batch(self) -> list[_Job]:
         """Jobs, in serving order, that the next batch would hold: while they fit in ``max_batch``
         (at least one; a job that does not fit waits for the next batch, and so does every later one
-        of its client, to keep each client's answers in order)."""
+        of its client, to keep each client's answers in order).
+
+        A batch that starts with a light (or overdue) client's job takes no heavy client's job: the
+        light request's answer waits for its whole batch, and a flood's crop beside it would make
+        that batch as long as the flood's own (twice as long at ``max_batch`` 2), while the flood's
+        crop gains nothing it would not get in the next batch."""
+        order, heavy = self._fair_order()
         taken: list[_Job] = []
         total = 0
         blocked: set[str] = set()
-        for job in self._fair_order():
-            if job.client in blocked:
+        light_batch = bool(heavy) and bool(order) and order[0].client not in heavy
+        for job in order:
+            if job.client in blocked or (light_batch and job.client in heavy):
                 continue
             if taken and total + job.n > self.max_batch:
                 blocked.add(job.client)
@@ -347,12 +362,22 @@ class DynamicBatcher:
         """Crops that the next batch would hold if it ran now."""
         return sum(job.n for job in self._next_batch())
 
+    def _ready(self) -> bool:
+        """A batch may be taken now: jobs are queued, a worker is free, and the batch is full, its
+        oldest job has waited ``max_wait_s``, or the batcher is draining."""
+        if not self._jobs or len(self._running) >= self.workers:
+            return False
+        if self._closing or time.perf_counter() >= self._jobs[0].enqueued + self.max_wait_s:
+            return True
+        return self._queued_fill() >= self.max_batch
+
     async def _loop(self) -> None:
+        """Start batches when none finishing can: the first after an idle spell, once it has
+        filled or waited ``max_wait_s``, and a worker freed when no batch was ready."""
         while True:
             if not self._jobs:
                 if self._closing:
-                    if self._running:  # drain: the batches still running hand out their answers
-                        await asyncio.wait(set(self._running))
+                    await self._all_done.wait()  # drain: the running batches hand out their answers
                     return
                 self._wakeup.clear()
                 await self._wakeup.wait()
@@ -371,58 +396,83 @@ class DynamicBatcher:
                     await asyncio.wait_for(self._wakeup.wait(), remaining)
                 except asyncio.TimeoutError:
                     break
-            jobs = self._take()
-            if not jobs:
-                continue
-            # The batches already running share the cores with this one (see _measure).
-            beside = len(self._running)
-            self._unfinished += 1
-            task = asyncio.get_running_loop().create_task(
-                self._run_batch(jobs, beside, self._batches_taken), name="lsp-batch"
-            )
-            self._running.add(task)
-            task.add_done_callback(self._batch_done)
+            if len(self._running) < self.workers:  # a finishing batch may have started one meanwhile
+                self._dispatch()
 
-    def _batch_done(self, task: asyncio.Task[None]) -> None:
-        self._running.discard(task)
-        self._slot_free.set()
+    def _dispatch(self) -> None:
+        """Take the next batch and start it in an inference thread (event loop only).
 
-    async def _run_batch(self, jobs: list[_Job], beside: int, number: int) -> None:
-        """One batch in an inference thread; each job gets its rows (or the model's exception).
-        ``beside``: batches running when it was taken; ``number``: its place in ``_batches_taken``."""
-        taken_at = time.perf_counter()
+        Its end is handed back to the loop by one callback (``_finished``), which also starts the
+        batch after it: a chain of task wake-ups (the awaiting task, its done-callback, the
+        worker's event, a new task) cost one turn of a flooded event loop each, and the network
+        idled through them (29 % of the time in a profile of an 8-address flood)."""
+        jobs = self._take()
+        if not jobs:
+            return
+        number = self._batches_taken
+        beside = len(self._running)  # the batches already running share the cores (see _measure)
+        self._running[number] = jobs
+        self._all_done.clear()
         batch = jobs[0].batch if len(jobs) == 1 else np.concatenate([j.batch for j in jobs], axis=0)
+        loop = self._event_loop
+        assert loop is not None
+        taken_at = time.perf_counter()
+
+        def done(f: concurrent.futures.Future[np.ndarray]) -> None:  # in the inference thread
+            with contextlib.suppress(RuntimeError):  # the loop is closed: stop() gave up on it
+                loop.call_soon_threadsafe(self._finished, f, number, beside, taken_at)
+
         try:
-            out = await asyncio.get_running_loop().run_in_executor(self._executor, self._infer, batch)
-        except asyncio.CancelledError:  # the drain timed out (stop): nobody waits for the answers
-            self._unfinished -= 1
+            future = self._executor.submit(self._infer, batch)
+        except RuntimeError:  # the executor is shut down (stop() timed out): nobody waits
+            self._running.pop(number, None)
             for job in jobs:
                 if not job.future.done():
                     job.future.set_exception(QueueFullError("the service stopped"))
-            raise
-        except Exception as exc:  # a model fault: every waiting request gets it (answered 500)
-            log.exception("inference failed on a batch of %d crops", batch.shape[0])
-            self._unfinished -= 1
+            if not self._running:
+                self._all_done.set()
+            return
+        future.add_done_callback(done)
+
+    def _finished(
+        self, future: concurrent.futures.Future[np.ndarray], number: int, beside: int, taken_at: float
+    ) -> None:
+        """On the event loop: hand a batch's rows (or the model's exception) to its jobs, fold its
+        speed into the estimate and start the next batch if one is ready."""
+        jobs = self._running.pop(number, None)
+        if jobs is None:  # stop() timed out and failed its jobs already
+            return
+        exc = QueueFullError("the service stopped") if future.cancelled() else future.exception()
+        if exc is not None:  # a model fault: every waiting request gets it (answered 500)
+            if not isinstance(exc, QueueFullError):
+                crops = sum(job.n for job in jobs)
+                log.error("inference failed on a batch of %d crops", crops, exc_info=exc)
             for job in jobs:
                 if not job.future.done():
                     job.future.set_exception(exc)
-            return
-        start = 0
-        for job in jobs:
-            if not job.future.done():
-                job.future.set_result(out[start : start + job.n])
-            start += job.n
-        self._unfinished -= 1
-        # Beside it: the batches running when it was taken, or taken since (they may be done).
-        beside = min(self.workers - 1, max(beside, self._batches_taken - number))
-        now = time.perf_counter()
-        # Work left at this hand-out: crops queued, or other batches still running.
-        left = self._pending > 0 or self._unfinished > 0
-        rate = self._drain_rate(now, int(batch.shape[0]), busy=left)
-        if rate is None and now > taken_at:
-            rate = batch.shape[0] * (1 + beside) / (now - taken_at)
-        if rate is not None:
-            self._measure(rate)
+        else:
+            out = future.result()
+            start = 0
+            for job in jobs:
+                if not job.future.done():
+                    job.future.set_result(out[start : start + job.n])
+                start += job.n
+            crops = start
+            # Beside it: the batches running when it was taken, or taken since (they may be done).
+            beside = min(self.workers - 1, max(beside, self._batches_taken - number))
+            now = time.perf_counter()
+            # Work left at this hand-out: crops queued, or other batches still running.
+            left = self._pending > 0 or bool(self._running)
+            rate = self._drain_rate(now, crops, busy=left)
+            if rate is None and now > taken_at:
+                rate = crops * (1 + beside) / (now - taken_at)
+            if rate is not None:
+                self._measure(rate)
+        if not self._running:
+            self._all_done.set()
+        self._slot_free.set()
+        while self._ready():
+            self._dispatch()
 
     def _drain_rate(self, now: float, crops: int, busy: bool) -> float | None:
         """Note a hand-out of ``crops`` at ``now``; the rate the queue drained at over the recent

@@ -119,9 +119,12 @@ def test_clients_share_batches_round_robin_and_each_keeps_its_order() -> None:
     assert [float(o[0, 0]) for o in outs] == [*range(12), 100]  # every answer is its own crops'
 
 
-def _served_after_a_blocked_batch(starvation_s: float) -> list[list[float]]:
-    """Client "greedy" (3 requests in flight) queues three crops behind a running batch, 0.15 s later
-    "polite" (1 in flight) queues one; the batches that follow, one crop each."""
+def _served_after_a_blocked_batch(
+    starvation_s: float, max_batch: int = 1, greedy_crops: int = 3, greedy_load: int = 3
+) -> list[list[float]]:
+    """Client "greedy" (``greedy_load`` requests in flight) queues ``greedy_crops`` one-crop requests
+    (0, 1, ...) behind a running batch, 0.15 s later "polite" (1 in flight) queues one (100); the
+    batches that follow."""
     import threading
 
     calls: list[list[float]] = []
@@ -133,14 +136,19 @@ def _served_after_a_blocked_batch(starvation_s: float) -> list[list[float]]:
         return batch.reshape(batch.shape[0], -1)[:, :3].copy()
 
     async def main() -> None:
-        load = {"greedy": 3, "polite": 1, "other": 1}.get
+        load = {"greedy": greedy_load, "polite": 1, "other": 1}.get
         b = DynamicBatcher(
-            network, max_batch=1, max_wait_s=0.0, queue_size=64, starvation_s=starvation_s, client_load=load
+            network,
+            max_batch=max_batch,
+            max_wait_s=0.0,
+            queue_size=64,
+            starvation_s=starvation_s,
+            client_load=load,
         )
         b.start()
         running = asyncio.ensure_future(b.submit(_crops(1, -1), "other"))
         await asyncio.sleep(0.05)  # the worker holds "other"'s batch: what follows stays queued
-        greedy = [asyncio.ensure_future(b.submit(_crops(1, i), "greedy")) for i in range(3)]
+        greedy = [asyncio.ensure_future(b.submit(_crops(1, i), "greedy")) for i in range(greedy_crops)]
         await asyncio.sleep(0.15)
         polite = asyncio.ensure_future(b.submit(_crops(1, 100), "polite"))
         await asyncio.sleep(0.01)
@@ -160,6 +168,13 @@ def test_a_heavy_client_waiting_longer_than_starvation_s_takes_turns_with_lighte
     # greedy's crops have waited 0.15 s > 0.1 s: it is served (its oldest first), then the polite
     # client, then greedy again; not all of greedy's before polite's, nor all after.
     assert _served_after_a_blocked_batch(starvation_s=0.1) == [[0], [100], [1], [2]]
+
+
+def test_a_light_clients_batch_takes_no_heavy_clients_crops() -> None:
+    # The polite crop runs in a batch of its own, not beside a greedy crop that would make its batch
+    # twice as long; greedy's crops fill the batches after it.
+    served = _served_after_a_blocked_batch(starvation_s=10.0, max_batch=2, greedy_crops=4, greedy_load=16)
+    assert served == [[100], [0, 1], [2, 3]]
 
 
 def test_clients_take_turns_across_batches_least_recently_served_first() -> None:
@@ -209,6 +224,38 @@ def test_the_speed_under_a_busy_event_loop_is_the_rate_the_queue_drains_at() -> 
     rate, drained_per_s = asyncio.run(main())
     assert rate is not None
     assert 0.75 * drained_per_s < rate < 1.3 * drained_per_s, (rate, drained_per_s)
+
+
+def test_a_finished_batch_starts_the_next_without_waiting_for_the_event_loop_to_come_round() -> None:
+    """With the event loop hogged in 5-ms slices by four tasks (a turn of the loop: 20 ms), a batch's
+    end must start the next batch in one turn: the network (10 ms a crop) must run at least 30 % of
+    the time. A chain of task wake-ups (the awaiting task, its done-callback, the worker's event, a
+    new task) costs a turn each: it ran the network 16 % of the time."""
+    calls: list[int] = []
+
+    async def main() -> float:
+        b = DynamicBatcher(_slow_network(0.01, calls), max_batch=2, max_wait_s=0.005, queue_size=512)
+        b.start()
+        stop = False
+
+        async def hog() -> None:
+            while not stop:
+                time.sleep(0.005)
+                await asyncio.sleep(0)
+
+        hogs = [asyncio.ensure_future(hog()) for _ in range(4)]
+        await asyncio.sleep(0)
+        t0 = time.perf_counter()
+        await asyncio.gather(*(b.submit(_crops(1, i)) for i in range(60)))
+        seconds = time.perf_counter() - t0
+        stop = True
+        await asyncio.gather(*hogs)
+        await b.stop()
+        return seconds
+
+    seconds = asyncio.run(main())
+    busy = 0.01 * sum(calls) / seconds
+    assert busy >= 0.3, f"the network ran {100 * busy:.0f} % of the time"
 
 
 @pytest.mark.parametrize(
