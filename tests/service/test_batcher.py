@@ -194,34 +194,47 @@ def test_clients_take_turns_across_batches_least_recently_served_first() -> None
     assert calls == [[0], [10], [1], [11], [2], [12]]
 
 
-def test_the_speed_under_a_busy_event_loop_is_the_rate_the_queue_drains_at() -> None:
-    """A task hogging the event loop (20 ms slices, as a flood's request parsing does) delays every
-    step between two batches; the estimate must be the queue's real drain rate, which timing each
-    batch alone overstates (it leaves out the wait for the loop to take the next batch)."""
+def _drain_beside_hogs(
+    crops: int, max_batch: int, max_wait_s: float, hogs: int, slice_s: float
+) -> tuple[float | None, float, list[int]]:
+    """Submit ``crops`` one-crop requests (network: 10 ms a crop) while ``hogs`` tasks each hold the
+    event loop ``slice_s`` per turn; returns the batcher's speed estimate, the seconds until the
+    last answer, and the batch sizes run."""
     calls: list[int] = []
 
     async def main() -> tuple[float | None, float]:
-        b = DynamicBatcher(_slow_network(0.01, calls), max_batch=1, max_wait_s=0.0, queue_size=512)
+        b = DynamicBatcher(
+            _slow_network(0.01, calls), max_batch=max_batch, max_wait_s=max_wait_s, queue_size=512
+        )
         b.start()
         stop = False
 
         async def hog() -> None:
             while not stop:
-                time.sleep(0.02)
+                time.sleep(slice_s)
                 await asyncio.sleep(0)
 
-        hogging = asyncio.ensure_future(hog())
+        hogging = [asyncio.ensure_future(hog()) for _ in range(hogs)]
         await asyncio.sleep(0)
         t0 = time.perf_counter()
-        await asyncio.gather(*(b.submit(_crops(1, i)) for i in range(40)))
-        drained_per_s = 40 / (time.perf_counter() - t0)
+        await asyncio.gather(*(b.submit(_crops(1, i)) for i in range(crops)))
+        seconds = time.perf_counter() - t0
         rate = b.crops_per_s
         stop = True
-        await hogging
+        await asyncio.gather(*hogging)
         await b.stop()
-        return rate, drained_per_s
+        return rate, seconds
 
-    rate, drained_per_s = asyncio.run(main())
+    rate, seconds = asyncio.run(main())
+    return rate, seconds, calls
+
+
+def test_the_speed_under_a_busy_event_loop_is_the_rate_the_queue_drains_at() -> None:
+    """A task hogging the event loop (20 ms slices, as a flood's request parsing does) delays every
+    step between two batches; the estimate must be the queue's real drain rate, which timing each
+    batch alone overstates (it leaves out the wait for the loop to take the next batch)."""
+    rate, seconds, _ = _drain_beside_hogs(40, max_batch=1, max_wait_s=0.0, hogs=1, slice_s=0.02)
+    drained_per_s = 40 / seconds
     assert rate is not None
     assert 0.75 * drained_per_s < rate < 1.3 * drained_per_s, (rate, drained_per_s)
 
@@ -231,29 +244,7 @@ def test_a_finished_batch_starts_the_next_without_waiting_for_the_event_loop_to_
     end must start the next batch in one turn: the network (10 ms a crop) must run at least 30 % of
     the time. A chain of task wake-ups (the awaiting task, its done-callback, the worker's event, a
     new task) costs a turn each: it ran the network 16 % of the time."""
-    calls: list[int] = []
-
-    async def main() -> float:
-        b = DynamicBatcher(_slow_network(0.01, calls), max_batch=2, max_wait_s=0.005, queue_size=512)
-        b.start()
-        stop = False
-
-        async def hog() -> None:
-            while not stop:
-                time.sleep(0.005)
-                await asyncio.sleep(0)
-
-        hogs = [asyncio.ensure_future(hog()) for _ in range(4)]
-        await asyncio.sleep(0)
-        t0 = time.perf_counter()
-        await asyncio.gather(*(b.submit(_crops(1, i)) for i in range(60)))
-        seconds = time.perf_counter() - t0
-        stop = True
-        await asyncio.gather(*hogs)
-        await b.stop()
-        return seconds
-
-    seconds = asyncio.run(main())
+    _, seconds, calls = _drain_beside_hogs(60, max_batch=2, max_wait_s=0.005, hogs=4, slice_s=0.005)
     busy = 0.01 * sum(calls) / seconds
     assert busy >= 0.3, f"the network ran {100 * busy:.0f} % of the time"
 
