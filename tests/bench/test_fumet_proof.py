@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -16,7 +17,10 @@ def proof(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("proof")
     report = out / "copy" / "fumet_proof"
     argv = ["--out", str(out), "--preset", "smoke", "--report", str(report), "--ablations"]
-    assert fumet_proof.main([*argv, "--ablation-steps", "1"]) == 0
+    # The rows that train for real: the reference, one official form and both seed rows (with their
+    # baselines); every row's flags are checked without training (test_every_ablation_rows_flags).
+    rows = "official_road,next_seed,third_seed"
+    assert fumet_proof.main([*argv, "--ablation-steps", "1", "--ablation-only", rows]) == 0
     return out
 
 
@@ -73,9 +77,8 @@ def test_fumet_eval_reproduces_the_json(proof: Path, tmp_path: Path) -> None:
 
 def test_ablation_rows(proof: Path) -> None:
     data = json.loads((proof / "fumet_ablation.json").read_text())
-    skipped = fumet_proof.skipped_ablations("cpu")
-    assert data["skipped"] == skipped
-    ran = [n for n in fumet_proof.ABLATIONS if n not in skipped]
+    assert data["skipped"] == {}  # cpu_bf16 was not asked for
+    ran = ["proof", "official_road", "next_seed", "third_seed"]  # ABLATIONS' order
     assert [r["variant"] for r in data["rows"]] == ran
     flags = {r["variant"]: r["flags"] for r in data["rows"]}
     assert flags["proof"] == "(none)" and flags["official_road"] == "--road-masking-epochs 0"
@@ -86,7 +89,7 @@ def test_ablation_rows(proof: Path) -> None:
     assert by["proof"]["baseline"]["run"] == "ablation/proof_baseline"
     assert by["next_seed"]["baseline"]["run"] == "ablation/next_seed_baseline"
     assert by["third_seed"]["baseline"]["run"] == "ablation/third_seed_baseline"
-    assert all(r["baseline"] is None for n, r in by.items() if n not in ("proof", "next_seed", "third_seed"))
+    assert by["official_road"]["baseline"] is None
     for name, seed in (("proof_baseline", 0), ("next_seed_baseline", 1), ("third_seed_baseline", 2)):
         cfg = json.loads((runs / name / "config.json").read_text())
         assert cfg["seed"] == seed and cfg["alpha"] == 0 and cfg["beta"] == 0
@@ -94,11 +97,8 @@ def test_ablation_rows(proof: Path) -> None:
     reference = configs["proof"]
     assert reference["aux_normalisation"] == "official" and reference["first_update_epoch"] == 1
     assert all(c["rig_mode"] == "rig" for c in configs.values())
-    assert configs["aux_cars"]["aux_normalisation"] == "cars"
-    assert configs["first_update_0"]["first_update_epoch"] == 0
     assert reference["road_masking"] is False and reference["road_masking_epochs"] == 1
     assert configs["official_road"]["road_masking_epochs"] == 0
-    assert configs["road_masked"]["road_masking"] is True
     assert flags["next_seed"] == "--seed 1" and configs["next_seed"]["seed"] == 1
     assert flags["third_seed"] == "--seed 2" and configs["third_seed"]["seed"] == 2
     assert reference["seed"] == 0
@@ -112,6 +112,41 @@ def test_ablation_rows(proof: Path) -> None:
     assert "Not run: `cpu_bf16`: no bf16 here." in with_skip
     ratio = by["next_seed"]["abs_rel_median"] / by["next_seed"]["baseline"]["abs_rel_median"]
     assert f"{ratio:.3f} ({by['next_seed']['baseline']['abs_rel_median']:.3f})" in text
+
+
+def test_every_ablation_rows_flags() -> None:
+    """Each row's ``fumet-train`` arguments (the proof's, then the row's flags) parse to the one
+    setting the row names, the rest as the reference's."""
+    from fumet.train import config_from_args
+
+    spec = fumet_proof.PRESETS["smoke"]
+
+    def config(name: str) -> dict[str, Any]:
+        argv = fumet_proof.train_argv(
+            Path("world"), Path("run"), "http://lsp", spec, Path("pretrain"), "cpu", fumet=True
+        )
+        argv = argv[argv.index("--data-path") :] + fumet_proof.ablation_flags(name, spec)
+        return config_from_args(argv)[0].to_dict()
+
+    reference = config("proof")
+    changed = {
+        "official_scale_losses": {"scale_losses": "per-pixel", "scale_parameter": False},
+        "no_scale_parameter": {"scale_parameter": False},
+        "all_cars": {"min_car_height_px": 0, "skip_border_cars": False},
+        "aux_cars": {"scale_losses": "per-pixel", "scale_parameter": False, "aux_normalisation": "cars"},
+        "first_update_0": {"first_update_epoch": 0},
+        "official_road": {"road_masking_epochs": 0},
+        "road_masked": {"road_masking": True},
+        "cpu_bf16": {"cpu_bf16": True},
+        "top_silhouette": {"silhouette": "top"},
+        "next_seed": {"seed": spec.train.seed + 1},
+        "third_seed": {"seed": spec.train.seed + 2},
+    }
+    assert set(changed) == set(fumet_proof.ABLATIONS) - {"proof"}
+    for name, settings in changed.items():
+        cfg = config(name)
+        diff = {k: v for k, v in cfg.items() if reference.get(k) != v}
+        assert diff == settings, name
 
 
 def test_skipped_ablations_follow_the_cpu(monkeypatch: pytest.MonkeyPatch) -> None:
