@@ -462,6 +462,7 @@ def abuse_markdown(data: dict[str, Any], machine: str) -> str:
         rows[-1].append(_cores(phase.get("cpu_cores")))
     details = [f"- {name}: {phase['attack']}" for name, phase in data["attacks"].items()]
     checks = [f"- {'PASS' if ok else 'FAIL'}: {name}" for name, ok in data["checks"].items()]
+    stages = _stage_table(data)
     m = data["model"]
     return "\n".join(
         [
@@ -503,7 +504,33 @@ def abuse_markdown(data: dict[str, Any], machine: str) -> str:
                 ".1f",
             ),
             "",
+            *stages,
             *checks,
             "",
         ]
     )
+
+
+def _stage_table(data: dict[str, Any]) -> list[str]:
+    """The normal client's Server-Timing breakdown per phase (lines of markdown; none without it)."""
+    phases = [("no attack", data["baseline"])]
+    phases += [(name, phase["normal_client"]) for name, phase in data["attacks"].items()]
+    phases = [(name, n["server_timing"]) for name, n in phases if n.get("server_timing")]
+    if not phases:
+        return []
+    names = list(dict.fromkeys(k for _, st in phases for k in st["all"] if k not in ("total", "latency")))
+    rows = [
+        [name, f"{st['requests']['all']} / {st['requests']['slowest_1pct']}"]
+        + [f"{st['all'].get(k, 0):.0f} / {st['slowest_1pct'].get(k, 0):.0f}" for k in (*names, "latency")]
+        for name, st in phases
+    ]
+    return [
+        "Where the normal client's time went, from each answer's Server-Timing header (`lsp-serve "
+        "--server-timing`; `service/timing.py` says what each stage holds): mean ms over all its answered "
+        "requests / over its slowest 1 %; `outside` is the client's latency beyond the server's total "
+        "(uvicorn reading the request and writing the answer once the event loop gets to them, the "
+        "kernel, the client's own loop).",
+        "",
+        md_table(["phase", "requests (all / slowest 1 %)", *names, "latency"], rows, ".1f"),
+        "",
+    ]

@@ -24,6 +24,10 @@ import numpy as np
 from PIL import Image
 
 from lsp.preprocess import Crop, CropSpec, as_image_and_mask, prepare_batch
+from service.timing import parse_server_timing
+
+# What one request's ``send`` returns: answered in full, and its Server-Timing stages (ms; {}: none).
+Answer = tuple[bool, dict[str, float]]
 
 
 def encode_multipart_crops(crops: list[Crop]) -> list[tuple[str, tuple[str, bytes, str]]]:
@@ -54,6 +58,8 @@ class LoadResult:
     latencies_s: list[float] = field(default_factory=list)
     statuses: Counter = field(default_factory=Counter)
     errors: Counter = field(default_factory=Counter)
+    # (latency s, Server-Timing stages ms) of each answered request that carried the header
+    timed: list[tuple[float, dict[str, float]]] = field(default_factory=list)
 
     @property
     def crops_per_s(self) -> float:
@@ -65,6 +71,29 @@ class LoadResult:
 
     def latency_ms(self, q: float) -> float:
         return float(np.percentile(self.latencies_s, q) * 1000) if self.latencies_s else float("nan")
+
+    def stage_breakdown(self) -> dict[str, dict[str, float]] | None:
+        """Where the answered requests' time went, from their Server-Timing headers (None: no header):
+        the mean of each stage over all of them and over the slowest 1 % (at least one request),
+        ``outside`` being the client's latency beyond the server's ``total`` (uvicorn, the kernel,
+        the client itself). Means, so that each column adds up to its requests' mean latency."""
+        if not self.timed:
+            return None
+        names = list(dict.fromkeys(name for _, stages in self.timed for name in stages))
+
+        def means(rows: list[tuple[float, dict[str, float]]]) -> dict[str, float]:
+            out = {name: float(np.mean([st.get(name, 0.0) for _, st in rows])) for name in names}
+            out["outside"] = float(np.mean([lat * 1000 - st.get("total", 0.0) for lat, st in rows]))
+            out["latency"] = float(np.mean([lat * 1000 for lat, _ in rows]))
+            return {k: round(v, 1) for k, v in out.items()}
+
+        ranked = sorted(self.timed, key=lambda row: row[0])
+        slowest = ranked[-max(1, len(ranked) // 100) :]
+        return {
+            "all": means(ranked),
+            "slowest_1pct": means(slowest),
+            "requests": {"all": len(ranked), "slowest_1pct": len(slowest)},
+        }
 
     def summary(self) -> dict[str, float | int | dict[str, int]]:
         return {
@@ -78,18 +107,19 @@ class LoadResult:
             "p99_ms": round(self.latency_ms(99), 1),
             "statuses": {str(k): v for k, v in sorted(self.statuses.items())},
             "errors": dict(self.errors),
+            **({"server_timing": breakdown} if (breakdown := self.stage_breakdown()) else {}),
         }
 
 
 async def _run(
-    send: Callable[[httpx.AsyncClient], Awaitable[bool]],
+    send: Callable[[httpx.AsyncClient], Awaitable[Answer]],
     crops_per_request: int,
     concurrency: int,
     n_requests: int | None,
     duration_s: float | None,
 ) -> LoadResult:
-    """Closed loop: ``concurrency`` clients each await ``send`` (one request; True when answered in
-    full) again and again, until ``n_requests`` or ``duration_s``."""
+    """Closed loop: ``concurrency`` clients each await ``send`` (one request: whether it was answered in
+    full, and its Server-Timing stages) again and again, until ``n_requests`` or ``duration_s``."""
     result = LoadResult()
     limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
     issued = 0
@@ -101,8 +131,9 @@ async def _run(
         while time.perf_counter() < stop_at and (n_requests is None or issued < n_requests):
             issued += 1
             t0 = time.perf_counter()
+            stages: dict[str, float] = {}
             try:
-                ok = await send(c)
+                ok, stages = await send(c)
             except _RefusedError as exc:
                 result.statuses[exc.status] += 1
                 ok = False
@@ -112,6 +143,8 @@ async def _run(
             else:
                 result.statuses[200] += 1  # send raises _RefusedError for any other status
             result.latencies_s.append(time.perf_counter() - t0)
+            if ok and stages:
+                result.timed.append((result.latencies_s[-1], stages))
             result.requests += 1
             if ok:
                 result.crops += crops_per_request
@@ -148,11 +181,11 @@ def run_load(
     body, ctype = build_request(crops)
     headers = {"content-type": ctype, **({"authorization": f"Bearer {token}"} if token else {})}
 
-    async def send(c: httpx.AsyncClient) -> bool:
+    async def send(c: httpx.AsyncClient) -> Answer:
         resp = await c.post(url + "/predict_dims", content=body, headers=headers)
         if resp.status_code != 200:
             raise _RefusedError(resp.status_code)
-        return len(resp.json()["predictions"]) == len(crops)
+        return len(resp.json()["predictions"]) == len(crops), _stages(resp)
 
     return asyncio.run(_run(send, len(crops), concurrency, n_requests, duration_s))
 
@@ -175,7 +208,7 @@ def run_v2_load(
     n = len(crops)
     out_name = "dims_m"
 
-    async def send(c: httpx.AsyncClient) -> bool:
+    async def send(c: httpx.AsyncClient) -> Answer:
         batch = await asyncio.to_thread(prepare_batch, crops, spec)
         raw = batch.astype("<f4", copy=False).tobytes()
         tensor = {"name": "crops", "shape": list(batch.shape), "datatype": "FP32"}
@@ -194,9 +227,15 @@ def run_v2_load(
             raise _RefusedError(resp.status_code)
         split = int(resp.headers["Inference-Header-Content-Length"])
         outputs = json.loads(resp.content[:split])["outputs"]
-        return outputs[0]["name"] == out_name and outputs[0]["shape"][0] == n
+        return outputs[0]["name"] == out_name and outputs[0]["shape"][0] == n, _stages(resp)
 
     return asyncio.run(_run(send, n, concurrency, n_requests, duration_s))
+
+
+def _stages(resp: httpx.Response) -> dict[str, float]:
+    """The answer's Server-Timing stages in ms ({} when the service sends none)."""
+    value = resp.headers.get("server-timing")
+    return parse_server_timing(value) if value else {}
 
 
 def cpu_seconds(pid: int) -> float:

@@ -104,7 +104,7 @@ def abuse_main(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="lsp-abuse-") as tmp:
         work = Path(tmp)
         model = args.model or prepare_models(work, None, args.backbone, args.input_size)[1]
-        extra = ["--log-level", "warning", "--http", args.http]
+        extra = ["--log-level", "warning", "--http", args.http, "--server-timing"]
         if args.inference_workers is not None:
             extra += ["--inference-workers", str(args.inference_workers)]
         load_before = os.getloadavg()[0]

@@ -71,6 +71,7 @@ class _Job:
     future: asyncio.Future[np.ndarray]
     client: str = ""
     enqueued: float = field(default_factory=time.perf_counter)
+    times: dict[str, float] | None = None  # submit's: taken_s and done_s, when asked for
 
     @property
     def n(self) -> int:
@@ -223,10 +224,14 @@ class DynamicBatcher:
             )
         return None
 
-    async def submit(self, batch: np.ndarray, client: str = "") -> np.ndarray:
+    async def submit(
+        self, batch: np.ndarray, client: str = "", times: dict[str, float] | None = None
+    ) -> np.ndarray:
         """Queue prepared crops (n, 3, S, S) and await their (n, D) metres, rows in the same order.
 
         ``client``: who sent them; clients share the batches round-robin (see the module's docstring).
+        ``times``, when given, gets ``taken_s`` (a batch took the crops) and ``done_s`` (their rows
+        were handed back on the event loop), both ``time.perf_counter()`` seconds.
         """
         n = int(batch.shape[0])
         if n == 0 and not self._closing and self.running:
@@ -234,7 +239,7 @@ class DynamicBatcher:
         reason = self.refusal(n, client)
         if reason is not None:
             raise QueueFullError(reason)
-        job = _Job(batch, asyncio.get_running_loop().create_future(), client)
+        job = _Job(batch, asyncio.get_running_loop().create_future(), client, times=times)
         self._jobs.append(job)
         self._set_pending(self._pending + n)
         self._wakeup.set()
@@ -417,6 +422,9 @@ class DynamicBatcher:
         loop = self._event_loop
         assert loop is not None
         taken_at = time.perf_counter()
+        for job in jobs:
+            if job.times is not None:
+                job.times["taken_s"] = taken_at
 
         def done(f: concurrent.futures.Future[np.ndarray]) -> None:  # in the inference thread
             with contextlib.suppress(RuntimeError):  # the loop is closed: stop() gave up on it
@@ -442,6 +450,10 @@ class DynamicBatcher:
         jobs = self._running.pop(number, None)
         if jobs is None:  # stop() timed out and failed its jobs already
             return
+        handed_at = time.perf_counter()
+        for job in jobs:
+            if job.times is not None:
+                job.times["done_s"] = handed_at
         exc = QueueFullError("the service stopped") if future.cancelled() else future.exception()
         if exc is not None:  # a model fault: every waiting request gets it (answered 500)
             if not isinstance(exc, QueueFullError):

@@ -22,7 +22,7 @@ import uvicorn
 from lsp.cli import configure_logging
 from service.app import create_app, load_predictor, warm_up
 from service.predictor import Predictor
-from service.server import LspServer, limit_malloc_arenas, uvicorn_options
+from service.server import LspServer, limit_malloc_arenas, listen_socket, uvicorn_options
 from service.settings import ENV_PREFIX, Settings
 
 log = logging.getLogger("service")
@@ -62,7 +62,12 @@ FLAGS: dict[str, str] = {  # flag -> Settings field
     "--http": "http",
     "--malloc-arenas": "malloc_arenas",
 }
-BOOL_FLAGS: dict[str, str] = {"--spin-wait": "spin_wait", "--warmup": "warmup", "--access-log": "access_log"}
+BOOL_FLAGS: dict[str, str] = {
+    "--spin-wait": "spin_wait",
+    "--warmup": "warmup",
+    "--access-log": "access_log",
+    "--server-timing": "server_timing",
+}
 _TYPES: dict[str, type] = {
     "model_path": Path,
     "model_name": str,
@@ -103,7 +108,7 @@ class StartupError(Exception):
 def bind(host: str, port: int) -> socket.socket:
     """The listening socket, bound before the model is loaded (a busy port fails in milliseconds)."""
     try:
-        return socket.create_server((host, port), family=socket.AF_INET6 if ":" in host else socket.AF_INET)
+        return listen_socket(host, port)
     except OSError as exc:
         raise StartupError(f"cannot listen on {host}:{port}: {exc.strerror or exc}") from None
 

@@ -87,6 +87,7 @@ class MetricsMiddleware:
             await self.app(scope, receive, send)
             return
         start = time.perf_counter()
+        scope.setdefault("state", {})["arrived_s"] = start  # where a Server-Timing header starts
         status = 500
 
         async def send_and_record(message: Message) -> None:

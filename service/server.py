@@ -206,6 +206,31 @@ def limit_malloc_arenas(arenas: int) -> bool:
     return applied
 
 
+def listen_socket(host: str, port: int) -> socket.socket:
+    """A bound TCP listening socket for uvicorn (``Server.run(sockets=[...])``) whose accepted
+    connections get ``TCP_NODELAY``.
+
+    asyncio turns Nagle's algorithm off only on sockets whose ``proto`` is ``IPPROTO_TCP``, and an
+    accepted socket inherits the listener's: ``socket.create_server`` leaves it 0. With Nagle on,
+    uvicorn's second write of a response (its body, after the head) waits for the client's delayed
+    ACK: ~40 ms on every keep-alive request on Linux (a ``/healthz`` took 44 ms, its head 1.2 ms, on
+    this project's machine; uvicorn issue #3149). Raises ``OSError`` when the address cannot be bound.
+    """
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
+    try:
+        if os.name == "posix":  # as socket.create_server: rebind at once after a restart
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        if family == socket.AF_INET6:
+            sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY, 1)
+        sock.bind((host, port))
+        sock.listen()
+    except OSError:
+        sock.close()
+        raise
+    return sock
+
+
 def http_implementation(choice: str) -> str:
     """``"httptools"`` or ``"h11"`` for ``--http`` (``auto``: httptools when it is installed)."""
     if choice == "auto":

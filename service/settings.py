@@ -112,6 +112,11 @@ class Settings(BaseModel):
     warmup: bool = Field(True, description="run the network on a real crop before /readyz says ready")
     log_level: LogLevel = Field("info", description="uvicorn log level")
     access_log: bool = Field(False, description="log one line per request (uvicorn's access log)")
+    server_timing: bool = Field(
+        False,
+        description="a Server-Timing header on each prediction: where its time went (read, decode, "
+        "queue, infer; off by default: it tells clients how busy the service is)",
+    )
     keep_alive_s: int = Field(5, ge=1, description="idle keep-alive connection timeout, seconds")
     header_timeout_s: float = Field(
         10.0, gt=0, description="a connection must send a request's headers within this; else closed"

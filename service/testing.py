@@ -10,7 +10,6 @@ client; handy for anyone testing a client of the LSP API against the real server
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 from types import TracebackType
@@ -18,7 +17,7 @@ from typing import Any
 
 import uvicorn
 
-from service.server import LspServer, uvicorn_options
+from service.server import LspServer, listen_socket, uvicorn_options
 from service.settings import Settings
 
 
@@ -29,9 +28,7 @@ class LiveServer:
     """
 
     def __init__(self, app: Any, timeout_graceful_shutdown_s: float | None = None) -> None:
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        self.sock.bind(("127.0.0.1", 0))
+        self.sock = listen_socket("127.0.0.1", 0)  # as lsp-serve's: its connections get TCP_NODELAY
         self.port: int = self.sock.getsockname()[1]
         self.url = f"http://127.0.0.1:{self.port}"
         settings = getattr(getattr(app, "state", None), "settings", None)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import functools
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
@@ -36,6 +37,7 @@ from service.parsing import parse_items
 from service.predictor import Predictor
 from service.schemas import PredictResponse, ProblemDetails
 from service.settings import Settings
+from service.timing import StageTimer
 
 ALL_DIMS = ("height", "width", "length")
 
@@ -155,13 +157,14 @@ async def refuse_at_the_door(
 
 
 async def decode_items(
-    request: Request, items: list[RawItem], predictor: Predictor
+    request: Request, items: list[RawItem], predictor: Predictor, timer: StageTimer | None = None
 ) -> tuple[np.ndarray, list[str]]:
     """If the decode gate admits the request (else 503): headers checked in a worker thread
     (413/415/422 without decoding a pixel), then the pixels decoded in the app's pool (weighted by the
     requests the client has in flight: ``decode_request``). The gate slot
     is taken before the headers are opened, so at most ``decode_queue`` requests open or decode at
-    once, and freed once the pool holds no job of this request any more."""
+    once, and freed once the pool holds no job of this request any more. ``timer`` (optional) gets
+    the ``open`` and ``decode`` stages."""
     settings: Settings = request.app.state.settings
     limits: DecodeLimits = request.app.state.decode_limits
     gate: DecodeGate = request.app.state.decode_gate
@@ -173,6 +176,8 @@ async def decode_items(
     try:
         opened, errors = await asyncio.to_thread(open_all, items, limits)
         handed_over = True
+        if timer is not None:
+            timer.mark("open")
         limiter: ClientLimiter = request.app.state.client_limiter
         batch = await decode_request(
             opened,
@@ -183,6 +188,8 @@ async def decode_items(
             release,
             weight=limiter.in_flight(client),
         )
+        if timer is not None:
+            timer.mark("decode")
         return batch, [o.mask_source for o in opened if o is not None]
     except PoolClosedError:
         raise busy(settings, "the service is shutting down") from None
@@ -214,13 +221,17 @@ async def _answer(
     metrics: ServiceMetrics,
     client: str,
 ) -> Response:
+    timer = request_timer(request, settings)
+    times: dict[str, float] | None = {} if timer is not None else None
     try:
         with refusals_counted(metrics, settings):
             items = await parse_items(
                 request, settings.max_items, settings.max_bytes, settings.body_timeout_s
             )
-            batch, mask_sources = await decode_items(request, items, predictor)
-            dims_m = await until_disconnect(request.receive, batcher.submit(batch, client))
+            if timer is not None:
+                timer.mark("read")
+            batch, mask_sources = await decode_items(request, items, predictor, timer)
+            dims_m = await until_disconnect(request.receive, batcher.submit(batch, client, times))
     except ClientDisconnectedError:
         metrics.disconnected.inc()
         return Response(status_code=499)  # nginx's "client closed request": nobody reads it
@@ -233,7 +244,29 @@ async def _answer(
         },
         "predictions": _predictions([it.id for it in items], dims_m, predictor.dims, mask_sources),
     }
-    return JSONResponse(body)
+    response = JSONResponse(body)
+    if timer is not None and times is not None:
+        add_batch_stages(timer, times)
+        response.headers["Server-Timing"] = timer.header()
+    return response
+
+
+def request_timer(request: Request, settings: Settings) -> StageTimer | None:
+    """A ``StageTimer`` for this request (``app`` marked: arrival to now) if ``server_timing`` is on."""
+    if not settings.server_timing:
+        return None
+    now = time.perf_counter()
+    timer = StageTimer(request.scope.get("state", {}).get("arrived_s", now))
+    timer.mark("app", now)
+    return timer
+
+
+def add_batch_stages(timer: StageTimer, times: dict[str, float]) -> None:
+    """Mark ``queue``, ``infer`` (from the batcher's ``times``) and ``reply`` (until now)."""
+    if "taken_s" in times and "done_s" in times:
+        timer.mark("queue", times["taken_s"])
+        timer.mark("infer", times["done_s"])
+    timer.mark("reply")
 
 
 for _path, _name in (("/predict_dims", "predict_dims"), ("/v1/predict_dims", "predict_dims_v1")):

@@ -51,8 +51,16 @@ from service.errors import ProblemError
 from service.metrics import ServiceMetrics
 from service.parsing import JSON_IN_THREAD_BYTES, read_body
 from service.predictor import Predictor
-from service.routers.predict import client_key, decode_items, refusals_counted, refuse_at_the_door
+from service.routers.predict import (
+    add_batch_stages,
+    client_key,
+    decode_items,
+    refusals_counted,
+    refuse_at_the_door,
+    request_timer,
+)
 from service.settings import Settings
+from service.timing import StageTimer
 from service.v2_schemas import (
     V2Error,
     V2InferRequest,
@@ -327,7 +335,11 @@ async def _parse(body: bytes, header_length: str | None) -> tuple[V2InferRequest
 
 
 async def _batch(
-    request: Request, req: V2InferRequest, parts: dict[str, bytes], predictor: Predictor
+    request: Request,
+    req: V2InferRequest,
+    parts: dict[str, bytes],
+    predictor: Predictor,
+    timer: StageTimer | None = None,
 ) -> np.ndarray:
     """Prepared crops (N, 3, S, S) of a request: the FP32 tensor as given, or the images decoded."""
     settings: Settings = request.app.state.settings
@@ -347,7 +359,7 @@ async def _batch(
         if len(masks) != len(images):
             raise _bad(f"{len(masks)} masks for {len(images)} images")
     items = [RawItem(img, mask, str(i)) for i, (img, mask) in enumerate(zip(images, masks, strict=True))]
-    batch, _ = await decode_items(request, items, predictor)  # header checks, then the decode gate (503)
+    batch, _ = await decode_items(request, items, predictor, timer)  # header checks, the decode gate (503)
     return batch
 
 
@@ -402,6 +414,8 @@ async def _infer(
     predictor = check_model(request, name, version)
     # FP32 crops need no decoding: the decode gate is checked once the request's inputs are known.
     await refuse_at_the_door(request, settings, metrics, check_decode_gate=False)
+    timer = request_timer(request, settings)
+    times: dict[str, float] | None = {} if timer is not None else None
     try:
         with refusals_counted(metrics, settings):
             body = await read_body(
@@ -410,15 +424,25 @@ async def _infer(
             req, parts = await _parse(body, request.headers.get(HEADER_LENGTH))
             del body
             _binary_output(req)  # refuse an unknown output before any work
-            batch = await _batch(request, req, parts, predictor)
-            dims_m = await until_disconnect(request.receive, batcher.submit(batch, client_key(request)))
+            if timer is not None:
+                timer.mark("read")
+            batch = await _batch(request, req, parts, predictor, timer)
+            if timer is not None and "decode" not in timer.durations_ms:  # FP32 crops: checked, copied
+                timer.mark("decode")
+            dims_m = await until_disconnect(
+                request.receive, batcher.submit(batch, client_key(request), times)
+            )
     except ClientDisconnectedError:
         metrics.disconnected.inc()
         return Response(status_code=499)
     finally:
         request.app.state.body_budget.give(getattr(request.state, "body_bytes", 0))
     metrics.items.inc(batch.shape[0])
-    return _response(req, name, predictor, dims_m)
+    response = _response(req, name, predictor, dims_m)
+    if timer is not None and times is not None:
+        add_batch_stages(timer, times)
+        response.headers["Server-Timing"] = timer.header()
+    return response
 
 
 _AUTH = [Depends(require_token)]

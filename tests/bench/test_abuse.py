@@ -68,6 +68,36 @@ def test_abuse_report_names_the_parser_and_the_load() -> None:
     assert "PASS: overload" in text
 
 
+def test_stage_breakdown_adds_up_and_picks_the_slowest() -> None:
+    from benchmarks.abuse import abuse_markdown
+    from benchmarks.http_load import LoadResult
+
+    result = LoadResult()
+    for _ in range(199):  # 199 quick answers, then one slow one that waited in the queue
+        result.timed.append((0.100, {"read": 10.0, "queue": 20.0, "infer": 60.0, "total": 90.0}))
+    result.timed.append((1.000, {"read": 10.0, "queue": 800.0, "infer": 60.0, "total": 870.0}))
+    breakdown = result.stage_breakdown()
+    assert breakdown is not None and breakdown["requests"] == {"all": 200, "slowest_1pct": 2}
+    slowest = breakdown["slowest_1pct"]
+    assert slowest["queue"] == 410.0 and slowest["outside"] == 70.0 and slowest["latency"] == 550.0
+    assert sum(v for k, v in breakdown["all"].items() if k not in ("total", "latency")) == pytest.approx(
+        breakdown["all"]["latency"], abs=0.2
+    )
+    assert LoadResult().stage_breakdown() is None
+
+    data = {
+        "baseline": {"p50_ms": 100.0, "p99_ms": 150.0, "statuses": {"200": 10}, "server_timing": breakdown},
+        "idle_rss_mb": 200.0,
+        "attacks": {},
+        "checks": {},
+        "model": {"name": "m", "input_size": 64, "max_pixels": 1, "max_request_pixels": 2},
+        "normal_concurrency": 2,
+        "seconds_per_phase": 30.0,
+    }
+    text = abuse_markdown(data, "test machine")
+    assert "| no attack | 200 / 2 | 10 / 10 | 24 / 410 | 60 / 60 | 11 / 70 | 104 / 550 |" in text, text
+
+
 def test_attacks_can_be_chosen_by_name() -> None:
     import pytest
 

@@ -17,9 +17,10 @@ def proof(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("proof")
     report = out / "copy" / "fumet_proof"
     argv = ["--out", str(out), "--preset", "smoke", "--report", str(report), "--ablations"]
-    # The rows that train for real: the reference, one official form and both seed rows (with their
-    # baselines); every row's flags are checked without training (test_every_ablation_rows_flags).
-    rows = "official_road,next_seed,third_seed"
+    # The rows that train for real: the reference, one official form and a seed row (with their
+    # baselines); every row's flags are checked without training (test_every_ablation_rows_flags),
+    # the three-seed sentences on made-up rows (test_seed_spread_*, test_seed_summary_*).
+    rows = "official_road,next_seed"
     assert fumet_proof.main([*argv, "--ablation-steps", "1", "--ablation-only", rows]) == 0
     return out
 
@@ -78,7 +79,7 @@ def test_fumet_eval_reproduces_the_json(proof: Path, tmp_path: Path) -> None:
 def test_ablation_rows(proof: Path) -> None:
     data = json.loads((proof / "fumet_ablation.json").read_text())
     assert data["skipped"] == {}  # cpu_bf16 was not asked for
-    ran = ["proof", "official_road", "next_seed", "third_seed"]  # ABLATIONS' order
+    ran = ["proof", "official_road", "next_seed"]  # ABLATIONS' order
     assert [r["variant"] for r in data["rows"]] == ran
     flags = {r["variant"]: r["flags"] for r in data["rows"]}
     assert flags["proof"] == "(none)" and flags["official_road"] == "--road-masking-epochs 0"
@@ -88,9 +89,8 @@ def test_ablation_rows(proof: Path) -> None:
     by = {r["variant"]: r for r in data["rows"]}
     assert by["proof"]["baseline"]["run"] == "ablation/proof_baseline"
     assert by["next_seed"]["baseline"]["run"] == "ablation/next_seed_baseline"
-    assert by["third_seed"]["baseline"]["run"] == "ablation/third_seed_baseline"
     assert by["official_road"]["baseline"] is None
-    for name, seed in (("proof_baseline", 0), ("next_seed_baseline", 1), ("third_seed_baseline", 2)):
+    for name, seed in (("proof_baseline", 0), ("next_seed_baseline", 1)):
         cfg = json.loads((runs / name / "config.json").read_text())
         assert cfg["seed"] == seed and cfg["alpha"] == 0 and cfg["beta"] == 0
         assert cfg["max_steps_per_epoch"] == 1
@@ -100,13 +100,12 @@ def test_ablation_rows(proof: Path) -> None:
     assert reference["road_masking"] is False and reference["road_masking_epochs"] == 1
     assert configs["official_road"]["road_masking_epochs"] == 0
     assert flags["next_seed"] == "--seed 1" and configs["next_seed"]["seed"] == 1
-    assert flags["third_seed"] == "--seed 2" and configs["third_seed"]["seed"] == 2
     assert reference["seed"] == 0
     text = (proof / "fumet_ablation.md").read_text()
     assert "where we differ from the official code" in text
     assert fumet_proof.seed_spread_sentence(data["rows"]) in text  # measured or, at this size, unmeasured
     assert fumet_proof.seed_summary_sentence(data["rows"]) in text
-    assert "over 3 seeds (`proof`, `next_seed`, `third_seed`)" in text
+    assert "over 2 seeds (`proof`, `next_seed`)" in text
     assert "Note: trained apart" in fumet_proof.render_ablation({**data, "notes": ["trained apart"]})
     with_skip = fumet_proof.render_ablation({**data, "skipped": {"cpu_bf16": "no bf16 here"}})
     assert "Not run: `cpu_bf16`: no bf16 here." in with_skip

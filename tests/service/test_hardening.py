@@ -666,6 +666,7 @@ def test_help_lists_every_limit_with_its_default() -> None:
         "--keep-alive-s",
         "--graceful-timeout-s",
         "--access-log",
+        "--server-timing",
         "--http",
         "--malloc-arenas",
     ):
@@ -958,6 +959,31 @@ def run_serve(*args: str, env: dict[str, str] | None = None) -> subprocess.Compl
         env=full_env,
         cwd=REPO,
     )
+
+
+def test_keep_alive_answers_are_not_held_by_nagle(server) -> None:
+    """The listener is made with ``IPPROTO_TCP`` so that asyncio turns Nagle's algorithm off on every
+    connection: with it on, each keep-alive answer's body (uvicorn's second write) waited ~40 ms for
+    the client's delayed ACK."""
+    from service.main import bind
+
+    with bind("127.0.0.1", 0) as listener:
+        assert listener.proto == socket.IPPROTO_TCP
+    host, port = server.url.removeprefix("http://").split(":")
+    with socket.create_connection((host, int(port)), timeout=10) as conn:
+        stream = conn.makefile("rb")
+        times_ms = []
+        for _ in range(12):
+            t0 = time.perf_counter()
+            conn.sendall(f"GET /healthz HTTP/1.1\r\nHost: {host}\r\n\r\n".encode())
+            length = 0
+            while (line := stream.readline()) not in (b"\r\n", b""):
+                if line.lower().startswith(b"content-length:"):
+                    length = int(line.split(b":")[1])
+            assert len(stream.read(length)) == length
+            times_ms.append((time.perf_counter() - t0) * 1000)
+    # ~0.5 ms each here, 44 ms with Nagle on: the median of the keep-alive ones (after the first)
+    assert sorted(times_ms[1:])[len(times_ms) // 2] < 20, times_ms
 
 
 def test_startup_errors_are_one_line(tmp_path, exported) -> None:
