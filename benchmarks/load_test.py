@@ -129,13 +129,8 @@ def abuse_main(args: argparse.Namespace) -> int:
     return 0 if all(data["checks"].values()) else 1
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    configure_logging()
-    logging.getLogger("httpx").setLevel(logging.WARNING)
-    if args.abuse:
-        return abuse_main(args)
-    crops = benchmark_crops(args.kitti, args.crops_per_request)
+def load_service_args(args: argparse.Namespace) -> list[str]:
+    """``lsp-serve`` flags of the throughput run (the abuse run keeps the service's defaults)."""
     extra = [
         "--max-batch",
         str(args.max_batch),
@@ -148,6 +143,20 @@ def main(argv: list[str] | None = None) -> int:
     # A throughput run, not an overload test: every request is queued however long it waits (the
     # default 1 s bound would refuse part of a closed loop of this many crops; benchmarks.abuse tests it).
     extra += ["--max-queue-delay-s", "600"]
+    # The clients share one address and stand for that many hosts: the per-address bound (16 by
+    # default, 429 beyond) would refuse half of 32 of them; benchmarks.abuse tests that bound too.
+    extra += ["--max-client-requests", str(max(16, args.concurrency))]
+    return extra
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    configure_logging()
+    logging.getLogger("httpx").setLevel(logging.WARNING)
+    if args.abuse:
+        return abuse_main(args)
+    crops = benchmark_crops(args.kitti, args.crops_per_request)
+    extra = load_service_args(args)
     with tempfile.TemporaryDirectory(prefix="lsp-load-") as tmp:
         work = Path(tmp)
         model = args.model or prepare_models(work, None, args.backbone, args.input_size)[1]

@@ -34,6 +34,7 @@ import asyncio
 import concurrent.futures
 import heapq
 import itertools
+import os
 import threading
 from collections.abc import Awaitable, Callable, Sequence
 from typing import Any, TypeVar
@@ -233,12 +234,17 @@ class PriorityPool:
 
     Jobs with ``priority >= heavy_priority`` (None: no job is heavy) run on at most ``workers - 1``
     threads at once (all of them when ``workers`` is 1), so one thread is always free for lighter jobs.
+    ``nice`` > 0 adds that much niceness to the pool's threads (``lower_thread_priority``): on busy
+    cores the threads outside the pool (the network's) then run first.
     ``submit`` returns a ``concurrent.futures.Future``; cancelling it before it runs skips the job.
     """
 
-    def __init__(self, workers: int, name: str = "lsp-decode", heavy_priority: float | None = None) -> None:
+    def __init__(
+        self, workers: int, name: str = "lsp-decode", heavy_priority: float | None = None, nice: int = 0
+    ) -> None:
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
+        self.nice = nice
         self._heap: list[tuple[float, int, concurrent.futures.Future[Any], Callable[[], Any]]] = []
         self._order = itertools.count()
         self._cv = threading.Condition()
@@ -272,6 +278,8 @@ class PriorityPool:
         )
 
     def _work(self) -> None:
+        if self.nice:
+            lower_thread_priority(self.nice)
         while True:
             with self._cv:
                 while not self._runnable() and not self._closed:
@@ -304,6 +312,18 @@ class PriorityPool:
         if wait:
             for t in self._threads:
                 t.join()
+
+
+def lower_thread_priority(increment: int) -> bool:
+    """Add ``increment`` to the calling thread's niceness (Linux sets it per thread); False where the
+    OS does not allow it. CFS gives a nice-10 thread about a tenth of a contended core against a
+    nice-0 one, and all of an idle core. Unprivileged processes cannot undo it, hence whole threads."""
+    try:
+        current = os.getpriority(os.PRIO_PROCESS, 0)  # 0: the calling thread, on Linux
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), current + increment)
+    except (OSError, AttributeError):  # not permitted, or no PRIO_PROCESS (not POSIX)
+        return False
+    return True
 
 
 async def decode_request(

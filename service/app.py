@@ -139,7 +139,10 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     batcher.start()
     app.state.batcher = batcher
     app.state.decoder = PriorityPool(
-        settings.decode_threads, name="lsp-decode", heavy_priority=heavy_request_pixels(settings, predictor)
+        settings.decode_threads,
+        name="lsp-decode",
+        heavy_priority=heavy_request_pixels(settings, predictor),
+        nice=settings.decode_nice,
     )
     app.state.decode_limits = decode_limits(settings, predictor)
     m.model_info.labels(predictor.name, predictor.version).set(1)

@@ -35,6 +35,7 @@ FLAGS: dict[str, str] = {  # flag -> Settings field
     "--threads": "threads",
     "--inference-workers": "inference_workers",
     "--decode-threads": "decode_threads",
+    "--decode-nice": "decode_nice",
     "--max-batch": "max_batch",
     "--max-wait-ms": "max_wait_ms",
     "--queue-size": "queue_size",

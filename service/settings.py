@@ -48,6 +48,13 @@ class Settings(BaseModel):
         description="batches the network runs at once, each in its own thread, on one ONNX Runtime session",
     )
     decode_threads: int = Field(2, ge=1, description="threads decoding and preparing crops")
+    decode_nice: int = Field(
+        10,
+        ge=0,
+        le=19,
+        description="niceness added to the decode threads (Linux): on busy cores the network runs "
+        "first, so large images cost other clients less (and small ones decode a little slower)",
+    )
     spin_wait: bool = Field(
         False, description="let idle ONNX Runtime threads spin (they compete with decoding)"
     )

@@ -170,3 +170,15 @@ def test_abuse_report_shows_the_cores_each_process_used() -> None:
     text = abuse_markdown(data, "test machine")
     assert "cores used: server / attacker / normal client" in text
     assert "1.21 / 0.64 / 0.10" in text and "1.50 / – / –" in text
+
+
+def test_throughput_run_lets_every_client_in() -> None:
+    """The plain load run's clients share one address: the per-address bound must not refuse them
+    (it once answered 1,451 of 2,000 requests 429), and the flags must be ones lsp-serve takes."""
+    from benchmarks.load_test import build_parser, load_service_args
+    from service.main import build_parser as serve_parser
+    from service.settings import Settings
+
+    extra = load_service_args(build_parser().parse_args(["--concurrency", "32"]))
+    settings = Settings.from_env(**vars(serve_parser().parse_args(["--model", "m.onnx", *extra])))
+    assert settings.max_client_requests >= 32 and settings.queue_size >= 64

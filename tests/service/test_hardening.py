@@ -438,6 +438,28 @@ def test_a_one_thread_pool_still_runs_heavy_jobs() -> None:
     pool.shutdown()
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread niceness is Linux's")
+def test_decode_threads_run_nicer_than_the_rest_when_asked() -> None:
+    import os
+
+    from service.admission import PriorityPool
+    from service.main import build_parser
+
+    base = os.getpriority(os.PRIO_PROCESS, 0)
+    pool, plain = PriorityPool(2, nice=5), PriorityPool(1)
+    try:
+        niceness = {pool.submit(0, os.getpriority, os.PRIO_PROCESS, 0).result(timeout=5) for _ in range(4)}
+        assert niceness == {min(19, base + 5)}
+        assert plain.submit(0, os.getpriority, os.PRIO_PROCESS, 0).result(timeout=5) == base
+        assert os.getpriority(os.PRIO_PROCESS, 0) == base  # the caller's own is untouched
+    finally:
+        pool.shutdown()
+        plain.shutdown()
+    assert Settings.from_env(**vars(build_parser().parse_args(["--decode-nice", "7"]))).decode_nice == 7
+    with pytest.raises(ValueError, match="decode_nice"):
+        Settings(decode_nice=20)
+
+
 def test_heavy_requests_leave_a_decode_thread_to_light_ones(serve, exported, monkeypatch) -> None:
     real = decoding.decode_opened
 
