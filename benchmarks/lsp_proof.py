@@ -125,6 +125,7 @@ class ProofSpec:
         )
     )
     int8_seconds: float = 3.0
+    int8_variants: tuple[str, ...] | None = None  # lsp-export --int8-variants (None: all)
     min_cars_per_level: int = MIN_CARS_PER_LEVEL
 
 
@@ -145,6 +146,8 @@ PRESETS: dict[str, ProofSpec] = {
             sequences=3, frames=12, width=128, height=64, camera_heights_m=(1.40, 1.65, 1.90), seed=7
         ),
         int8_seconds=0.3,
+        # two, to keep the plumbing's run short: one that passes the gate on AVX2 and one that may not
+        int8_variants=("qdq-conv", "qdq-conv-reduce-range-percentile"),
         min_cars_per_level=1,
     ),
 }
@@ -188,7 +191,9 @@ def train_lsp(dvm: Path, run: Path, spec: LspTrainSpec, device: str, logs: Path)
     return ckpt
 
 
-def export_lsp(ckpt: Path, out: Path, int8_seconds: float, logs: Path) -> dict[str, Any]:
+def export_lsp(
+    ckpt: Path, out: Path, int8_seconds: float, logs: Path, int8_variants: tuple[str, ...] | None = None
+) -> dict[str, Any]:
     """``lsp-export --int8`` to ``out/lsp.onnx`` and ``out/lsp.int8.onnx``; returns its JSON report.
 
     When the int8 gate refuses every variant the fp32 model is exported alone and the refusal is
@@ -201,7 +206,8 @@ def export_lsp(ckpt: Path, out: Path, int8_seconds: float, logs: Path) -> dict[s
     argv = ["lsp-export", "--checkpoint", str(ckpt), "--out", str(onnx), "--name", "lsp"]
     argv += ["--report", str(report)]
     try:
-        run_cli([*argv, "--int8", "--int8-seconds", str(int8_seconds)], logs / "lsp-export.log")
+        only = ["--int8-variants", *int8_variants] if int8_variants else []
+        run_cli([*argv, "--int8", "--int8-seconds", str(int8_seconds), *only], logs / "lsp-export.log")
         data = json.loads(report.read_text())
     except RuntimeError as exc:
         reason, variants = int8_refusal(logs / "lsp-export.log", exc)
@@ -460,7 +466,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     ckpt = train_lsp(dvm, out / "lsp_run", spec.lsp, args.device, logs)
     stage("lsp_train", t0)
     t0 = time.perf_counter()
-    export = export_lsp(ckpt, out, spec.int8_seconds, logs)
+    export = export_lsp(ckpt, out, spec.int8_seconds, logs, spec.int8_variants)
     stage("lsp_export", t0)
     t0 = time.perf_counter()
     eval_root = render_eval_set(out / "eval", spec, args.workers, logs)

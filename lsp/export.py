@@ -413,6 +413,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--int8-seconds", type=float, default=6.0, help="timing of each int8 variant and fp32, seconds"
     )
+    p.add_argument(
+        "--int8-variants",
+        nargs="+",
+        choices=[v.name for v in DEFAULT_VARIANTS],
+        default=None,
+        metavar="NAME",
+        help="quantise and time only these variants (default: all of "
+        f"{', '.join(v.name for v in DEFAULT_VARIANTS)}); the fastest that passes the gate is kept",
+    )
     p.add_argument("--opset", type=int, default=DEFAULT_OPSET, help="ONNX opset (legacy exporter)")
     p.add_argument("--name", default=None, help="model name in the metadata (default: output file stem)")
     p.add_argument("--parity-kitti", type=Path, default=None, help="KITTI object root for parity crops")
@@ -459,6 +468,7 @@ def main(argv: list[str] | None = None) -> int:
             tolerance_m=args.tolerance_m,
             int8_tolerance_m=args.int8_tolerance_m,
             int8_seconds=args.int8_seconds,
+            int8_variants=tuple(v for v in DEFAULT_VARIANTS if v.name in (args.int8_variants or [v.name])),
         )
     except (ParityError, Int8GateError) as exc:
         log.error("export refused: %s", exc)

@@ -94,6 +94,18 @@ def test_models_plot_timings_and_report_copy(proof: Path) -> None:
     assert "lsp_proof_height_scatter.png" in (copy / "lsp_proof.md").read_text()
 
 
+def test_quick_export_tries_only_its_int8_variants(proof: Path) -> None:
+    """``lsp-export --int8-variants``: only the named variants are quantised, timed and reported."""
+    report = json.loads((proof / "lsp_export.json").read_text())
+    expected = list(lsp_proof.PRESETS["quick"].int8_variants or ())
+    assert len(expected) == 2
+    if report.get("int8_refused"):  # neither passed the gate at toy size: the table still lists both
+        assert all(name in report["int8_variants"] for name in expected)
+    else:
+        assert [v["name"] for v in report["int8_report"]["variants"]] == expected
+        assert report["int8_variant"] in expected
+
+
 def test_a_second_run_reuses_every_stage(proof: Path) -> None:
     before = (proof / "lsp.onnx").stat().st_mtime_ns
     assert lsp_proof.main(["--out", str(proof), "--quick"]) == 0
