@@ -106,6 +106,8 @@ class TrainSpec:
     # FUMET only, our options (official: per-pixel, 0, False; measured in the ablation):
     scale_losses: str = "global"
     scale_parameter: bool = True
+    # Refit the scale for inference (eval-mode BatchNorm, no augmentation) after each epoch (ours).
+    scale_calibration: str = "inference"
     min_car_height_frac: float = 0.3  # of the training height: 29 px at 96, 58 px at 192
     skip_border_cars: bool = True
 
@@ -254,6 +256,8 @@ def train_argv(
         argv += ["--scale-losses", t.scale_losses, "--min-car-height-px", str(min_px)]
         argv.append("--scale-parameter" if t.scale_parameter else "--no-scale-parameter")
         argv.append("--skip-border-cars" if t.skip_border_cars else "--no-skip-border-cars")
+        if t.scale_parameter:
+            argv += ["--scale-calibration", t.scale_calibration]
     return argv
 
 
@@ -543,6 +547,19 @@ def render_markdown(r: dict[str, Any]) -> str:
                 r["fumet"]["scale_ratio_median"],
                 r["fumet"]["rmse_raw"],
             ],
+            *(
+                [
+                    [
+                        "FUMET at its trained scale (no inference refit)",
+                        r["fumet_trained_scale"]["abs_rel_raw"],
+                        r["fumet_trained_scale"]["abs_rel_median"],
+                        r["fumet_trained_scale"]["scale_ratio_median"],
+                        r["fumet_trained_scale"]["rmse_raw"],
+                    ]
+                ]
+                if r.get("fumet_trained_scale")
+                else []
+            ),
             [
                 "trivial: constant depth",
                 None,
@@ -1048,6 +1065,14 @@ def _eval_summary(ev: dict[str, Any], checkpoint: Path, out: Path) -> dict[str, 
     }
 
 
+def has_inference_scale(checkpoint: Path) -> bool:
+    """Whether a ``fumet-train`` checkpoint carries a ``--scale-calibration`` refit of its scale."""
+    import torch
+
+    ckpt = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    return ckpt.get("inference_log_scale") is not None
+
+
 def init_checkpoint(pretrained: Path, run: Path, out: Path) -> Path:
     """A ``fumet-train``-format checkpoint of the pretrained depth network (for ``fumet-eval``)."""
     import torch
@@ -1145,6 +1170,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         name: evaluate_depth(world, runs / name / "last.pt", out / f"eval_{name}", logs) for name in jobs
     }
     evals["init"] = evaluate_depth(world, init_ckpt, out / "eval_init", logs)
+    fumet_trained_scale = None
+    if has_inference_scale(runs / "fumet" / "last.pt"):  # the same network at its trained scale
+        fumet_trained_scale = evaluate_depth(
+            world, runs / "fumet" / "last.pt", out / "eval_fumet_trained_scale", logs,
+            extra=("--metric-scale", "trained"),
+        )  # fmt: skip
     trivial = trivial_baselines(world)
     seconds["eval"] = time.perf_counter() - t0
 
@@ -1166,6 +1197,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "fumet": _eval_summary(evals["fumet"], runs / "fumet" / "last.pt", out),
         "baseline": _eval_summary(evals["baseline"], runs / "baseline" / "last.pt", out),
         "init": _eval_summary(evals["init"], init_ckpt, out),
+        "fumet_trained_scale": (
+            None
+            if fumet_trained_scale is None
+            else _eval_summary(fumet_trained_scale, runs / "fumet" / "last.pt", out)
+        ),
         "trivial_baselines": trivial,
         "world": {**asdict(spec.world), "path": str((out / "world").relative_to(out))},
         "pretrain_world": {

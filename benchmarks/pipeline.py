@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -206,15 +207,19 @@ def fumet_history(run: Path) -> list[dict[str, Any]]:
 EVAL_SOURCE = "eval_source.json"  # what an eval.json was computed from: its arguments and checkpoint
 
 
-def evaluate_depth(world: Path, ckpt: Path, out: Path, logs: Path, part: str = "test") -> dict[str, Any]:
+def evaluate_depth(
+    world: Path, ckpt: Path, out: Path, logs: Path, part: str = "test", extra: Sequence[str] = ()
+) -> dict[str, Any]:
     """``fumet-eval`` on the world's split against ``depth_gt_02``; returns its summary (eval.json).
+
+    ``extra``: more ``fumet-eval`` arguments (e.g. ``--metric-scale trained``).
 
     An ``out`` already holding the evaluation of the same arguments and the same checkpoint bytes
     (sha256, in ``eval_source.json``) is reused, so a report rebuilt from finished runs does not
     evaluate them again; anything else (no stamp, another checkpoint) is evaluated afresh.
     """
     argv = ["fumet-eval", "--data-path", str(world), "--checkpoint", str(ckpt), "--split", "synth"]
-    argv += ["--part", part, "--out", str(out)]
+    argv += ["--part", part, "--out", str(out), *extra]
     with ckpt.open("rb") as fh:
         source = {"argv": argv[1:], "checkpoint_sha256": hashlib.file_digest(fh, "sha256").hexdigest()}
     stamp, summary = out / EVAL_SOURCE, out / "eval.json"

@@ -32,6 +32,8 @@ from typing import Any
 from lsp.utils.config import config_hash
 
 CAMERA_HEIGHT_MODES = ("online", "offline", "fine-tune")
+# --scale-calibration: "inference" refits --scale-parameter's scale to eval-mode, unaugmented frames.
+SCALE_CALIBRATIONS = ("none", "inference")
 
 
 def parse_source(text: str) -> tuple[str, str, str]:
@@ -107,6 +109,8 @@ class TrainConfig:
     scale_losses: str = "per-pixel"
     scale_parameter: bool = False
     scale_lr: float = 0.02
+    scale_calibration: str = "none"
+    calibration_frames: int = 512
     # camera height
     camera_height_mode: str = "online"
     initial_camera_height: str | None = None
@@ -143,6 +147,13 @@ class TrainConfig:
             raise ValueError(f"scale_losses must be per-pixel or global, got {self.scale_losses!r}")
         if self.scale_parameter and self.scale_losses != "global":
             raise ValueError("--scale-parameter needs --scale-losses global")
+        if self.scale_calibration not in SCALE_CALIBRATIONS:
+            got = self.scale_calibration
+            raise ValueError(f"scale_calibration must be one of {SCALE_CALIBRATIONS}, got {got!r}")
+        if self.scale_calibration != "none" and not self.scale_parameter:
+            raise ValueError("--scale-calibration inference needs --scale-parameter (it refits that scale)")
+        if self.calibration_frames < 1:
+            raise ValueError(f"calibration_frames must be >= 1, got {self.calibration_frames}")
         if self.scale_lr <= 0:
             raise ValueError(f"scale_lr must be > 0, got {self.scale_lr}")
         if self.min_car_height_px < 0:

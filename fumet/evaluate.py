@@ -197,6 +197,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=4, help="frames per forward pass")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda")
     p.add_argument("--max-frames", type=int, default=None, help="evaluate only the first N frames")
+    p.add_argument(
+        "--metric-scale", default="inference", choices=("inference", "trained"),
+        help="with --scale-parameter: the scale refitted by --scale-calibration (inference, the trained "
+        "one without a refit) or the trained one",
+    )  # fmt: skip
     p.add_argument("--out", type=Path, default=None, help="folder for eval.json and eval.md")
     return p
 
@@ -207,7 +212,7 @@ def run_eval(argv: list[str] | None = None) -> dict[str, Any]:
 
     args = build_parser().parse_args(argv)
     device = ("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device
-    net, cfg = load_depth_model(args.checkpoint, device)
+    net, cfg = load_depth_model(args.checkpoint, device, metric_scale=args.metric_scale)
     dataset = eval_dataset(
         args.dataset or cfg.dataset, args.data_path, args.split, args.part, (cfg.width, cfg.height)
     )
@@ -220,7 +225,8 @@ def run_eval(argv: list[str] | None = None) -> dict[str, Any]:
         net, dataset, gt, crop, args.min_depth, args.max_depth, (cfg.min_depth_m, cfg.max_depth_m),
         args.batch_size, device,
     )  # fmt: skip
-    summary.update({"checkpoint": str(args.checkpoint), "split": args.split, "part": args.part})
+    summary.update({"checkpoint": str(args.checkpoint), "split": args.split, "part": args.part,
+                    "metric_scale": args.metric_scale})  # fmt: skip
     report = markdown_report(summary, f"fumet-eval: {args.checkpoint} on {args.split}/{args.part}")
     print(report)
     if args.out:

@@ -31,7 +31,7 @@ import os
 import random
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -45,7 +45,7 @@ from torch.utils.data import DataLoader, DistributedSampler
 from tqdm.auto import tqdm
 
 from fumet import geometry as G
-from fumet.config import CAMERA_HEIGHT_MODES, TrainConfig, parse_source
+from fumet.config import CAMERA_HEIGHT_MODES, SCALE_CALIBRATIONS, TrainConfig, parse_source
 from fumet.data import (
     NO_AUGMENT,
     AugmentConfig,
@@ -490,6 +490,14 @@ class TrainState:
     epoch: int = 0  # completed epochs
     step: int = 0
     history: list[dict[str, Any]] = field(default_factory=list)
+    # --scale-calibration inference: log of the scale refitted for inference after the last epoch.
+    inference_log_scale: float | None = None
+
+    def inference_depth_scale(self) -> float:
+        """Metres per unit of depth at inference: the refitted scale if there is one, else the trained."""
+        if self.inference_log_scale is not None:
+            return math.exp(self.inference_log_scale)
+        return self.models.depth_scale()
 
 
 def use_amp(cfg: TrainConfig, info: DistInfo) -> bool:
@@ -621,6 +629,27 @@ def reduce_stats(stats: dict[str, Any], info: DistInfo) -> dict[str, Any]:
     return out
 
 
+def calibrate_after_epoch(state: TrainState) -> dict[str, Any] | None:
+    """``--scale-calibration inference`` at an epoch's end, once the bank has an ``H*``; None otherwise.
+
+    Sets ``state.inference_log_scale`` (kept from an earlier epoch when this pass finds no frame).
+    """
+    cfg, heights = state.cfg, state.bank.heights()
+    if cfg.scale_calibration != "inference" or state.models.scale is None or not heights:
+        return None
+    log_scale = float(state.models.scale.log_scale.detach())
+    result = calibrate_inference_scale(
+        state.models.depth_module, cfg, state.info, heights, log_scale, cfg.calibration_frames
+    )
+    if result is not None:
+        state.inference_log_scale = result["log_scale"]
+        log.info(
+            "scale calibration: trained s %.4f -> inference s %.4f (median log ratio %+.4f over %d frames)",
+            math.exp(log_scale), math.exp(result["log_scale"]), result["median_log_ratio"], result["frames"],
+        )  # fmt: skip
+    return result
+
+
 def end_epoch_update(state: TrainState) -> dict[str, Any]:
     """Close the epoch in the bank: gather samples over ranks, eq. 6 update (unless ``H*`` is fixed).
 
@@ -655,6 +684,54 @@ def end_epoch_update(state: TrainState) -> dict[str, Any]:
 
 
 @torch.no_grad()
+def _eval_mode_samples(
+    depth_net: DepthNet,
+    cfg: TrainConfig,
+    info: DistInfo,
+    car_heights: dict[str, np.ndarray] | None,
+    depth_scale: float = 1.0,
+    max_frames: int | None = None,
+    desc: str = "estimating H*",
+) -> Iterator[tuple[list[str], FrameSamples]]:
+    """``compute_frame_samples`` of ``depth_net`` as inference sees it: eval mode, no augmentation.
+
+    Over the training frames (``max_frames`` of them spread evenly, or all), this rank's share;
+    yields each batch's rig ids and samples. ``depth_scale`` multiplies the network's depth.
+    """
+    dataset = make_dataset(cfg, "train", NO_AUGMENT)
+    dataset.set_car_heights(car_heights)
+    n = len(dataset)
+    picks = range(n) if not max_frames or max_frames >= n else np.linspace(0, n - 1, max_frames).round()
+    indices = [int(i) for i in dict.fromkeys(int(i) for i in picks)][info.rank :: info.world_size]
+    subset = torch.utils.data.Subset(dataset, indices)
+    loader = DataLoader(subset, batch_size=cfg.batch_size, num_workers=cfg.num_workers)
+    was_training = depth_net.training
+    depth_net.eval()
+    try:
+        for batch in tqdm(loader, desc=desc, disable=not info.is_main, leave=False):
+            batch = to_device(batch, info.device)
+            _, depth = disp_to_depth(
+                depth_net(batch["image"][:, 0])[("disp", 0)].float(), cfg.min_depth_m, cfg.max_depth_m
+            )
+            masks = car_tensors(batch["segms"], batch["car_heights_m"])
+            samples = compute_frame_samples(
+                depth * depth_scale,
+                batch["K"],
+                batch["inv_K"],
+                masks.road,
+                masks.cars,
+                masks.heights_m,
+                car_valid=masks.valid,
+                min_road_fraction=cfg.min_road_fraction,
+                silhouette=cfg.silhouette,
+                min_car_height_px=cfg.min_car_height_px,
+                skip_border_cars=cfg.skip_border_cars,
+            )
+            yield [dataset.rig_ids[r] for r in batch["rig_index"].tolist()], samples
+    finally:
+        depth_net.train(was_training)
+
+
 def estimate_camera_heights(
     depth_net: DepthNet, cfg: TrainConfig, info: DistInfo, car_heights: dict[str, np.ndarray] | None
 ) -> dict[str, float]:
@@ -663,41 +740,60 @@ def estimate_camera_heights(
     Frames are sharded over ranks and the samples all-gathered, so every rank returns the same.
     ``car_heights`` is the per-frame table of the LSP pre-pass.
     """
-    dataset = make_dataset(cfg, "train", NO_AUGMENT)
-    dataset.set_car_heights(car_heights)
-    indices = list(range(info.rank, len(dataset), info.world_size))
-    subset = torch.utils.data.Subset(dataset, indices)
-    loader = DataLoader(subset, batch_size=cfg.batch_size, num_workers=cfg.num_workers)
-    was_training = depth_net.training
-    depth_net.eval()
     samples: dict[str, list[float]] = {}
-    for batch in tqdm(loader, desc="estimating H*", disable=not info.is_main):
-        batch = to_device(batch, info.device)
-        _, depth = disp_to_depth(
-            depth_net(batch["image"][:, 0])[("disp", 0)].float(), cfg.min_depth_m, cfg.max_depth_m
-        )
-        masks = car_tensors(batch["segms"], batch["car_heights_m"])
-        s = compute_frame_samples(
-            depth,
-            batch["K"],
-            batch["inv_K"],
-            masks.road,
-            masks.cars,
-            masks.heights_m,
-            car_valid=masks.valid,
-            min_road_fraction=cfg.min_road_fraction,
-            silhouette=cfg.silhouette,
-            min_car_height_px=cfg.min_car_height_px,
-            skip_border_cars=cfg.skip_border_cars,
-        )
-        for r, h, ok in zip(
-            batch["rig_index"].tolist(), s.scaled_height.tolist(), s.has_scale.tolist(), strict=True
-        ):
+    for rigs, s in _eval_mode_samples(depth_net, cfg, info, car_heights):
+        for rig, h, ok in zip(rigs, s.scaled_height.tolist(), s.has_scale.tolist(), strict=True):
             if ok:
-                samples.setdefault(dataset.rig_ids[r], []).append(h)
-    depth_net.train(was_training)
+                samples.setdefault(rig, []).append(h)
     gathered = all_gather_samples(samples)
     return {rig: float(np.median(v)) for rig, v in sorted(gathered.items()) if v}
+
+
+def calibrate_inference_scale(
+    depth_net: DepthNet,
+    cfg: TrainConfig,
+    info: DistInfo,
+    camera_heights_m: Mapping[str, float],
+    log_scale: float,
+    max_frames: int | None = None,
+) -> dict[str, Any] | None:
+    """``--scale-calibration inference``: the metric scale refitted to the network as inference runs it.
+
+    ``--scale-parameter`` learns ``s`` from L_cam on training batches: BatchNorm on batch statistics,
+    flips and colour jitter. Inference runs BatchNorm on its running statistics and unaugmented
+    frames, and the same network can give a differently scaled depth there. This refits ``s`` the
+    way L_cam's global form would with L_cam alone, on the frames as inference sees them: per
+    training frame the road camera height ``h`` of ``s D`` (eval mode, no augmentation) and
+    ``r = log(H*_rig / h)``; the new log scale is ``log s + median(r)`` (the L1 optimum). Uses no
+    ground truth: only the learnt ``H*`` and the training frames.
+
+    Args:
+        camera_heights_m: rig id -> ``H*`` (metres); frames of rigs without one do not count.
+        log_scale: the trained ``log s``.
+        max_frames: training frames used (spread evenly), None for all.
+
+    Returns:
+        ``{"log_scale", "trained_log_scale", "median_log_ratio", "mad_log_ratio", "frames"}``, or
+        None when no frame has both road and an ``H*``.
+    """
+    ratios: dict[str, list[float]] = {}
+    for rigs, s in _eval_mode_samples(
+        depth_net, cfg, info, None, math.exp(log_scale), max_frames, desc="calibrating scale"
+    ):
+        for rig, h, ok in zip(rigs, s.unscaled_height.tolist(), s.road_valid.tolist(), strict=True):
+            if ok and h > 0 and rig in camera_heights_m:
+                ratios.setdefault(rig, []).append(math.log(camera_heights_m[rig] / h))
+    values = np.asarray([v for vals in all_gather_samples(ratios).values() for v in vals], np.float64)
+    if values.size == 0:
+        return None
+    median = float(np.median(values))
+    return {
+        "log_scale": log_scale + median,
+        "trained_log_scale": log_scale,
+        "median_log_ratio": median,
+        "mad_log_ratio": float(np.median(np.abs(values - median))),
+        "frames": int(values.size),
+    }
 
 
 def parse_initial_heights(value: str | None, rig_ids: Sequence[str]) -> dict[str, float]:
@@ -804,6 +900,7 @@ def save_checkpoint(state: TrainState, path: Path) -> None:
         "metric_log_scale": (
             None if state.models.scale is None else float(state.models.scale.log_scale.detach())
         ),
+        "inference_log_scale": state.inference_log_scale,
         "optimizer": state.optimizer.state_dict(),
         "scheduler": state.scheduler.state_dict(),
         "scaler": state.scaler.state_dict(),
@@ -835,6 +932,7 @@ def restore_checkpoint(state: TrainState, path: Path) -> None:
     if state.models.scale is not None and ckpt.get("metric_log_scale") is not None:
         with torch.no_grad():
             state.models.scale.log_scale.fill_(float(ckpt["metric_log_scale"]))
+    state.inference_log_scale = ckpt.get("inference_log_scale")
     state.optimizer.load_state_dict(ckpt["optimizer"])
     state.scheduler.load_state_dict(ckpt["scheduler"])
     state.scaler.load_state_dict(ckpt["scaler"])
@@ -851,8 +949,14 @@ def load_depth_weights(path: Path) -> dict[str, Tensor]:
     return load_torch_file(path, "--init-depth", keys=("depth",))["depth"]
 
 
-def load_depth_model(checkpoint: Path, device: str | torch.device = "cpu") -> tuple[DepthNet, TrainConfig]:
+def load_depth_model(
+    checkpoint: Path, device: str | torch.device = "cpu", metric_scale: str = "inference"
+) -> tuple[DepthNet, TrainConfig]:
     """The trained depth network (eval mode) and the run's config from a ``fumet-train`` checkpoint.
+
+    With ``--scale-parameter`` the depth range carries the metric scale: ``metric_scale="inference"``
+    takes the ``--scale-calibration`` refit when the checkpoint has one (else the trained scale),
+    ``"trained"`` the trained scale.
 
     Raises ``FileNotFoundError`` or ``ValueError`` with one line naming the file.
     """
@@ -870,8 +974,14 @@ def load_depth_model(checkpoint: Path, device: str | torch.device = "cpu") -> tu
     cfg = TrainConfig.from_dict(ckpt["config"])
     net = create_depth_net(cfg.encoder, scales=tuple(cfg.scales))
     net.load_state_dict(ckpt["depth"])
-    if ckpt.get("metric_log_scale") is not None:  # --scale-parameter: s D is the range times s
-        s = math.exp(float(ckpt["metric_log_scale"]))
+    # --scale-parameter: s D is the range times s (the --scale-calibration refit when there is one).
+    if metric_scale not in ("inference", "trained"):
+        raise ValueError(f"metric_scale must be inference or trained, got {metric_scale!r}")
+    log_scale = ckpt.get("inference_log_scale") if metric_scale == "inference" else None
+    if log_scale is None:
+        log_scale = ckpt.get("metric_log_scale")
+    if log_scale is not None:
+        s = math.exp(float(log_scale))
         cfg = dataclasses.replace(cfg, min_depth_m=cfg.min_depth_m * s, max_depth_m=cfg.max_depth_m * s)
     return net.to(device).eval(), cfg
 
@@ -951,14 +1061,16 @@ def train(cfg: TrainConfig, resume: str | bool | None = None, overwrite: bool = 
         t0 = time.perf_counter()
         stats = reduce_stats(train_one_epoch(state, loader, sampler), info)
         bank_report = end_epoch_update(state)
+        calibration = calibrate_after_epoch(state)
         state.scheduler.step()
         state.epoch += 1
         record = {"epoch": state.epoch, "step": state.step, **stats, **bank_report,
+                  "metric_scale": state.models.depth_scale(), "calibration": calibration,
                   "epoch_s": time.perf_counter() - t0}  # fmt: skip
         if diag_data is not None:
             record["diagnostics"] = epoch_diagnostics(
                 state.models.depth_module, state.models.pose_module, diag_data, info.device,
-                cfg.min_depth_m, cfg.max_depth_m, cfg.diagnose_frames, state.models.depth_scale(),
+                cfg.min_depth_m, cfg.max_depth_m, cfg.diagnose_frames, state.inference_depth_scale(),
             )  # fmt: skip
         state.history.append(record)
         if info.is_main:
@@ -981,7 +1093,7 @@ def train(cfg: TrainConfig, resume: str | bool | None = None, overwrite: bool = 
                 log_epoch_scalars(writer, record)
                 log_sample_depth(
                     writer, state.models.depth_module, diag_data or dataset, cfg, state.epoch,
-                    state.models.depth_scale(),
+                    state.inference_depth_scale(),
                 )  # fmt: skip
                 writer.flush()
         barrier(info)
@@ -1041,6 +1153,10 @@ HELP = {
     "scale_parameter": "learn the metric scale as one factor on depth and pose translation, moved by "
     "L_cam and L_aux only (needs --scale-losses global; the photometric loss cannot see it)",
     "scale_lr": "Adam learning rate of --scale-parameter's log scale",
+    "scale_calibration": "after each epoch, refit --scale-parameter's scale on training frames as inference "
+    "runs the network (eval-mode BatchNorm, no augmentation; ours): none | inference. Checkpoints keep "
+    "both; inference uses the refitted one",
+    "calibration_frames": "training frames (spread evenly) of --scale-calibration's pass",
     "skip_border_cars": "cars touching the left, right or bottom edge give no scale sample and no L_aux",
     "first_update_epoch": "0-based epoch whose samples first enter H* (official 1: epoch 1's are dropped)",
     "diagnose_frames": "val frames with ground-truth depth used for the per-epoch diagnostics (0: off)",
@@ -1111,6 +1227,8 @@ def build_parser() -> argparse.ArgumentParser:
             kwargs["choices"] = ("official", "top") if f.name == "silhouette" else ("official", "cars")
         if f.name == "scale_losses":
             kwargs["choices"] = ("per-pixel", "global")
+        if f.name == "scale_calibration":
+            kwargs["choices"] = SCALE_CALIBRATIONS
         if f.name == "rig_mode":
             kwargs["choices"] = ("sequence", "rig")
         if f.name == "dataset":

@@ -53,6 +53,7 @@ COMMANDS = {
         Command("fumet-train", "fumet.train:main", "train"),
         Command("fumet-pretrain", "fumet.pretrain:main", "train"),
         Command("fumet-eval", "fumet.evaluate:main", "train"),
+        Command("fumet-calibrate", "fumet.calibrate:main", "train"),
         Command("fumet-export-gt", "fumet.evaluate:export_gt_main", "train"),
         Command("fumet-predict", "fumet.predict:main", "train"),
     )
@@ -119,5 +120,6 @@ fumet_synth = _script("fumet-synth")
 fumet_train = _script("fumet-train")
 fumet_pretrain = _script("fumet-pretrain")
 fumet_eval = _script("fumet-eval")
+fumet_calibrate = _script("fumet-calibrate")
 fumet_export_gt = _script("fumet-export-gt")
 fumet_predict = _script("fumet-predict")

@@ -27,6 +27,7 @@ MISTAKES = [
     ("lsp-export", ["--checkpoint", "{bad}", "--out", "{tmp}/m.onnx"], "{bad}: not a readable torch file"),
     ("fumet-train", ["--config", "{tmp}/missing.json"], "{tmp}/missing.json"),
     ("fumet-eval", ["--checkpoint", "{bad}", "--data-path", "{tmp}", "--split", "synth"], "{bad}"),
+    ("fumet-calibrate", ["--checkpoint", "{bad}"], "{bad}"),
     ("fumet-synth", ["--out", "/proc/no/such", "--sequences", "1", "--frames", "2"], "/proc/no"),
 ]
 

@@ -47,10 +47,19 @@ class OracleDepthNet(DepthNet):
     """Test double: the rendered depth of a world frame (looked up by its pixels) times ``exp(log_scale)``.
 
     A perfect depth network up to one unknown scale (initially 1/5); ``log_scale`` is trainable.
+    ``train_mode_factor`` multiplies the depth in train mode only: the stand-in for a BatchNorm network
+    whose batch statistics scale its depth differently from its running statistics.
     """
 
-    def __init__(self, data_path: str, pretrained: str | None = None, scales: tuple[int, ...] = (0, 1, 2, 3)):
+    def __init__(
+        self,
+        data_path: str,
+        pretrained: str | None = None,
+        scales: tuple[int, ...] = (0, 1, 2, 3),
+        train_mode_factor: float = 1.0,
+    ):
         super().__init__()
+        self.train_mode_factor = train_mode_factor
         self.scales = tuple(scales)
         self.log_scale = nn.Parameter(torch.tensor(float(np.log(0.2))))
         self.table = {}
@@ -67,13 +76,19 @@ class OracleDepthNet(DepthNet):
 
     def forward(self, image: torch.Tensor) -> dict[tuple[str, int], torch.Tensor]:
         depth = torch.stack([self.table[image_key(im)] for im in image]).unsqueeze(1).to(image.device)
-        scaled_disp = 1.0 / (depth * self.log_scale.exp())
+        factor = self.train_mode_factor if self.training else 1.0
+        scaled_disp = 1.0 / (depth * self.log_scale.exp() * factor)
         disp = ((scaled_disp - 0.01) / (10.0 - 0.01)).clamp(0, 1)  # inverse of disp_to_depth(0.1, 100)
         return {("disp", s): F.avg_pool2d(disp, 2**s) if s else disp for s in self.scales}
 
 
-def register_oracle(data_path: Path) -> None:
-    register_depth_net("world_oracle", lambda pretrained=None, **kw: OracleDepthNet(str(data_path), **kw))
+def register_oracle(data_path: Path, name: str = "world_oracle", train_mode_factor: float = 1.0) -> None:
+    register_depth_net(
+        name,
+        lambda pretrained=None, **kw: OracleDepthNet(
+            str(data_path), train_mode_factor=train_mode_factor, **kw
+        ),
+    )
 
 
 @pytest.fixture(scope="module")
@@ -435,6 +450,52 @@ def test_scale_parameter_learns_the_metre_and_checkpoints_carry_it(world: Path, 
     # An option that would change nothing is refused (a 2026-12-18 ablation row trained it for nothing).
     with pytest.raises(ValueError, match="--aux-normalisation cars needs --scale-losses per-pixel"):
         config(world, tmp_path, scale_losses="global", aux_normalisation="cars").validate()
+
+
+def _eval_scale_ratio(world: Path, checkpoint: Path, metric_scale: str) -> float:
+    argv = ["--data-path", str(world), "--checkpoint", str(checkpoint), "--split", "synth", "--part", "train"]
+    return run_eval([*argv, "--metric-scale", metric_scale])["scale_ratio_median"]
+
+
+def test_scale_calibration_refits_the_metre_to_inference_mode(world: Path, tmp_path: Path) -> None:
+    # Train mode gives 1.3x the depth of eval mode: the trained s fits training batches, so inference
+    # (eval mode) with it is short by that factor; the refit on eval-mode frames must undo it.
+    from fumet.calibrate import calibrate_checkpoint
+
+    register_oracle(world, "world_oracle_bn", train_mode_factor=1.3)
+    overrides = dict(epochs=3, tau_mid=1, scale_losses="global", scale_parameter=True, scale_lr=0.5)
+    cfg = config(world, tmp_path / "run", **overrides, **{**ORACLE, "encoder": "world_oracle_bn"},
+                 scale_calibration="inference")  # fmt: skip
+    result = train(cfg)
+    h_star = np.mean(list(result["camera_height_m"].values()))
+    assert h_star == pytest.approx(TOY_CAMERA_HEIGHT_M, rel=H_STAR_REL_TOL)
+    records = [json.loads(line) for line in (tmp_path / "run/metrics.jsonl").read_text().splitlines()]
+    assert records[0]["calibration"] is not None  # first_update_epoch 0: H* after epoch 1
+    ckpt_path = tmp_path / "run/last.pt"
+    ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    assert ckpt["inference_log_scale"] == pytest.approx(records[-1]["calibration"]["log_scale"])
+    # Eval mode with the refit is metric up to H*'s own error (a refit in train mode would be 1.3x off);
+    # --metric-scale trained evaluates the trained s instead.
+    truth = TOY_CAMERA_HEIGHT_M / h_star
+    assert _eval_scale_ratio(world, ckpt_path, "inference") == pytest.approx(truth, rel=0.03)
+    trained = _eval_scale_ratio(world, ckpt_path, "trained")
+    assert trained / truth == pytest.approx(
+        np.exp(ckpt["inference_log_scale"] - ckpt["metric_log_scale"]), rel=0.03
+    )
+    # fumet-calibrate afterwards gives what the option gave (the refit never feeds back into training).
+    posthoc = calibrate_checkpoint(ckpt_path, tmp_path / "posthoc.pt")
+    assert posthoc["log_scale"] == pytest.approx(ckpt["inference_log_scale"], abs=1e-6)
+    with pytest.raises(ValueError, match="--scale-calibration inference needs --scale-parameter"):
+        config(world, tmp_path, scale_calibration="inference").validate()
+
+
+def test_fumet_calibrate_refuses_a_run_without_a_scale_parameter(full_run: dict, tmp_path: Path) -> None:
+    from lsp.entry import run
+
+    ckpt = full_run["out"] / "last.pt"
+    before = ckpt.read_bytes()
+    assert run("fumet-calibrate", ["--checkpoint", str(ckpt), "--out", str(tmp_path / "x.pt")]) == 2
+    assert ckpt.read_bytes() == before and not (tmp_path / "x.pt").exists()
 
 
 @pytest.mark.skipif(not torch.ops.mkldnn._is_mkldnn_bf16_supported(), reason="needs a CPU with native bf16")
