@@ -110,7 +110,7 @@ class TrainConfig:
     scale_parameter: bool = False
     scale_lr: float = 0.02
     scale_calibration: str = "none"
-    calibration_frames: int = 512
+    calibration_frames: int = 256
     # camera height
     camera_height_mode: str = "online"
     initial_camera_height: str | None = None
