@@ -57,7 +57,15 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.common import LspService, child_env, cli, machine_description, md_table, write_report
+from benchmarks.common import (
+    LspService,
+    child_env,
+    cli,
+    machine_description,
+    md_table,
+    run_cli,
+    write_report,
+)
 from benchmarks.pipeline import (
     LspSpec,
     WorldSpec,
@@ -106,8 +114,9 @@ class TrainSpec:
     # FUMET only, our options (official: per-pixel, 0, False; measured in the ablation):
     scale_losses: str = "global"
     scale_parameter: bool = True
-    # Refit the scale for inference (eval-mode BatchNorm, no augmentation) after each epoch (ours).
-    scale_calibration: str = "inference"
+    # --scale-calibration (ours): "none" keeps the trained scale. The proof evaluates its FUMET
+    # network at the other scale too (fumet-calibrate's refit, or the trained one), see the README.
+    scale_calibration: str = "none"
     min_car_height_frac: float = 0.3  # of the training height: 29 px at 96, 58 px at 192
     skip_border_cars: bool = True
 
@@ -256,7 +265,7 @@ def train_argv(
         argv += ["--scale-losses", t.scale_losses, "--min-car-height-px", str(min_px)]
         argv.append("--scale-parameter" if t.scale_parameter else "--no-scale-parameter")
         argv.append("--skip-border-cars" if t.skip_border_cars else "--no-skip-border-cars")
-        if t.scale_parameter:
+        if t.scale_parameter and t.scale_calibration != "none":
             argv += ["--scale-calibration", t.scale_calibration]
     return argv
 
@@ -550,14 +559,14 @@ def render_markdown(r: dict[str, Any]) -> str:
             *(
                 [
                     [
-                        "FUMET at its trained scale (no inference refit)",
-                        r["fumet_trained_scale"]["abs_rel_raw"],
-                        r["fumet_trained_scale"]["abs_rel_median"],
-                        r["fumet_trained_scale"]["scale_ratio_median"],
-                        r["fumet_trained_scale"]["rmse_raw"],
+                        r["fumet_other_scale"]["label"],
+                        r["fumet_other_scale"]["abs_rel_raw"],
+                        r["fumet_other_scale"]["abs_rel_median"],
+                        r["fumet_other_scale"]["scale_ratio_median"],
+                        r["fumet_other_scale"]["rmse_raw"],
                     ]
                 ]
-                if r.get("fumet_trained_scale")
+                if r.get("fumet_other_scale")
                 else []
             ),
             [
@@ -1065,6 +1074,29 @@ def _eval_summary(ev: dict[str, Any], checkpoint: Path, out: Path) -> dict[str, 
     }
 
 
+def fumet_at_other_scale(
+    world: Path, run: Path, out: Path, logs: Path, spec: ProofSpec
+) -> dict[str, Any] | None:
+    """The FUMET network at the scale the proof does not judge: with ``--scale-calibration inference``
+    its trained scale, else ``fumet-calibrate``'s inference refit (a copy beside ``last.pt``); None
+    without ``--scale-parameter``."""
+    if not spec.train.scale_parameter:
+        return None
+    ckpt = run / "last.pt"
+    if has_inference_scale(ckpt):
+        ev = evaluate_depth(
+            world, ckpt, out / "eval_fumet_trained_scale", logs, extra=("--metric-scale", "trained")
+        )
+        return {"label": "FUMET at its trained scale (no inference refit)", **_eval_summary(ev, ckpt, out)}
+    refit = run / "last_inference_refit.pt"
+    if not refit.is_file():
+        run_cli(
+            ["fumet-calibrate", "--checkpoint", str(ckpt), "--out", str(refit)], logs / "fumet-calibrate.log"
+        )
+    ev = evaluate_depth(world, refit, out / "eval_fumet_inference_refit", logs)
+    return {"label": "FUMET after `fumet-calibrate` (inference refit)", **_eval_summary(ev, refit, out)}
+
+
 def has_inference_scale(checkpoint: Path) -> bool:
     """Whether a ``fumet-train`` checkpoint carries a ``--scale-calibration`` refit of its scale."""
     import torch
@@ -1170,12 +1202,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         name: evaluate_depth(world, runs / name / "last.pt", out / f"eval_{name}", logs) for name in jobs
     }
     evals["init"] = evaluate_depth(world, init_ckpt, out / "eval_init", logs)
-    fumet_trained_scale = None
-    if has_inference_scale(runs / "fumet" / "last.pt"):  # the same network at its trained scale
-        fumet_trained_scale = evaluate_depth(
-            world, runs / "fumet" / "last.pt", out / "eval_fumet_trained_scale", logs,
-            extra=("--metric-scale", "trained"),
-        )  # fmt: skip
+    other_scale = fumet_at_other_scale(world, runs / "fumet", out, logs, spec)
     trivial = trivial_baselines(world)
     seconds["eval"] = time.perf_counter() - t0
 
@@ -1197,11 +1224,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "fumet": _eval_summary(evals["fumet"], runs / "fumet" / "last.pt", out),
         "baseline": _eval_summary(evals["baseline"], runs / "baseline" / "last.pt", out),
         "init": _eval_summary(evals["init"], init_ckpt, out),
-        "fumet_trained_scale": (
-            None
-            if fumet_trained_scale is None
-            else _eval_summary(fumet_trained_scale, runs / "fumet" / "last.pt", out)
-        ),
+        "fumet_other_scale": other_scale,
         "trivial_baselines": trivial,
         "world": {**asdict(spec.world), "path": str((out / "world").relative_to(out))},
         "pretrain_world": {

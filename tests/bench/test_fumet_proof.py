@@ -36,11 +36,12 @@ def test_report_carries_the_contract(proof: Path) -> None:
         assert set(data[name]) >= {"abs_rel_raw", "abs_rel_median", "checkpoint"}
         assert (proof / data[name]["checkpoint"]).is_file()  # a path inside DIR
     assert "scale_ratio_median" in data["baseline"]
-    # --scale-calibration inference (H* exists after epoch 2): the same network at its trained scale too.
-    trained = data["fumet_trained_scale"]
-    assert trained["checkpoint"] == data["fumet"]["checkpoint"]
-    assert trained["abs_rel_median"] == pytest.approx(data["fumet"]["abs_rel_median"], rel=1e-6)
-    assert trained["scale_ratio_median"] != pytest.approx(data["fumet"]["scale_ratio_median"], rel=1e-9)
+    # The same network after fumet-calibrate's inference refit (H* exists after epoch 2), as a copy.
+    other = data["fumet_other_scale"]
+    assert other["label"] == "FUMET after `fumet-calibrate` (inference refit)"
+    assert other["checkpoint"] != data["fumet"]["checkpoint"] and (proof / other["checkpoint"]).is_file()
+    assert other["abs_rel_median"] == pytest.approx(data["fumet"]["abs_rel_median"], rel=1e-6)
+    assert other["scale_ratio_median"] != pytest.approx(data["fumet"]["scale_ratio_median"], rel=1e-9)
     assert set(data) >= {"world", "split", "device", "wall_s", "trivial_baselines", "targets"}
     assert (proof / data["world"]["path"] / "fumet_synth_config.json").is_file()
     assert set(data["trivial_baselines"]) == {"constant", "mean_depth"}
@@ -66,7 +67,7 @@ def test_report_carries_the_contract(proof: Path) -> None:
     text = (proof / "fumet_proof.md").read_text()
     assert "## Where the H* error comes from" in text and "median LSP / true" in text
     assert "## Targets" in text and "trivial: constant depth" in text and "Per-epoch diagnostics" in text
-    assert "FUMET at its trained scale (no inference refit)" in text
+    assert "FUMET after `fumet-calibrate` (inference refit)" in text
     copy = proof / "copy"
     assert (copy / "fumet_proof.md").is_file() and (copy / "fumet_proof_h_star.png").is_file()
     assert "fumet_proof_h_star.png" in (copy / "fumet_proof.md").read_text()
