@@ -730,6 +730,7 @@ def render_markdown(r: dict[str, Any]) -> str:
         "",
         metrics,
         "",
+        *_other_scale_val_lines(r.get("fumet_other_scale")),
         "## Targets",
         "",
         f"- Plain Monodepth2 median-scaled AbsRel <= {BASELINE_ABS_REL_MAX}: "
@@ -1074,27 +1075,68 @@ def _eval_summary(ev: dict[str, Any], checkpoint: Path, out: Path) -> dict[str, 
     }
 
 
+def _other_scale_val_lines(other: dict[str, Any] | None) -> list[str]:
+    """The report's line on the val frames: FUMET at the judged scale and at the other one."""
+    if not other or not other.get("val"):
+        return []
+    val, label = other["val"], other["label"]
+
+    def fig(e: dict[str, Any]) -> str:
+        ratio = e["abs_rel_raw"] / e["abs_rel_median"]
+        return f"AbsRel {e['abs_rel_raw']:.3f} raw / {e['abs_rel_median']:.3f} median scaled ({ratio:.3f}x)"
+
+    return [
+        f"On the {val['judged']['n_images']} val frames (where a choice between the two scales may be made; "
+        f"the test rows above only report it): FUMET {fig(val['judged'])}, median GT/pred "
+        f"{val['judged']['scale_ratio_median']:.3f}; {label} {fig(val['other'])}, median GT/pred "
+        f"{val['other']['scale_ratio_median']:.3f}.",
+        "",
+    ]
+
+
 def fumet_at_other_scale(
     world: Path, run: Path, out: Path, logs: Path, spec: ProofSpec
 ) -> dict[str, Any] | None:
     """The FUMET network at the scale the proof does not judge: with ``--scale-calibration inference``
     its trained scale, else ``fumet-calibrate``'s inference refit (a copy beside ``last.pt``); None
-    without ``--scale-parameter``."""
+    without ``--scale-parameter``.
+
+    Both scales are also evaluated on the world's val frames (``val``: the judged one and the other
+    one): a choice between them belongs there, the test figures only report it."""
     if not spec.train.scale_parameter:
         return None
     ckpt = run / "last.pt"
     if has_inference_scale(ckpt):
-        ev = evaluate_depth(
-            world, ckpt, out / "eval_fumet_trained_scale", logs, extra=("--metric-scale", "trained")
-        )
-        return {"label": "FUMET at its trained scale (no inference refit)", **_eval_summary(ev, ckpt, out)}
-    refit = run / "last_inference_refit.pt"
-    if not refit.is_file():
-        run_cli(
-            ["fumet-calibrate", "--checkpoint", str(ckpt), "--out", str(refit)], logs / "fumet-calibrate.log"
-        )
-    ev = evaluate_depth(world, refit, out / "eval_fumet_inference_refit", logs)
-    return {"label": "FUMET after `fumet-calibrate` (inference refit)", **_eval_summary(ev, refit, out)}
+        other_extra: tuple[str, ...] = ("--metric-scale", "trained")
+        other_ckpt, name = ckpt, "fumet_trained_scale"
+        label = "FUMET at its trained scale (no inference refit)"
+    else:
+        other_extra, other_ckpt, name = (), run / "last_inference_refit.pt", "fumet_inference_refit"
+        label = "FUMET after `fumet-calibrate` (inference refit)"
+        if not other_ckpt.is_file():
+            run_cli(
+                ["fumet-calibrate", "--checkpoint", str(ckpt), "--out", str(other_ckpt)],
+                logs / "fumet-calibrate.log",
+            )
+    ev = evaluate_depth(world, other_ckpt, out / f"eval_{name}", logs, extra=other_extra)
+    val = {
+        "judged": evaluate_depth(world, ckpt, out / "eval_fumet_val", logs, part="val"),
+        "other": evaluate_depth(
+            world, other_ckpt, out / f"eval_{name}_val", logs, part="val", extra=other_extra
+        ),
+    }
+    return {
+        "label": label,
+        **_eval_summary(ev, other_ckpt, out),
+        "val": {
+            k: {key: v for key, v in _eval_summary(e, other_ckpt, out).items() if key in _VAL_KEYS}
+            for k, e in val.items()
+        },
+    }
+
+
+# What the report keeps of a val-frame evaluation.
+_VAL_KEYS = ("abs_rel_raw", "abs_rel_median", "scale_ratio_median", "n_images")
 
 
 def has_inference_scale(checkpoint: Path) -> bool:

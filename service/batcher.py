@@ -27,10 +27,12 @@ each client's requests in flight), light clients (a load at most half the mean o
 crops queued) go before heavy ones: a client with a request or two in flight rides in the next batch,
 and that batch takes no heavy client's crops (its answer waits for the whole batch), while the
 clients that keep many in flight (a flood, from one address or several) take turns with the batches
-left; a heavy client whose oldest request has waited longer than ``starvation_s`` takes turns with
-the light ones (one request a round each), so it is still served under a steady stream of light
-clients, and a light client never waits behind more than one request of each. With one client it
-is plain FIFO.
+left. A heavy client whose oldest request has waited longer than ``starvation_s`` is overdue: the
+overdue clients, all together, take turns with the light ones (one overdue request, round-robin
+over the overdue clients, per light request), so each is still served under a steady stream of
+light clients, and a light client waits behind about one overdue request however many addresses a
+flood comes from (one per overdue client, as before, put the normal client's p99 at 4x its
+unattacked figure under an 8-address flood). With one client it is plain FIFO.
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ import asyncio
 import collections
 import concurrent.futures
 import contextlib
+import itertools
 import logging
 import time
 from collections.abc import Callable
@@ -59,6 +62,9 @@ _SERVED_MEMORY = 4096
 
 
 SHUTTING_DOWN = "the service is shutting down"
+
+# Client classes in a round (``DynamicBatcher._classes``), lower served first.
+LIGHT, OVERDUE, HEAVY = 0, 1, 2
 
 
 class QueueFullError(Exception):
@@ -93,7 +99,7 @@ class DynamicBatcher:
         starvation_s: a heavy client whose oldest queued request has waited longer than this takes
             turns with the light ones (None: twice ``max_queue_delay_s``, or 2 s without one).
         client_load: a client's load (requests in flight, say); light clients are served before
-            heavy ones (``_ranks``). None: every client alike (plain round-robin).
+            heavy ones (``_classes``). None: every client alike (plain round-robin).
         workers: most batches running at once (``run`` is then called from that many threads
             at once, so it must be thread-safe; ONNX Runtime's ``InferenceSession.run`` is).
     """
@@ -133,6 +139,10 @@ class DynamicBatcher:
         self._jobs: collections.deque[_Job] = collections.deque()
         self._batches_taken = 0
         self._last_served: dict[str, int] = {}  # client -> number of the last batch it rode in
+        # Class (LIGHT, OVERDUE) -> number of the last batch that held one of its jobs, and each
+        # queued client's class when the serving order was last computed.
+        self._class_served: dict[int, int] = {}
+        self._classes_now: dict[str, int] = {}
         self._pending = 0
         self._wakeup = asyncio.Event()
         self._closing = False
@@ -164,12 +174,13 @@ class DynamicBatcher:
     def expected_wait_s(self, n: int, client: str | None = None) -> float | None:
         """Seconds ``n`` more crops would wait behind the queue (None while the speed is unknown).
 
-        With ``client``, in the service's order (``_fair_order``), the client ranked by its load alone
-        (its new crops are not overdue): the crops of clients served before it count in full (a light
-        or overdue client's, for a heavy one), a client's of the same rank (``_ranks``)
-        count up to this client's own queued crops plus ``n`` (they take turns), a heavy client's
-        not at all for a light one; so a client with little queued or in flight waits little behind
-        a client with much.
+        With ``client``, in the service's order (``_fair_order``), the client classed by its load
+        alone (its new crops are not overdue). For a heavy client: every light and overdue client's
+        crops count in full, another heavy client's up to this client's own queued crops plus ``n``
+        (they take turns). For a light client: another light client's count up to its own plus
+        ``n``, the overdue clients' together up to the light crops counted (one overdue job is
+        served per light one), a heavy client's not at all; so a client with little queued or in
+        flight waits little behind clients with much.
         """
         rate = self._crops_per_s
         if rate is None or rate <= 0:
@@ -178,19 +189,19 @@ class DynamicBatcher:
             return (self._pending + n) / rate
         per_client = self._queues()
         own = sum(job.n for job in per_client.get(client, [])) + n
-        # The client ranked as if not overdue: being overdue moves up its oldest job, not the new
+        # The client classed as if not overdue: being overdue moves up its oldest job, not the new
         # one, which takes its turn with the clients of its load. Else an overdue flooder's
         # estimate would leave out the other flooders and admit it past the bound (its queue grows,
         # its jobs stay overdue: under an 8-address flood the queue held twice the bound).
-        ranks = self._ranks({**per_client, client: []})
-        mine = ranks.pop(client)
-        ahead = 0
-        for other, rank in ranks.items():
-            queued = sum(job.n for job in per_client[other])
-            if rank < mine:
-                ahead += queued
-            elif rank == mine:
-                ahead += min(queued, own)
+        classes = self._classes({**per_client, client: []})
+        mine = classes.pop(client)
+        queued = {other: sum(job.n for job in per_client[other]) for other in classes}
+        by_class = {c: [queued[o] for o, oc in classes.items() if oc == c] for c in (LIGHT, OVERDUE, HEAVY)}
+        if mine == HEAVY:
+            ahead = sum(by_class[LIGHT]) + sum(by_class[OVERDUE]) + sum(min(q, own) for q in by_class[HEAVY])
+        else:
+            light = own + sum(min(q, own) for q in by_class[LIGHT])
+            ahead = light - own + min(sum(by_class[OVERDUE]), light)
         return (own + ahead) / rate
 
     def _load(self, client: str) -> float:
@@ -289,39 +300,68 @@ class DynamicBatcher:
             per_client.setdefault(job.client, []).append(job)
         return per_client
 
-    def _ranks(self, queues: dict[str, list[_Job]]) -> dict[str, bool]:
-        """Each client's place in a round, lower first: heavy and not overdue. Heavy: its load is
-        more than half the mean load of the clients with jobs queued; half the mean, not the mean, so
-        that clients flooding alike stay in one class as their loads go up and down, taking turns
-        instead of overtaking each other. Overdue: its oldest job has waited longer than
-        ``starvation_s``; it then takes turns with the light clients rather than going before them,
-        so that a flood whose requests wait long cannot push a light client's request back."""
+    def _classes(self, queues: dict[str, list[_Job]]) -> dict[str, int]:
+        """Each client's class, lower served first: ``LIGHT``, ``OVERDUE`` (heavy, its oldest job
+        waited longer than ``starvation_s``) or ``HEAVY``. Heavy: its load is more than half the mean
+        load of the clients with jobs queued; half the mean, not the mean, so that clients flooding
+        alike stay in one class as their loads go up and down, taking turns instead of overtaking
+        each other."""
         overdue_since = time.perf_counter() - self.starvation_s
         loads = {client: self._load(client) for client in queues}
         mean = sum(loads.values()) / max(1, len(loads))
-        return {
-            client: 2 * loads[client] > mean and not (jobs and jobs[0].enqueued <= overdue_since)
-            for client, jobs in queues.items()
-        }
+        classes: dict[str, int] = {}
+        for client, jobs in queues.items():
+            if 2 * loads[client] <= mean:
+                classes[client] = LIGHT
+            else:
+                classes[client] = OVERDUE if jobs and jobs[0].enqueued <= overdue_since else HEAVY
+        return classes
+
+    def _round_robin(self, queues: list[tuple[str, list[_Job]]]) -> list[_Job]:
+        """The clients' jobs a round at a time, least recently served first (ties: oldest job
+        first, the order of ``queues``), each client's in arrival order."""
+        served = self._last_served
+        queues = sorted(queues, key=lambda kv: served.get(kv[0], 0))  # never served: 0, first
+        rounds = max((len(q) for _, q in queues), default=0)
+        return [q[i] for i in range(rounds) for _, q in queues if i < len(q)]
 
     def _fair_order(self) -> tuple[list[_Job], set[str]]:
-        """The queued jobs in serving order, and the clients ranked heavy (``_ranks``) among them.
+        """The queued jobs in serving order, and the clients of class ``HEAVY`` among them.
 
-        Round-robin over clients, each client's jobs in arrival order. Within a round: first the light
-        clients and the overdue heavy ones, then the other heavy ones, each group least recently
-        served first (ties: oldest job first), so that clients of one group take turns across batches
-        too, not only within one. Recomputed for every batch, so a light client is served before a
-        heavy one until its queue is empty (or, once the other's oldest job is overdue, they take
-        turns)."""
+        The light clients' jobs round-robin, alternating one for one with the overdue clients' jobs
+        round-robin (all overdue clients together take one turn, so that a flood from many
+        addresses whose requests wait long puts one of its requests before a light client's, not
+        one per address; the group served less recently goes first), then the other heavy
+        clients' round-robin. Recomputed for every batch, so a light client is served before a
+        heavy one until its queue is empty, and an overdue one is still served under a steady
+        stream of light clients."""
         per_client = self._queues()
         if len(per_client) <= 1:  # one client (plain FIFO), or none (its jobs were cancelled)
+            self._classes_now = {}
             return list(self._jobs), set()
-        ranks = self._ranks(per_client)
-        served = self._last_served
-        # Stable sort: ties keep the oldest-job order of _queues. Never served: 0, first.
-        queues = sorted(per_client.items(), key=lambda kv: (ranks[kv[0]], served.get(kv[0], 0)))
-        order = [q[i] for i in range(max(len(q) for _, q in queues)) for _, q in queues if i < len(q)]
-        return order, {client for client, heavy in ranks.items() if heavy}
+        classes = self._classes(per_client)
+        self._classes_now = classes
+        groups = {
+            c: [(client, jobs) for client, jobs in per_client.items() if classes[client] == c]
+            for c in (LIGHT, OVERDUE, HEAVY)
+        }
+        light, overdue = self._round_robin(groups[LIGHT]), self._round_robin(groups[OVERDUE])
+        if light and overdue and self._overdue_goes_first(groups[OVERDUE], groups[LIGHT]):
+            light, overdue = overdue, light
+        order = [job for pair in itertools.zip_longest(light, overdue) for job in pair if job is not None]
+        order += self._round_robin(groups[HEAVY])
+        return order, {client for client, c in classes.items() if c == HEAVY}
+
+    def _overdue_goes_first(
+        self, overdue: list[tuple[str, list[_Job]]], light: list[tuple[str, list[_Job]]]
+    ) -> bool:
+        """Whether the overdue group was served less recently than the light one (as groups: the
+        last batch holding a job of the class; ties, both never served: whose oldest job is older)."""
+
+        def key(group: list[tuple[str, list[_Job]]], cls: int) -> tuple[int, float]:
+            return self._class_served.get(cls, 0), min(jobs[0].enqueued for _, jobs in group)
+
+        return key(overdue, OVERDUE) < key(light, LIGHT)
 
     def _next_batch(self) -> list[_Job]:
         """Jobs, in serving order, that the next batch would hold: while they fit in ``max_batch``
@@ -358,6 +398,7 @@ class DynamicBatcher:
             self._last_served = {c: b for c, b in self._last_served.items() if c in queued}
         for job in taken:
             self._last_served[job.client] = self._batches_taken
+            self._class_served[self._classes_now.get(job.client, LIGHT)] = self._batches_taken
         chosen = {id(job) for job in taken}
         self._jobs = collections.deque(job for job in self._jobs if id(job) not in chosen)
         self._set_pending(self._pending - sum(job.n for job in taken))

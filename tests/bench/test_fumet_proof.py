@@ -42,6 +42,13 @@ def test_report_carries_the_contract(proof: Path) -> None:
     assert other["checkpoint"] != data["fumet"]["checkpoint"] and (proof / other["checkpoint"]).is_file()
     assert other["abs_rel_median"] == pytest.approx(data["fumet"]["abs_rel_median"], rel=1e-6)
     assert other["scale_ratio_median"] != pytest.approx(data["fumet"]["scale_ratio_median"], rel=1e-9)
+    # ... and both scales on the val frames, where a choice between them belongs: other frames
+    # than the test ones, the same network (median scaling cancels the scale).
+    val = other["val"]
+    assert set(val) == {"judged", "other"} and val["judged"]["n_images"] > 0
+    assert val["judged"]["abs_rel_median"] == pytest.approx(val["other"]["abs_rel_median"], rel=1e-6)
+    assert val["judged"]["abs_rel_median"] != pytest.approx(data["fumet"]["abs_rel_median"], rel=1e-9)
+    assert val["judged"]["scale_ratio_median"] != pytest.approx(val["other"]["scale_ratio_median"], rel=1e-9)
     assert set(data) >= {"world", "split", "device", "wall_s", "trivial_baselines", "targets"}
     assert (proof / data["world"]["path"] / "fumet_synth_config.json").is_file()
     assert set(data["trivial_baselines"]) == {"constant", "mean_depth"}
@@ -68,6 +75,7 @@ def test_report_carries_the_contract(proof: Path) -> None:
     assert "## Where the H* error comes from" in text and "median LSP / true" in text
     assert "## Targets" in text and "trivial: constant depth" in text and "Per-epoch diagnostics" in text
     assert "FUMET after `fumet-calibrate` (inference refit)" in text
+    assert "val frames (where a choice between the two scales may be made" in text
     copy = proof / "copy"
     assert (copy / "fumet_proof.md").is_file() and (copy / "fumet_proof_h_star.png").is_file()
     assert "fumet_proof_h_star.png" in (copy / "fumet_proof.md").read_text()

@@ -170,6 +170,46 @@ def test_a_heavy_client_waiting_longer_than_starvation_s_takes_turns_with_lighte
     assert _served_after_a_blocked_batch(starvation_s=0.1) == [[0], [100], [1], [2]]
 
 
+def test_overdue_clients_together_take_one_turn_per_light_request() -> None:
+    """Four flooding addresses, all overdue, and one polite client: the polite crop waits behind one
+    overdue crop, not one per address (an 8-address flood put the normal client's p99 at 4x its
+    unattacked figure that way), and the overdue clients still share the batches round-robin."""
+    import threading
+
+    calls: list[list[float]] = []
+    hold = threading.Event()
+
+    def network(batch: np.ndarray) -> np.ndarray:
+        hold.wait(10)
+        calls.append(batch[:, 0, 0, 0].tolist())
+        return batch.reshape(batch.shape[0], -1)[:, :3].copy()
+
+    async def main() -> None:
+        load = {"polite": 1, "other": 1, **{f"flood{k}": 16 for k in range(4)}}.get
+        b = DynamicBatcher(
+            network, max_batch=1, max_wait_s=0.0, queue_size=64, starvation_s=0.1, client_load=load
+        )
+        b.start()
+        running = asyncio.ensure_future(b.submit(_crops(1, -1), "other"))
+        await asyncio.sleep(0.05)  # the worker holds "other"'s batch: what follows stays queued
+        flood = [
+            asyncio.ensure_future(b.submit(_crops(1, 10 * k + j), f"flood{k}"))
+            for j in range(2)
+            for k in range(4)
+        ]
+        await asyncio.sleep(0.15)  # every flooding address is overdue now
+        polite = asyncio.ensure_future(b.submit(_crops(1, 100), "polite"))
+        await asyncio.sleep(0.01)
+        hold.set()
+        await asyncio.gather(running, *flood, polite)
+        await b.stop()
+
+    asyncio.run(main())
+    served = [batch[0] for batch in calls[1:]]
+    assert served[:2] == [0, 100]  # the longest-unserved group first, then the polite crop
+    assert served[2:] == [10, 20, 30, 1, 11, 21, 31]  # the addresses take turns
+
+
 def test_a_light_clients_batch_takes_no_heavy_clients_crops() -> None:
     # The polite crop runs in a batch of its own, not beside a greedy crop that would make its batch
     # twice as long; greedy's crops fill the batches after it.
