@@ -894,6 +894,11 @@ def run_ablations(args: argparse.Namespace, spec: ProofSpec, out: Path) -> dict[
                 "run": str(baseline_dirs[name].relative_to(out)),
                 **_eval_summary(bev, baseline_dirs[name] / "last.pt", out),
             }
+        # The reference's settings (its seed rows too): the other scale, on val and test frames.
+        other = None
+        if name == "proof" or name in SEED_ROWS:
+            tag = "" if run_dir == out / "runs" / "fumet" else f"_{name}"
+            other = fumet_at_other_scale(world, run_dir, out, logs, spec, tag=tag)
         learned = fumet_history(run_dir)[-1]["camera_height_m"]
         heights = camera_height_rows(learned, truth)
         errs = [r["rel_error"] for r in heights]
@@ -907,6 +912,7 @@ def run_ablations(args: argparse.Namespace, spec: ProofSpec, out: Path) -> dict[
                 "h_star_max_abs_rel_error": max((abs(e) for e in errs if e is not None), default=None),
                 **_eval_summary(ev, run_dir / "last.pt", out),
                 "baseline": baseline,
+                "other_scale": other,
             }
         )
     return {
@@ -982,6 +988,39 @@ def seed_summary_sentence(rows: list[dict[str, Any]], raw_over_median_target: fl
     )
 
 
+def other_scale_table(rows: list[dict[str, Any]]) -> list[str]:
+    """The reference's settings per seed at the judged scale and at the other one (the inference
+    refit, ``fumet_at_other_scale``), on the val frames (where a choice belongs) and the test frames."""
+    seeds = [r for r in _seed_rows(rows) if r.get("other_scale") and r["other_scale"].get("val")]
+    if not seeds:
+        return []
+
+    def ratio(e: dict[str, Any]) -> str:
+        return f"{e['abs_rel_raw'] / e['abs_rel_median']:.3f} ({e['scale_ratio_median']:.3f})"
+
+    table = md_table(
+        ["seed row", "val: judged scale", "val: other scale", "test: judged scale", "test: other scale"],
+        [
+            [
+                r["variant"],
+                ratio(r["other_scale"]["val"]["judged"]),
+                ratio(r["other_scale"]["val"]["other"]),
+                ratio(r),
+                ratio(r["other_scale"]),
+            ]
+            for r in seeds
+        ],
+    )
+    return [
+        f"Raw / median-scaled AbsRel (median GT/pred in brackets) per seed at the scale the proof judges "
+        f"and at the other one ({seeds[0]['other_scale']['label']}); a choice between them belongs to the "
+        "val columns, the test columns report it:",
+        "",
+        table,
+        "",
+    ]
+
+
 def render_ablation(data: dict[str, Any]) -> str:
     cap = data["steps_per_epoch_cap"]
     budget = f"{data['epochs']} epochs" + (f" of at most {cap} steps" if cap else "")
@@ -1036,6 +1075,7 @@ def render_ablation(data: dict[str, Any]) -> str:
                 "is at most 1.05).",
                 "",
                 *([seed_summary_sentence(data["rows"]), ""] if seed_summary_sentence(data["rows"]) else []),
+                *other_scale_table(data["rows"]),
                 *[line for note in skipped for line in (note, "")],
             ]
         )
@@ -1095,14 +1135,15 @@ def _other_scale_val_lines(other: dict[str, Any] | None) -> list[str]:
 
 
 def fumet_at_other_scale(
-    world: Path, run: Path, out: Path, logs: Path, spec: ProofSpec
+    world: Path, run: Path, out: Path, logs: Path, spec: ProofSpec, tag: str = ""
 ) -> dict[str, Any] | None:
     """The FUMET network at the scale the proof does not judge: with ``--scale-calibration inference``
     its trained scale, else ``fumet-calibrate``'s inference refit (a copy beside ``last.pt``); None
     without ``--scale-parameter``.
 
     Both scales are also evaluated on the world's val frames (``val``: the judged one and the other
-    one): a choice between them belongs there, the test figures only report it."""
+    one): a choice between them belongs there, the test figures only report it. ``tag`` goes into
+    the evaluation folders' names (``out/eval_*{tag}``), one per run evaluated."""
     if not spec.train.scale_parameter:
         return None
     ckpt = run / "last.pt"

@@ -126,6 +126,17 @@ def test_ablation_rows(proof: Path) -> None:
     assert "Not run: `cpu_bf16`: no bf16 here." in with_skip
     ratio = by["next_seed"]["abs_rel_median"] / by["next_seed"]["baseline"]["abs_rel_median"]
     assert f"{ratio:.3f} ({by['next_seed']['baseline']['abs_rel_median']:.3f})" in text
+    # The reference's settings, per seed, also after the inference refit, on val and test frames.
+    assert by["official_road"]["other_scale"] is None
+    for name in ("proof", "next_seed"):
+        other = by[name]["other_scale"]
+        assert other["checkpoint"] == f"ablation/{name}/last_inference_refit.pt"
+        assert (proof / other["checkpoint"]).is_file()
+        assert other["abs_rel_median"] == pytest.approx(by[name]["abs_rel_median"], rel=1e-6)
+        assert set(other["val"]) == {"judged", "other"}
+    assert "seed row | val: judged scale | val: other scale" in text
+    judged = by["next_seed"]["other_scale"]["val"]["judged"]
+    assert f"| next_seed | {judged['abs_rel_raw'] / judged['abs_rel_median']:.3f} (" in text
 
 
 def test_every_ablation_rows_flags() -> None:
