@@ -120,11 +120,16 @@ def test_clients_share_batches_round_robin_and_each_keeps_its_order() -> None:
 
 
 def _served_after_a_blocked_batch(
-    starvation_s: float, max_batch: int = 1, greedy_crops: int = 3, greedy_load: int = 3
+    starvation_s: float,
+    max_batch: int = 1,
+    greedy_crops: int = 3,
+    greedy_load: int = 3,
+    greedy_clients: int = 1,
 ) -> list[list[float]]:
     """Client "greedy" (``greedy_load`` requests in flight) queues ``greedy_crops`` one-crop requests
     (0, 1, ...) behind a running batch, 0.15 s later "polite" (1 in flight) queues one (100); the
-    batches that follow."""
+    batches that follow. With ``greedy_clients`` k > 1, clients "greedy0" ... each queue that many,
+    client c's j-th crop 10 c + j, in turns (every client's first, then every second, ...)."""
     import threading
 
     calls: list[list[float]] = []
@@ -136,7 +141,8 @@ def _served_after_a_blocked_batch(
         return batch.reshape(batch.shape[0], -1)[:, :3].copy()
 
     async def main() -> None:
-        load = {"greedy": greedy_load, "polite": 1, "other": 1}.get
+        names = ["greedy"] if greedy_clients == 1 else [f"greedy{c}" for c in range(greedy_clients)]
+        load = {**dict.fromkeys(names, greedy_load), "polite": 1, "other": 1}.get
         b = DynamicBatcher(
             network,
             max_batch=max_batch,
@@ -148,7 +154,11 @@ def _served_after_a_blocked_batch(
         b.start()
         running = asyncio.ensure_future(b.submit(_crops(1, -1), "other"))
         await asyncio.sleep(0.05)  # the worker holds "other"'s batch: what follows stays queued
-        greedy = [asyncio.ensure_future(b.submit(_crops(1, i), "greedy")) for i in range(greedy_crops)]
+        greedy = [
+            asyncio.ensure_future(b.submit(_crops(1, j if greedy_clients == 1 else 10 * c + j), name))
+            for j in range(greedy_crops)
+            for c, name in enumerate(names)
+        ]
         await asyncio.sleep(0.15)
         polite = asyncio.ensure_future(b.submit(_crops(1, 100), "polite"))
         await asyncio.sleep(0.01)
@@ -174,40 +184,9 @@ def test_overdue_clients_together_take_one_turn_per_light_request() -> None:
     """Four flooding addresses, all overdue, and one polite client: the polite crop waits behind one
     overdue crop, not one per address (an 8-address flood put the normal client's p99 at 4x its
     unattacked figure that way), and the overdue clients still share the batches round-robin."""
-    import threading
-
-    calls: list[list[float]] = []
-    hold = threading.Event()
-
-    def network(batch: np.ndarray) -> np.ndarray:
-        hold.wait(10)
-        calls.append(batch[:, 0, 0, 0].tolist())
-        return batch.reshape(batch.shape[0], -1)[:, :3].copy()
-
-    async def main() -> None:
-        load = {"polite": 1, "other": 1, **{f"flood{k}": 16 for k in range(4)}}.get
-        b = DynamicBatcher(
-            network, max_batch=1, max_wait_s=0.0, queue_size=64, starvation_s=0.1, client_load=load
-        )
-        b.start()
-        running = asyncio.ensure_future(b.submit(_crops(1, -1), "other"))
-        await asyncio.sleep(0.05)  # the worker holds "other"'s batch: what follows stays queued
-        flood = [
-            asyncio.ensure_future(b.submit(_crops(1, 10 * k + j), f"flood{k}"))
-            for j in range(2)
-            for k in range(4)
-        ]
-        await asyncio.sleep(0.15)  # every flooding address is overdue now
-        polite = asyncio.ensure_future(b.submit(_crops(1, 100), "polite"))
-        await asyncio.sleep(0.01)
-        hold.set()
-        await asyncio.gather(running, *flood, polite)
-        await b.stop()
-
-    asyncio.run(main())
-    served = [batch[0] for batch in calls[1:]]
-    assert served[:2] == [0, 100]  # the longest-unserved group first, then the polite crop
-    assert served[2:] == [10, 20, 30, 1, 11, 21, 31]  # the addresses take turns
+    served = _served_after_a_blocked_batch(starvation_s=0.1, greedy_crops=2, greedy_load=16, greedy_clients=4)
+    assert served[:2] == [[0], [100]]  # the longest-unserved group first, then the polite crop
+    assert served[2:] == [[10], [20], [30], [1], [11], [21], [31]]  # the addresses take turns
 
 
 def test_a_light_clients_batch_takes_no_heavy_clients_crops() -> None:
