@@ -60,6 +60,14 @@ class RssSampler:
         self._thread.join()
 
 
+def second_half_rss_growth(samples: list[float], rss_warm: float, rss_end: float) -> tuple[float, float]:
+    """The RSS (MiB) at the measured run's middle sample, and the growth from there to the end: what
+    a leak keeps adding, once the allocators' growth after the warm-up is over (no samples: the
+    warm-up's RSS stands for the middle)."""
+    middle = samples[len(samples) // 2] if samples else rss_warm
+    return middle, rss_end - middle
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m benchmarks.load_test",
@@ -180,8 +188,7 @@ def main(argv: list[str] | None = None) -> int:
     if result.failures or warm.failures:
         log.warning("failed requests %s; lsp-serve log tail:\n%s", result.errors, server_log[-4000:])
     growth = rss_end - rss_warm
-    rss_mid = sampler.samples[len(sampler.samples) // 2] if sampler.samples else rss_warm
-    second_half_growth = rss_end - rss_mid
+    rss_mid, second_half_growth = second_half_rss_growth(sampler.samples, rss_warm, rss_end)
     data: dict[str, Any] = {
         "machine": machine_description(),
         "model": str(args.model) if args.model else f"{args.backbone} {args.input_size} px, random init",

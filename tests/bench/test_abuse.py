@@ -182,3 +182,14 @@ def test_throughput_run_lets_every_client_in() -> None:
     extra = load_service_args(build_parser().parse_args(["--concurrency", "32"]))
     settings = Settings.from_env(**vars(serve_parser().parse_args(["--model", "m.onnx", *extra])))
     assert settings.max_client_requests >= 32 and settings.queue_size >= 64
+
+
+def test_the_load_tests_memory_check_tells_a_leak_from_the_allocators_last_growth() -> None:
+    from benchmarks.load_test import second_half_rss_growth
+
+    plateau = [208.5 + min(28.0, 2.0 * i) for i in range(40)]  # +28 MiB early on, then flat
+    leak = [208.5 + 2.0 * i for i in range(40)]  # 2 MiB a sample, all the way
+    assert second_half_rss_growth(plateau, 208.5, 237.0) == (236.5, 0.5)  # flat: within 20 MiB
+    middle, growth = second_half_rss_growth(leak, 208.5, 288.5)
+    assert middle == 248.5 and growth == 40.0  # beyond the default 20 MiB tolerance
+    assert second_half_rss_growth([], 208.5, 210.0) == (208.5, 1.5)
