@@ -566,7 +566,7 @@ def render_markdown(r: dict[str, Any]) -> str:
                         r["fumet_other_scale"]["rmse_raw"],
                     ]
                 ]
-                if r.get("fumet_other_scale")
+                if _has_figures(r.get("fumet_other_scale"))
                 else []
             ),
             [
@@ -991,9 +991,16 @@ def seed_summary_sentence(rows: list[dict[str, Any]], raw_over_median_target: fl
 def other_scale_table(rows: list[dict[str, Any]]) -> list[str]:
     """The reference's settings per seed at the judged scale and at the other one (the inference
     refit, ``fumet_at_other_scale``), on the val frames (where a choice belongs) and the test frames."""
-    seeds = [r for r in _seed_rows(rows) if r.get("other_scale") and r["other_scale"].get("val")]
+    seeds = [
+        r for r in _seed_rows(rows) if _has_figures(r.get("other_scale")) and r["other_scale"].get("val")
+    ]
+    refused = [
+        f"`{r['variant']}` has no other scale: `fumet-calibrate` refused ({r['other_scale']['refused']})."
+        for r in _seed_rows(rows)
+        if (r.get("other_scale") or {}).get("refused")
+    ]
     if not seeds:
-        return []
+        return [line for note in refused for line in (note, "")]
 
     def ratio(e: dict[str, Any]) -> str:
         return f"{e['abs_rel_raw'] / e['abs_rel_median']:.3f} ({e['scale_ratio_median']:.3f})"
@@ -1018,6 +1025,7 @@ def other_scale_table(rows: list[dict[str, Any]]) -> list[str]:
         "",
         table,
         "",
+        *[line for note in refused for line in (note, "")],
     ]
 
 
@@ -1115,9 +1123,18 @@ def _eval_summary(ev: dict[str, Any], checkpoint: Path, out: Path) -> dict[str, 
     }
 
 
+def _has_figures(other: dict[str, Any] | None) -> bool:
+    """Whether an other-scale entry (``fumet_at_other_scale``) holds an evaluation."""
+    return other is not None and "abs_rel_raw" in other
+
+
 def _other_scale_val_lines(other: dict[str, Any] | None) -> list[str]:
     """The report's line on the val frames: FUMET at the judged scale and at the other one."""
-    if not other or not other.get("val"):
+    if other is None:
+        return []
+    if other.get("refused"):
+        return [f"{other['label']}: none, `fumet-calibrate` refused ({other['refused']}).", ""]
+    if not _has_figures(other) or not other.get("val"):
         return []
     val, label = other["val"], other["label"]
 
@@ -1142,8 +1159,9 @@ def fumet_at_other_scale(
     without ``--scale-parameter``.
 
     Both scales are also evaluated on the world's val frames (``val``: the judged one and the other
-    one): a choice between them belongs there, the test figures only report it. ``tag`` goes into
-    the evaluation folders' names (``out/eval_*{tag}``), one per run evaluated."""
+    one): a choice between them belongs there, the test figures only report it. When
+    ``fumet-calibrate`` refuses (a collapsed run has no road to refit on), ``{label, refused}``.
+    ``tag`` goes into the evaluation folders' names (``out/eval_*{tag}``), one per run evaluated."""
     if not spec.train.scale_parameter:
         return None
     ckpt = run / "last.pt"
@@ -1155,15 +1173,20 @@ def fumet_at_other_scale(
         other_extra, other_ckpt, name = (), run / "last_inference_refit.pt", "fumet_inference_refit"
         label = "FUMET after `fumet-calibrate` (inference refit)"
         if not other_ckpt.is_file():
-            run_cli(
-                ["fumet-calibrate", "--checkpoint", str(ckpt), "--out", str(other_ckpt)],
-                logs / "fumet-calibrate.log",
-            )
-    ev = evaluate_depth(world, other_ckpt, out / f"eval_{name}", logs, extra=other_extra)
+            try:
+                run_cli(
+                    ["fumet-calibrate", "--checkpoint", str(ckpt), "--out", str(other_ckpt)],
+                    logs / f"fumet-calibrate{tag}.log",
+                )
+            except RuntimeError as exc:  # a run whose geometry collapsed has no road to refit on
+                lines = [line for line in str(exc).splitlines() if "error:" in line] or [str(exc)]
+                log.warning("no inference refit of %s: %s", ckpt, lines[-1])
+                return {"label": label, "refused": lines[-1].strip()}
+    ev = evaluate_depth(world, other_ckpt, out / f"eval_{name}{tag}", logs, extra=other_extra)
     val = {
-        "judged": evaluate_depth(world, ckpt, out / "eval_fumet_val", logs, part="val"),
+        "judged": evaluate_depth(world, ckpt, out / f"eval_fumet_val{tag}", logs, part="val"),
         "other": evaluate_depth(
-            world, other_ckpt, out / f"eval_{name}_val", logs, part="val", extra=other_extra
+            world, other_ckpt, out / f"eval_{name}_val{tag}", logs, part="val", extra=other_extra
         ),
     }
     return {

@@ -134,6 +134,7 @@ def test_ablation_rows(proof: Path) -> None:
         assert (proof / other["checkpoint"]).is_file()
         assert other["abs_rel_median"] == pytest.approx(by[name]["abs_rel_median"], rel=1e-6)
         assert set(other["val"]) == {"judged", "other"}
+        assert (proof / f"eval_fumet_inference_refit_val_{name}" / "eval.json").is_file()  # its own folder
     assert "seed row | val: judged scale | val: other scale" in text
     judged = by["next_seed"]["other_scale"]["val"]["judged"]
     assert f"| next_seed | {judged['abs_rel_raw'] / judged['abs_rel_median']:.3f} (" in text
@@ -278,3 +279,61 @@ def test_evaluation_is_reused_only_for_the_same_checkpoint(
     assert second["raw"]["abs_rel"] == pytest.approx(data["baseline"]["abs_rel_raw"], rel=1e-9)
     assert pipeline.evaluate_depth(world, ckpt, out, logs, part="val") != second  # other arguments
     assert len(calls) == 2
+
+
+def test_a_collapsed_seed_without_an_inference_refit_is_reported_not_fatal() -> None:
+    """A run whose geometry collapsed has no road to refit on: fumet-calibrate refuses, and the
+    reports say so instead of failing (a seed of the 2026-12-24 study did that)."""
+    refused = {
+        "label": "FUMET after `fumet-calibrate` (inference refit)",
+        "refused": "fumet-calibrate: error: no road",
+    }
+    fine = {
+        "label": refused["label"],
+        "abs_rel_raw": 0.13,
+        "abs_rel_median": 0.12,
+        "scale_ratio_median": 1.02,
+        "val": {
+            "judged": {
+                "abs_rel_raw": 0.127,
+                "abs_rel_median": 0.120,
+                "scale_ratio_median": 1.05,
+                "n_images": 9,
+            },
+            "other": {
+                "abs_rel_raw": 0.126,
+                "abs_rel_median": 0.120,
+                "scale_ratio_median": 1.04,
+                "n_images": 9,
+            },
+        },
+    }
+    rows = [
+        {
+            "variant": "proof",
+            "abs_rel_raw": 0.13,
+            "abs_rel_median": 0.124,
+            "scale_ratio_median": 1.03,
+            "other_scale": fine,
+        },
+        {
+            "variant": "third_seed",
+            "abs_rel_raw": 11.0,
+            "abs_rel_median": 0.9,
+            "scale_ratio_median": 9.0,
+            "other_scale": refused,
+        },
+    ]
+    text = "\n".join(fumet_proof.other_scale_table(rows))
+    assert "| proof | 1.058 (1.050) | 1.050 (1.040) | 1.048 (1.030) | 1.083 (1.020) |" in text
+    assert (
+        "`third_seed` has no other scale: `fumet-calibrate` refused (fumet-calibrate: error: no road)."
+        in text
+    )
+    assert "| third_seed |" not in text
+    assert fumet_proof.other_scale_table(rows[1:]) == [
+        "`third_seed` has no other scale: `fumet-calibrate` refused (fumet-calibrate: error: no road).",
+        "",
+    ]
+    assert "refused (fumet-calibrate: error: no road)" in fumet_proof._other_scale_val_lines(refused)[0]
+    assert fumet_proof._other_scale_val_lines(None) == []
