@@ -6,7 +6,7 @@
 
 The server's resident memory is sampled after a warm-up run (allocators and ONNX Runtime arenas reach
 most of their working size there), every half second during the measured run, and at its end. Memory
-is "flat" when it grew at most ``--rss-tolerance-mb`` over the measured run's second half: a leak
+is "flat" when it grew at most ``--rss-tolerance-mb`` over the measured run's second half (it may shrink): a leak
 grows with every request, in both halves alike, while the allocators' last growth after a short
 warm-up is over by then (it showed as +29 MiB from the warm-up to the end with +1 MiB from the
 middle to the end). The growth from the warm-up to the end is reported beside it. Writes reports/load_test.md
@@ -212,7 +212,7 @@ def main(argv: list[str] | None = None) -> int:
             else [],
         },
     }
-    flat = abs(second_half_growth) <= args.rss_tolerance_mb
+    flat = second_half_growth <= args.rss_tolerance_mb  # shrinking is not a leak
     ok = result.failures == 0 and warm.failures == 0 and flat
     s, r = result.summary(), data["rss_mb"]
     markdown = "\n".join(
