@@ -6,9 +6,9 @@
 
 The server's resident memory is sampled after a warm-up run (allocators and ONNX Runtime arenas reach
 most of their working size there), every half second during the measured run, and at its end. Memory
-is "flat" when it grew at most ``--rss-tolerance-mb`` over the measured run's second half (it may shrink): a leak
-grows with every request, in both halves alike, while the allocators' last growth after a short
-warm-up is over by then (it showed as +29 MiB from the warm-up to the end with +1 MiB from the
+is "flat" when it grew at most ``--rss-tolerance-mb`` over the measured run's second half (it may
+shrink): a leak grows with every request, in both halves alike, while the allocators' last growth
+after a short warm-up is over by then (it showed as +29 MiB from the warm-up to the end with +1 MiB from the
 middle to the end). The growth from the warm-up to the end is reported beside it. Writes reports/load_test.md
 and .json and prints them; exits 1 when a request failed or memory grew.
 
