@@ -915,8 +915,14 @@ def run_ablations(args: argparse.Namespace, spec: ProofSpec, out: Path) -> dict[
                 "other_scale": other,
             }
         )
+    proof_json = out / "fumet_proof.json"
+    trivial = None
+    if proof_json.is_file():  # the proof writes it before its ablations run
+        baselines = json.loads(proof_json.read_text()).get("trivial_baselines") or {}
+        trivial = {name: b["abs_rel_median"] for name, b in baselines.items()} or None
     return {
         "rows": rows,
+        "trivial_abs_rel_median": trivial,
         "skipped": skipped,
         "rigs": sorted(truth),
         "steps_per_epoch_cap": args.ablation_steps,
@@ -931,14 +937,35 @@ def _seed_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return [r for r in rows if r["variant"] == "proof" or r["variant"] in SEED_ROWS]
 
 
-def seed_spread(rows: list[dict[str, Any]]) -> dict[str, float] | None:
+def learned_something(row: dict[str, Any], trivial: dict[str, float] | None) -> bool:
+    """Whether a run's median-scaled AbsRel beats every trivial prediction (``trivial``: their
+    median-scaled AbsRel by name; None: not known, so every run counts)."""
+    return trivial is None or row["abs_rel_median"] < min(trivial.values())
+
+
+def _learned_nothing(rows: list[dict[str, Any]], trivial: dict[str, float] | None) -> str:
+    """The clause naming the seed rows that beat no trivial prediction ('' when none)."""
+    failed = [r for r in _seed_rows(rows) if not learned_something(r, trivial)]
+    if not failed or trivial is None:
+        return ""
+    names = ", ".join(f"`{r['variant']}` ({r['abs_rel_median']:.3f})" for r in failed)
+    return (
+        "learned nothing (median-scaled AbsRel not below a trivial prediction's "
+        f"{min(trivial.values()):.3f}): {names}"
+    )
+
+
+def seed_spread(
+    rows: list[dict[str, Any]], trivial: dict[str, float] | None = None
+) -> dict[str, float] | None:
     """How far the reference and its seed twins (``SEED_ROWS``) differ: the noise floor of one-seed rows.
 
     Returns the largest per-rig range (max - min over the seeds) of the H* errors, over the rigs
     that learned an H* in at least two of them, and the range of the median-scaled AbsRel; None
-    without the reference and a twin, or without such a rig.
+    without the reference and a twin, or without such a rig. Seeds that learned nothing
+    (``learned_something``) are left out: a collapse is not run-to-run spread.
     """
-    seeds = _seed_rows(rows)
+    seeds = [r for r in _seed_rows(rows) if learned_something(r, trivial)]
     if len(seeds) < 2 or seeds[0]["variant"] != "proof":
         return None
     ranges = []
@@ -952,39 +979,55 @@ def seed_spread(rows: list[dict[str, Any]]) -> dict[str, float] | None:
     return {"h_star_max_abs_diff": max(ranges), "abs_rel_median_abs_diff": max(abs_rel) - min(abs_rel)}
 
 
-def seed_spread_sentence(rows: list[dict[str, Any]]) -> str:
-    spread = seed_spread(rows)
+def seed_spread_sentence(rows: list[dict[str, Any]], trivial: dict[str, float] | None = None) -> str:
+    spread = seed_spread(rows, trivial)
+    failed = _learned_nothing(rows, trivial)
+    tail = f" (Left out of the spread, as they {failed}.)" if failed else ""
     if spread is None:
-        return "One seed each: differences below the run-to-run spread (unmeasured here) are not evidence."
-    n = len(_seed_rows(rows))
+        return (
+            "One seed each: differences below the run-to-run spread (unmeasured here) are not evidence."
+            + tail
+        )
+    n = sum(learned_something(r, trivial) for r in _seed_rows(rows))
     return (
         f"One seed each; the reference's settings with {n} seeds differ by up to "
         f"{100 * spread['h_star_max_abs_diff']:.1f} points of H* error on a rig and by "
         f"{spread['abs_rel_median_abs_diff']:.3f} in median-scaled AbsRel: a row that differs from the "
-        "reference by less than that is not evidence."
+        "reference by less than that is not evidence." + tail
     )
 
 
-def seed_summary_sentence(rows: list[dict[str, Any]], raw_over_median_target: float = 1.10) -> str:
+def seed_summary_sentence(
+    rows: list[dict[str, Any]], raw_over_median_target: float = 1.10, trivial: dict[str, float] | None = None
+) -> str:
     """The reference's settings over its seeds, the figures a reader checks for "reliably": each
-    seed's largest |H* error|, raw / median AbsRel (and how many meet the target) and FUMET's cost
-    over its own baseline. Empty with fewer than two seeds."""
+    seed's largest |H* error|, raw / median AbsRel (and how many meet the target: a seed that
+    learned nothing never does, whatever its ratio) and FUMET's cost over its own baseline (none
+    where that baseline learned nothing). Empty with fewer than two seeds."""
     seeds = _seed_rows(rows)
     if len(seeds) < 2:
         return ""
     ratios = [r["abs_rel_raw"] / r["abs_rel_median"] for r in seeds]
-    met = sum(x <= raw_over_median_target for x in ratios)
-    costs = [
-        f"{r['abs_rel_median'] / r['baseline']['abs_rel_median']:.3f}" if r.get("baseline") else "–"
-        for r in seeds
-    ]
+    met = sum(
+        x <= raw_over_median_target and learned_something(r, trivial)
+        for x, r in zip(ratios, seeds, strict=True)
+    )
+
+    def cost(r: dict[str, Any]) -> str:
+        if not r.get("baseline"):
+            return "–"
+        if not learned_something(r["baseline"], trivial):
+            return "– (its baseline learned nothing)"
+        return f"{r['abs_rel_median'] / r['baseline']['abs_rel_median']:.3f}"
+
     names = ", ".join(f"`{r['variant']}`" for r in seeds)
     worst = " / ".join(_abs_pct(r["h_star_max_abs_rel_error"]) for r in seeds)
+    failed = _learned_nothing(rows, trivial)
     return (
         f"The reference's settings over {len(seeds)} seeds ({names}): largest |H* error| {worst}; "
         f"raw / median AbsRel {' / '.join(f'{x:.3f}' for x in ratios)} (at most "
         f"{raw_over_median_target:.2f} in {met} of {len(seeds)}); FUMET's cost over the same seed's "
-        f"baseline {' / '.join(costs)}."
+        f"baseline {' / '.join(cost(r) for r in seeds)}." + (f" Seeds that {failed}." if failed else "")
     )
 
 
@@ -1030,6 +1073,7 @@ def other_scale_table(rows: list[dict[str, Any]]) -> list[str]:
 
 
 def render_ablation(data: dict[str, Any]) -> str:
+    summary = seed_summary_sentence(data["rows"], trivial=data.get("trivial_abs_rel_median"))
     cap = data["steps_per_epoch_cap"]
     budget = f"{data['epochs']} epochs" + (f" of at most {cap} steps" if cap else "")
     table = md_table(
@@ -1073,7 +1117,7 @@ def render_ablation(data: dict[str, Any]) -> str:
                 "proof's settings; each row's label says whether its setting is the official form or "
                 "ours); evaluated on the proof world's test frames. Wall time "
                 f"{data['wall_s'] / 60:.1f} min (runs already finished are reused and count 0). "
-                + seed_spread_sentence(data["rows"]),
+                + seed_spread_sentence(data["rows"], data.get("trivial_abs_rel_median")),
                 "",
                 *[line for note in data.get("notes", []) for line in (f"Note: {note}", "")],
                 table,
@@ -1082,7 +1126,7 @@ def render_ablation(data: dict[str, Any]) -> str:
                 "Monodepth2 trained from the same initialisation, seed and budget (in brackets; the target "
                 "is at most 1.05).",
                 "",
-                *([seed_summary_sentence(data["rows"]), ""] if seed_summary_sentence(data["rows"]) else []),
+                *([summary, ""] if summary else []),
                 *other_scale_table(data["rows"]),
                 *[line for note in skipped for line in (note, "")],
             ]
@@ -1181,7 +1225,8 @@ def fumet_at_other_scale(
             except RuntimeError as exc:  # a run whose geometry collapsed has no road to refit on
                 lines = [line for line in str(exc).splitlines() if "error:" in line] or [str(exc)]
                 log.warning("no inference refit of %s: %s", ckpt, lines[-1])
-                return {"label": label, "refused": lines[-1].strip()}
+                reason = lines[-1].split("(--debug")[0].strip()  # the CLI's one-line error, without its hint
+                return {"label": label, "refused": reason}
     ev = evaluate_depth(world, other_ckpt, out / f"eval_{name}{tag}", logs, extra=other_extra)
     val = {
         "judged": evaluate_depth(world, ckpt, out / f"eval_fumet_val{tag}", logs, part="val"),

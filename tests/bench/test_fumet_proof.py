@@ -118,8 +118,10 @@ def test_ablation_rows(proof: Path) -> None:
     assert reference["seed"] == 0
     text = (proof / "fumet_ablation.md").read_text()
     assert "where we differ from the official code" in text
-    assert fumet_proof.seed_spread_sentence(data["rows"]) in text  # measured or, at this size, unmeasured
-    assert fumet_proof.seed_summary_sentence(data["rows"]) in text
+    # measured or, at this size, unmeasured; seeds that beat no trivial prediction left out
+    assert fumet_proof.seed_spread_sentence(data["rows"], data["trivial_abs_rel_median"]) in text
+    assert set(data["trivial_abs_rel_median"]) == {"constant", "mean_depth"}
+    assert fumet_proof.seed_summary_sentence(data["rows"], trivial=data["trivial_abs_rel_median"]) in text
     assert "over 2 seeds (`proof`, `next_seed`)" in text
     assert "Note: trained apart" in fumet_proof.render_ablation({**data, "notes": ["trained apart"]})
     with_skip = fumet_proof.render_ablation({**data, "skipped": {"cpu_bf16": "no bf16 here"}})
@@ -237,6 +239,41 @@ def test_seed_summary_counts_the_seeds_meeting_the_raw_over_median_target() -> N
     assert "raw / median AbsRel 1.160 / 1.007 (at most 1.10 in 1 of 2)" in text
     assert "baseline 1.000 / 1.250." in text
     assert fumet_proof.seed_summary_sentence(rows[:2]) == ""  # one seed: nothing to summarise
+
+
+def test_a_seed_that_learned_nothing_never_meets_a_target_and_is_no_spread() -> None:
+    """A collapsed run's raw / median AbsRel can fall below 1.10 (seed 2 of the 2026-12-24 study:
+    0.363, its median-scaled AbsRel 2.894): it must not count as met, nor widen the seed spread."""
+    trivial = {"constant": 0.539, "mean_depth": 0.275}
+
+    def row(name: str, raw: float, median: float, errs: list[float], baseline: float) -> dict:
+        worst = max(abs(e) for e in errs)
+        return {
+            "variant": name,
+            "abs_rel_raw": raw,
+            "abs_rel_median": median,
+            "h_star_rel_errors": errs,
+            "h_star_max_abs_rel_error": worst,
+            "baseline": {"abs_rel_median": baseline},
+        }
+
+    rows = [
+        row("proof", 0.130, 0.124, [0.012, 0.008, -0.040], 0.125),
+        row("next_seed", 0.132, 0.129, [0.015, 0.015, -0.007], 2.830),
+        row("third_seed", 1.051, 2.894, [-0.553, -0.724, -0.532], 1.423),
+    ]
+    text = fumet_proof.seed_summary_sentence(rows, trivial=trivial)
+    assert "(at most 1.10 in 2 of 3)" in text  # not 3 of 3: third_seed's 0.363 does not count
+    assert "baseline 0.992 / – (its baseline learned nothing) / – (its baseline learned nothing)." in text
+    assert (
+        "learned nothing (median-scaled AbsRel not below a trivial prediction's 0.275): `third_seed` (2.894)"
+        in text
+    )
+    assert "in 3 of 3" in fumet_proof.seed_summary_sentence(rows)  # unknown trivial figures: every run counts
+    spread = fumet_proof.seed_spread(rows, trivial)
+    assert spread == pytest.approx({"h_star_max_abs_diff": 0.033, "abs_rel_median_abs_diff": 0.005})
+    sentence = fumet_proof.seed_spread_sentence(rows, trivial)
+    assert "with 2 seeds differ by up to 3.3 points" in sentence and "Left out of the spread" in sentence
 
 
 def test_parallel_runs_stop_at_the_first_failure(tmp_path: Path) -> None:
