@@ -17,7 +17,8 @@ project's real CLIs and reused when its output is already there:
 3. An LSP is trained (``lsp-synth`` -> ``lsp-train`` -> ``lsp-export``) unless ``--lsp-model`` is
    given, and ``lsp-serve`` serves it on loopback.
 4. From the same initialisation and seed, ``fumet-train`` trains (a) plain Monodepth2 (alpha = beta
-   = 0) and (b) FUMET, both with a pose-only first epoch (road pixels auto-masked there only), then
+   = 0) and (b) FUMET, both with a pose-only first epoch (road pixels auto-masked there only; four
+   pose networks compete there and the lowest photometric loss is kept, ``--pose-candidates``), then
    the depth network at lr 2e-5 and the pose network at 1e-3
    (``reports/fumet_first_depth_epoch.md`` measured why), and FUMET car heights from the service
    over HTTP, with
@@ -103,6 +104,9 @@ class TrainSpec:
     tau_mid: int = 3
     pose_lr_scale: float = 50.0  # the pose network at 1e-3, the depth network (pretrained) at 2e-5
     freeze_depth_epochs: int = 1
+    # Four pose networks compete in the warm-up, the lowest photometric loss is kept (ours): one
+    # alone settles on a sideways motion on some seeds, and the depth training then collapses.
+    pose_candidates: int = 4
     road_masking_epochs: int = 1  # road pixels auto-masked in the pose warm-up only (ours)
     encoder: str = "resnet18"
     seed: int = 0
@@ -250,6 +254,7 @@ def train_argv(
     argv += ["--rig-mode", t.rig_mode]
     argv += ["--init-depth", str(pretrained / "depth.pt"), "--pretrained", str(pretrained / "encoder.pth")]
     argv += ["--pose-lr-scale", str(t.pose_lr_scale), "--freeze-depth-epochs", str(t.freeze_depth_epochs)]
+    argv += ["--pose-candidates", str(t.pose_candidates)]
     if t.max_steps_per_epoch is not None:
         argv += ["--max-steps-per-epoch", str(t.max_steps_per_epoch)]
     if t.cpu_bf16:
@@ -712,7 +717,13 @@ def render_markdown(r: dict[str, Any]) -> str:
         f"({r['spec']['pretrain']['steps']} steps), then Monodepth2 {tr['encoder']} trained "
         f"{tr['epochs']} epochs, batch {tr['batch_size']}, lr {tr['lr']:g} (x{tr['lr_gamma']:g} after "
         f"epoch {tr['lr_step_epochs']}), pose lr x{tr['pose_lr_scale']:g}, the first "
-        f"{tr['freeze_depth_epochs']} epoch(s) training the pose only, road pixels auto-masked in the first "
+        f"{tr['freeze_depth_epochs']} epoch(s) training the pose only"
+        + (
+            f" ({tr['pose_candidates']} pose networks competing in the first, lowest photometric loss kept)"
+            if tr.get("pose_candidates", 1) > 1
+            else ""
+        )
+        + ", road pixels auto-masked in the first "
         f"{tr.get('road_masking_epochs', 0)} epoch(s) only (official afterwards), tau_mid {tr['tau_mid']}, "
         f"one H* per {_RIG_UNITS[tr.get('rig_mode', 'sequence')]}, "
         "twice from "

@@ -89,6 +89,8 @@ class TrainConfig:
     lr_gamma: float = 0.5
     pose_lr_scale: float = 1.0
     freeze_depth_epochs: int = 0
+    # ours: K pose networks (different decoder inits) compete in the first frozen-depth epoch
+    pose_candidates: int = 1
     seed: int = 0
     amp: bool = True
     cpu_bf16: bool = False
@@ -165,6 +167,11 @@ class TrainConfig:
             raise ValueError("--aux-normalisation cars needs --scale-losses per-pixel (global has no mean)")
         if self.pose_lr_scale <= 0 or self.freeze_depth_epochs < 0:
             raise ValueError("pose_lr_scale must be > 0 and freeze_depth_epochs >= 0")
+        if self.pose_candidates < 1:
+            raise ValueError(f"pose_candidates must be >= 1, got {self.pose_candidates}")
+        if self.pose_candidates > 1 and self.freeze_depth_epochs < 1:
+            # The candidates share the depth network's output, which only a frozen depth makes fair.
+            raise ValueError("--pose-candidates > 1 needs --freeze-depth-epochs >= 1 (they compete there)")
         if self.road_masking_epochs < 0:
             raise ValueError(f"road_masking_epochs must be >= 0, got {self.road_masking_epochs}")
         if self.first_update_epoch < 0:

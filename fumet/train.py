@@ -288,6 +288,88 @@ def build_optimizer(cfg: TrainConfig, models: Models) -> tuple[torch.optim.Optim
     return optimizer, scheduler
 
 
+@dataclass
+class PoseCandidates:
+    """``--pose-candidates K``: K - 1 more pose networks that compete with the main one in epoch 1.
+
+    A pose network trained from a random decoder against a frozen depth can settle on a wrong
+    motion (on the proof world: a mostly sideways translation, cosine 0.1-0.4 to the true forward
+    motion, at a higher photometric loss), and the depth training that follows collapses. The
+    candidates train side by side on the same batches and the same (frozen, shared) depth output,
+    each with its own Adam; at the end of the first frozen-depth epoch the one with the lowest
+    photometric loss over the epoch's second half is kept (no ground truth involved) and the
+    others are dropped. Candidate 0 is the main network, so K = 1 is the plain trainer.
+    """
+
+    nets: list[nn.Module]  # candidates 1..K-1 (DDP-wrapped under torchrun)
+    modules: list[PoseNet]
+    optimizers: list[torch.optim.Optimizer]
+    rec_sums: list[float] = field(default_factory=list)  # candidate 0 first, over the counted steps
+    counted_steps: int = 0
+
+    @staticmethod
+    def build(cfg: TrainConfig, info: DistInfo) -> PoseCandidates:
+        """Candidates 1..K-1 with their own seeds, leaving the global RNG where it was."""
+        nets, modules, optimizers = [], [], []
+        name = cfg.pose_encoder or cfg.encoder
+        ids = [info.device.index] if info.device.type == "cuda" else None
+        with torch.random.fork_rng(devices=[info.device] if info.device.type == "cuda" else []):
+            for k in range(1, cfg.pose_candidates):
+                torch.manual_seed(cfg.seed * 1000 + k)
+                pose = create_pose_net(name, pretrained=cfg.pretrained).to(info.device)
+                if cfg.channels_last:
+                    pose = pose.to(memory_format=torch.channels_last)
+                modules.append(pose)
+                ddp = info.world_size > 1
+                nets.append(nn.parallel.DistributedDataParallel(pose, device_ids=ids) if ddp else pose)
+                optimizers.append(torch.optim.Adam(pose.parameters(), lr=cfg.lr * cfg.pose_lr_scale))
+        return PoseCandidates(nets, modules, optimizers, [0.0] * cfg.pose_candidates)
+
+    def step(self, batch: dict[str, Tensor], outputs: dict[str, Any], cfg: TrainConfig,
+             generator: torch.Generator, road_masking: bool) -> list[float]:  # fmt: skip
+        """One optimiser step of each extra candidate on ``batch``; returns their photometric losses."""
+        photometric = dataclasses.replace(cfg, alpha=0.0, beta=0.0)  # L_rec (+ a constant L_sm) only
+        scale = outputs.get("depth_scale")
+        scale = None if scale is None else scale.detach()  # L_cam / L_aux move s; candidates never do
+        recs = []
+        for net, optimizer in zip(self.nets, self.optimizers, strict=True):
+            transforms = pose_transforms(batch["image"], net, cfg.frame_offsets, scale)
+            out = compute_losses(
+                batch, {**outputs, "T": transforms, "depth_scale": scale},
+                torch.zeros(0), torch.zeros(0, dtype=torch.bool), 0.0, 0.0, photometric, generator,
+                road_masking=road_masking,
+            )  # fmt: skip
+            optimizer.zero_grad(set_to_none=True)
+            out.total.backward()
+            optimizer.step()
+            recs.append(out.terms["rec"])
+        return recs
+
+    def record(self, recs: list[float]) -> None:
+        """Count one step's photometric losses (candidate 0 first)."""
+        self.rec_sums = [a + b for a, b in zip(self.rec_sums, recs, strict=True)]
+        self.counted_steps += 1
+
+    def keep_best(self, models: Models, optimizer: torch.optim.Optimizer, info: DistInfo) -> dict[str, Any]:
+        """Copy the winner's weights and Adam state into the main pose network; returns the tally."""
+        tally = [*self.rec_sums, float(self.counted_steps)]
+        sums = torch.tensor(tally, dtype=torch.float64, device=info.device)
+        if info.world_size > 1:
+            dist.all_reduce(sums)
+        steps = max(float(sums[-1]), 1.0)
+        means = (sums[:-1] / steps).tolist()
+        best = int(np.argmin(means))
+        if best > 0:
+            winner = self.modules[best - 1]
+            models.pose_module.load_state_dict(winner.state_dict())
+            won = self.optimizers[best - 1].state
+            main_params = list(models.pose_module.parameters())
+            for p_main, p_won in zip(main_params, winner.parameters(), strict=True):
+                optimizer.state[p_main] = {k: v.clone() if torch.is_tensor(v) else v
+                                           for k, v in won[p_won].items()}  # fmt: skip
+        return {"rec": means, "kept": best, "steps": int(steps)}
+
+
 # --- one step ---------------------------------------------------------------------------------
 
 
@@ -333,15 +415,27 @@ def forward_batch(
     with torch.set_grad_enabled(torch.is_grad_enabled() and not frozen_depth):
         outputs = models.depth(images[:, 0])
     scale = models.scale() if models.scale is not None else None
+    transforms = pose_transforms(images, models.pose, cfg.frame_offsets, scale)
+    return {"disp": {s: outputs[("disp", s)] for s in cfg.scales}, "T": transforms, "depth_scale": scale}
+
+
+def pose_transforms(
+    images: Tensor, pose: nn.Module, frame_offsets: Sequence[int], scale: Tensor | None = None
+) -> dict[int, Tensor]:
+    """Target->source transforms ``{j: (B, 4, 4)}`` of ``images`` (B, T, 3, H, W), target first.
+
+    The pose network always sees the earlier frame first (Monodepth2); ``scale`` (metres per unit,
+    ``--scale-parameter``) multiplies the translation.
+    """
     transforms = {}
-    for j, offset in enumerate(cfg.frame_offsets[1:], start=1):
+    for j, offset in enumerate(frame_offsets[1:], start=1):
         if offset < 0:
-            axis_angle, translation = models.pose(images[:, j], images[:, 0])
+            axis_angle, translation = pose(images[:, j], images[:, 0])
         else:
-            axis_angle, translation = models.pose(images[:, 0], images[:, j])
+            axis_angle, translation = pose(images[:, 0], images[:, j])
         translation = translation.float() if scale is None else translation.float() * scale
         transforms[j] = G.transformation_from_parameters(axis_angle.float(), translation, invert=offset < 0)
-    return {"disp": {s: outputs[("disp", s)] for s in cfg.scales}, "T": transforms, "depth_scale": scale}
+    return transforms
 
 
 @dataclass
@@ -492,6 +586,8 @@ class TrainState:
     history: list[dict[str, Any]] = field(default_factory=list)
     # --scale-calibration inference: log of the scale refitted for inference after the last epoch.
     inference_log_scale: float | None = None
+    # --pose-candidates: the competing pose networks, during the first epoch only (never checkpointed)
+    pose_candidates: PoseCandidates | None = None
 
     def inference_depth_scale(self) -> float:
         """Metres per unit of depth at inference: the refitted scale if there is one, else the trained."""
@@ -549,6 +645,8 @@ def train_one_epoch(state: TrainState, loader: DataLoader, sampler: DistributedS
     noise = torch.Generator(device=info.device).manual_seed(
         cfg.seed * 100003 + epoch_index * 7919 + info.rank
     )
+    # The candidates' automask noise has its own stream: the main network's is that of a K = 1 run.
+    candidate_noise = torch.Generator(device=info.device).manual_seed(cfg.seed * 100019 + info.rank)
     sums = {"loss": 0.0, "rec": 0.0, "smooth": 0.0, "cam": 0.0, "aux": 0.0}
     counts = {"steps": 0, "frames": 0, "frames_with_scale": 0, "cars": 0, "inliers": 0}
     step_times: list[float] = []
@@ -582,6 +680,12 @@ def train_one_epoch(state: TrainState, loader: DataLoader, sampler: DistributedS
         state.scaler.scale(out.total).backward()
         state.scaler.step(state.optimizer)
         state.scaler.update()
+        if state.pose_candidates is not None and frozen:
+            recs = state.pose_candidates.step(
+                batch, outputs, cfg, candidate_noise, road_masking=cfg.road_masked(epoch_index)
+            )
+            if i >= n_steps // 2:  # the second half: past the first steps' transient
+                state.pose_candidates.record([out.terms["rec"], *recs])
         if out.samples is not None:
             state.bank.add(frame_rigs, out.samples.scaled_height, out.samples.has_scale)
             counts["frames_with_scale"] += int(out.samples.has_scale.sum())
@@ -1054,12 +1158,21 @@ def train(cfg: TrainConfig, resume: str | bool | None = None, overwrite: bool = 
         initial_heights = heights
         log.info("initial H* from %s: %s", cfg.init_checkpoint, heights)
 
+    if state.epoch == 0 and cfg.pose_candidates > 1:  # a resumed run is past the competition
+        state.pose_candidates = PoseCandidates.build(cfg, info)
     metrics_path = out / "metrics.jsonl"
     diag_data = diagnostics_dataset(cfg) if info.is_main else None
     writer = run_tensorboard_writer(cfg, out) if info.is_main else None
     while state.epoch < cfg.epochs:
         t0 = time.perf_counter()
         stats = reduce_stats(train_one_epoch(state, loader, sampler), info)
+        if state.pose_candidates is not None:
+            stats["pose_candidates"] = state.pose_candidates.keep_best(state.models, state.optimizer, info)
+            state.pose_candidates = None
+            if info.is_main:
+                tally = stats["pose_candidates"]
+                log.info("pose candidates: photometric loss over the epoch's second half %s; keeping %d",
+                         [round(r, 5) for r in tally["rec"]], tally["kept"])  # fmt: skip
         bank_report = end_epoch_update(state)
         calibration = calibrate_after_epoch(state)
         state.scheduler.step()
@@ -1171,6 +1284,8 @@ HELP = {
     "lr_gamma": "learning-rate decay factor",
     "pose_lr_scale": "pose network learning rate = --lr times this (1 in Monodepth2)",
     "freeze_depth_epochs": "first N epochs train the pose network only (warm-up from a pretrained depth net)",
+    "pose_candidates": "K pose networks from different initialisations train side by side in the first "
+    "frozen-depth epoch; the lowest photometric loss over its second half is kept (ours; 1: off)",
     "seed": "seed of init, shuffling and augmentation",
     "amp": "mixed precision on CUDA (fp16 autocast, gradient scaler)",
     "cpu_bf16": "bf16 autocast of the forward pass on a CPU with AMX or AVX-512 BF16 (ours; losses and "

@@ -10,6 +10,7 @@ world's camera height (1.65 m) from the cars alone.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import socket
@@ -321,6 +322,60 @@ def test_frozen_depth_epochs_train_only_the_pose(world: Path, tmp_path: Path) ->
         assert torch.equal(ckpt["depth"][name], p.detach()), name
     assert any(not torch.equal(ckpt["pose"][n], p.detach()) for n, p in pose0.named_parameters())
     assert [g["lr"] for g in ckpt["optimizer"]["param_groups"]] == pytest.approx([cfg.lr, 3.0 * cfg.lr])
+
+
+def test_pose_candidates_compete_in_the_warm_up_without_touching_the_main_run(
+    world: Path, tmp_path: Path
+) -> None:
+    plain = config(world, tmp_path / "k1", epochs=2, freeze_depth_epochs=1, max_steps_per_epoch=2,
+                   pose_lr_scale=3.0)  # fmt: skip
+    train(plain)
+    three = dataclasses.replace(plain, out=str(tmp_path / "k3"), pose_candidates=3)
+    train(three)
+    k1, k3 = ([json.loads(x) for x in (tmp_path / d / "metrics.jsonl").read_text().splitlines()]
+              for d in ("k1", "k3"))  # fmt: skip
+    tally = k3[0]["pose_candidates"]
+    assert len(tally["rec"]) == 3 and tally["steps"] == 1  # the second half of a two-step epoch
+    assert tally["kept"] == int(np.argmin(tally["rec"]))
+    assert "pose_candidates" not in k1[0] and "pose_candidates" not in k3[1]  # epoch 1 only
+    # Candidate 0 is the K = 1 run itself: its epoch-1 losses are that run's, to the bit.
+    assert k3[0]["rec"] == k1[0]["rec"]
+    assert (k3[1]["rec"] == k1[1]["rec"]) == (tally["kept"] == 0)  # a kept candidate > 0 changes epoch 2
+    with pytest.raises(ValueError, match="needs --freeze-depth-epochs >= 1"):
+        TrainConfig(data_path="d", split="s", out="o", lsp="l", pose_candidates=2).validate()
+    with pytest.raises(ValueError, match="pose_candidates must be >= 1"):
+        TrainConfig(data_path="d", split="s", out="o", lsp="l", pose_candidates=0).validate()
+
+
+def test_keep_best_installs_the_winning_pose_and_its_adam_state() -> None:
+    from fumet.networks import create_pose_net
+    from fumet.train import Models, PoseCandidates
+    from lsp.utils.distributed import DistInfo
+
+    info = DistInfo(rank=0, world_size=1, local_rank=0, device=torch.device("cpu"))
+    cfg = TrainConfig(data_path="d", split="s", out="o", lsp="l", encoder="resnet18", freeze_depth_epochs=1,
+                      pose_candidates=3, channels_last=False)  # fmt: skip
+    torch.manual_seed(0)
+    main_pose = create_pose_net("resnet18")
+    models = Models(nn.Identity(), main_pose, nn.Identity(), main_pose)  # type: ignore[arg-type]
+    optimizer = torch.optim.Adam(main_pose.parameters(), lr=1e-3)
+    candidates = PoseCandidates.build(cfg, info)
+    frames = torch.rand(2, 3, 64, 64), torch.rand(2, 3, 64, 64)
+    for net, opt in zip([main_pose, *candidates.nets], [optimizer, *candidates.optimizers], strict=True):
+        axis_angle, translation = net(*frames)
+        (axis_angle.sum() + translation.sum()).backward()
+        opt.step()
+    pairs = zip(candidates.modules[0].parameters(), candidates.modules[1].parameters(), strict=True)
+    assert any(not torch.equal(a, b) for a, b in pairs)  # their own initialisations
+    winner = candidates.modules[1]  # candidate 2
+    candidates.record([0.3, 0.2, 0.1])
+    tally = candidates.keep_best(models, optimizer, info)
+    assert tally == {"rec": pytest.approx([0.3, 0.2, 0.1]), "kept": 2, "steps": 1}
+    for (name, got), want in zip(main_pose.state_dict().items(), winner.state_dict().values(), strict=True):
+        assert torch.equal(got, want), name
+    for p_main, p_won in zip(main_pose.parameters(), winner.parameters(), strict=True):
+        ours, theirs = optimizer.state[p_main], candidates.optimizers[1].state[p_won]
+        assert torch.equal(ours["exp_avg"], theirs["exp_avg"]) and ours["exp_avg"] is not theirs["exp_avg"]
 
 
 def test_road_masking_epochs_mask_the_road_in_the_warm_up_only(
