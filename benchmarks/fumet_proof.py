@@ -759,6 +759,12 @@ def render_markdown(r: dict[str, Any]) -> str:
         "",
         "## Per-epoch diagnostics",
         "",
+        "Pose warm-up (epoch 1, depth frozen; L_rec over the epoch's second half): "
+        + pose_warmup_sentence("FUMET", pose_warmup(r["fumet_history"]))
+        + "; "
+        + pose_warmup_sentence("baseline", pose_warmup(r["baseline_history"]))
+        + ".",
+        "",
         "FUMET (val frames, after per-frame median alignment; 1.0 is right):",
         "",
         diag,
@@ -904,13 +910,15 @@ def run_ablations(args: argparse.Namespace, spec: ProofSpec, out: Path) -> dict[
             baseline = {
                 "run": str(baseline_dirs[name].relative_to(out)),
                 **_eval_summary(bev, baseline_dirs[name] / "last.pt", out),
+                "pose_warmup": pose_warmup(fumet_history(baseline_dirs[name])),
             }
         # The reference's settings (its seed rows too): the other scale, on val and test frames.
         other = None
         if name == "proof" or name in SEED_ROWS:
             tag = "" if run_dir == out / "runs" / "fumet" else f"_{name}"
             other = fumet_at_other_scale(world, run_dir, out, logs, spec, tag=tag)
-        learned = fumet_history(run_dir)[-1]["camera_height_m"]
+        history = fumet_history(run_dir)
+        learned = history[-1]["camera_height_m"]
         heights = camera_height_rows(learned, truth)
         errs = [r["rel_error"] for r in heights]
         rows.append(
@@ -924,6 +932,7 @@ def run_ablations(args: argparse.Namespace, spec: ProofSpec, out: Path) -> dict[
                 **_eval_summary(ev, run_dir / "last.pt", out),
                 "baseline": baseline,
                 "other_scale": other,
+                "pose_warmup": pose_warmup(history),
             }
         )
     proof_json = out / "fumet_proof.json"
@@ -1042,6 +1051,32 @@ def seed_summary_sentence(
     )
 
 
+def pose_warmup(history: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """A run's pose-only first epoch: the pose candidates' tally (``--pose-candidates``; None for
+    one) and the pose's translation against the true motion after it (None without diagnostics)."""
+    if not history:
+        return None
+    first = history[0]
+    return {
+        "candidates": first.get("pose_candidates"),
+        "translation_ratio": (first.get("diagnostics") or {}).get("translation_ratio"),
+        "rec": first.get("rec"),
+    }
+
+
+def pose_warmup_sentence(name: str, warmup: dict[str, Any] | None) -> str:
+    """One run's warm-up in words: candidates' photometric losses, the one kept, its translation."""
+    if not warmup:
+        return f"{name}: no warm-up record"
+    ratio = warmup.get("translation_ratio")
+    moved = f"s|t| / true motion {ratio:.2f} after it" if ratio is not None else "no translation diagnostic"
+    tally = warmup.get("candidates")
+    if not tally:
+        return f"{name}: one pose network, {moved}"
+    losses = " / ".join(f"{x:.4f}" for x in tally["rec"])
+    return f"{name}: candidates' L_rec {losses}, kept {tally['kept']}, {moved}"
+
+
 def other_scale_table(rows: list[dict[str, Any]]) -> list[str]:
     """The reference's settings per seed at the judged scale and at the other one (the inference
     refit, ``fumet_at_other_scale``), on the val frames (where a choice belongs) and the test frames."""
@@ -1080,6 +1115,26 @@ def other_scale_table(rows: list[dict[str, Any]]) -> list[str]:
         table,
         "",
         *[line for note in refused for line in (note, "")],
+    ]
+
+
+def warmup_lines(rows: list[dict[str, Any]]) -> list[str]:
+    """The seed rows' pose warm-ups (FUMET and the same seed's baseline), one bullet each."""
+    bullets = [
+        f"- `{r['variant']}`: "
+        + pose_warmup_sentence("FUMET", r.get("pose_warmup"))
+        + "; "
+        + pose_warmup_sentence("baseline", (r.get("baseline") or {}).get("pose_warmup"))
+        for r in _seed_rows(rows)
+        if r.get("pose_warmup") or (r.get("baseline") or {}).get("pose_warmup")
+    ]
+    if not bullets:
+        return []
+    return [
+        "Pose warm-up per seed (epoch 1, depth frozen; L_rec over the epoch's second half):",
+        "",
+        *bullets,
+        "",
     ]
 
 
@@ -1138,6 +1193,7 @@ def render_ablation(data: dict[str, Any]) -> str:
                 "is at most 1.05).",
                 "",
                 *([summary, ""] if summary else []),
+                *warmup_lines(data["rows"]),
                 *other_scale_table(data["rows"]),
                 *[line for note in skipped for line in (note, "")],
             ]

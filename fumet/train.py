@@ -1171,7 +1171,8 @@ def train(cfg: TrainConfig, resume: str | bool | None = None, overwrite: bool = 
             state.pose_candidates = None
             if info.is_main:
                 tally = stats["pose_candidates"]
-                log.info("pose candidates: photometric loss over the epoch's second half %s; keeping %d",
+                log.info("pose candidates: photometric loss over the epoch's second half %s; keeping %d "
+                         "(the epoch's logged losses are candidate 0's)",
                          [round(r, 5) for r in tally["rec"]], tally["kept"])  # fmt: skip
         bank_report = end_epoch_update(state)
         calibration = calibrate_after_epoch(state)

@@ -60,6 +60,12 @@ def test_report_carries_the_contract(proof: Path) -> None:
         {**data, "notes": ["trained beside other runs"]}
     )
     assert len(data["fumet_history"]) == data["spec"]["train"]["epochs"]
+    # Both runs' pose warm-ups: four candidates, the lowest photometric loss kept, in the report.
+    for history in (data["fumet_history"], data["baseline_history"]):
+        tally = history[0]["pose_candidates"]
+        assert len(tally["rec"]) == 4 and tally["kept"] == min(range(4), key=tally["rec"].__getitem__)
+    warmup = fumet_proof.pose_warmup_sentence("FUMET", fumet_proof.pose_warmup(data["fumet_history"]))
+    assert f"kept {data['fumet_history'][0]['pose_candidates']['kept']}" in warmup
     assert all("diagnostics" in h for h in data["fumet_history"])
     assert (proof / "h_star.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     networks = data["oracle"]["networks"]
@@ -74,6 +80,7 @@ def test_report_carries_the_contract(proof: Path) -> None:
     text = (proof / "fumet_proof.md").read_text()
     assert "## Where the H* error comes from" in text and "median LSP / true" in text
     assert "## Targets" in text and "trivial: constant depth" in text and "Per-epoch diagnostics" in text
+    assert warmup in text
     assert "FUMET after `fumet-calibrate` (inference refit)" in text
     assert "val frames (where a choice between the two scales may be made" in text
     copy = proof / "copy"
@@ -138,6 +145,12 @@ def test_ablation_rows(proof: Path) -> None:
         assert set(other["val"]) == {"judged", "other"}
         assert (proof / f"eval_fumet_inference_refit_val_{name}" / "eval.json").is_file()  # its own folder
     assert "seed row | val: judged scale | val: other scale" in text
+    # Each seed row's pose warm-up, FUMET's and its baseline's, from the runs' first epoch.
+    for name in ("proof", "next_seed"):
+        for warm in (by[name]["pose_warmup"], by[name]["baseline"]["pose_warmup"]):
+            assert len(warm["candidates"]["rec"]) == 4 and warm["rec"] is not None
+    assert "Pose warm-up per seed" in text and "- `next_seed`: FUMET: candidates' L_rec" in text
+    assert "official_road" not in "".join(fumet_proof.warmup_lines(data["rows"]))
     judged = by["next_seed"]["other_scale"]["val"]["judged"]
     assert f"| next_seed | {judged['abs_rel_raw'] / judged['abs_rel_median']:.3f} (" in text
 
