@@ -387,3 +387,19 @@ def test_a_collapsed_seed_without_an_inference_refit_is_reported_not_fatal() -> 
     ]
     assert "refused (fumet-calibrate: error: no road)" in fumet_proof._other_scale_val_lines(refused)[0]
     assert fumet_proof._other_scale_val_lines(None) == []
+
+
+def test_pose_warmup_in_words_with_one_network_or_none() -> None:
+    one = [{"epoch": 1, "rec": 0.077, "diagnostics": {"translation_ratio": 0.46}}, {"epoch": 2}]
+    assert fumet_proof.pose_warmup(one) == {"candidates": None, "translation_ratio": 0.46, "rec": 0.077}
+    words = fumet_proof.pose_warmup_sentence("baseline", fumet_proof.pose_warmup(one))
+    assert words == "baseline: one pose network, s|t| / true motion 0.46 after it"
+    no_diag = fumet_proof.pose_warmup(
+        [{"epoch": 1, "rec": 0.07, "pose_candidates": {"rec": [0.07, 0.06], "kept": 1, "steps": 9}}]
+    )
+    assert fumet_proof.pose_warmup_sentence("FUMET", no_diag) == (
+        "FUMET: candidates' L_rec 0.0700 / 0.0600, kept 1, no translation diagnostic"
+    )
+    assert fumet_proof.pose_warmup([]) is None
+    assert fumet_proof.pose_warmup_sentence("FUMET", None) == "FUMET: no warm-up record"
+    assert fumet_proof.warmup_lines([{"variant": "proof", "pose_warmup": None, "baseline": None}]) == []
