@@ -293,7 +293,7 @@ class PoseCandidates:
     """``--pose-candidates K``: K - 1 more pose networks that compete with the main one in epoch 1.
 
     A pose network trained from a random decoder against a frozen depth can settle on a wrong
-    motion (on the proof world: a mostly sideways translation, cosine 0.1-0.4 to the true forward
+    motion (on the proof world: a mostly sideways translation, cosine -0.2 to 0.4 to the true forward
     motion, at a higher photometric loss), and the depth training that follows collapses. The
     candidates train side by side on the same batches and the same (frozen, shared) depth output,
     each with its own Adam; at the end of the first frozen-depth epoch the one with the lowest
