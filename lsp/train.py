@@ -21,6 +21,8 @@ From Python: ``train(TrainConfig(data_root=..., out=...)) -> TrainResult``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import functools
 import json
 import logging
 import math
@@ -28,7 +30,7 @@ import os
 import random
 import time
 import warnings
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -87,6 +89,10 @@ class TrainConfig:
     hidden_dim: int = 256
     drop_path_rate: float = 0.0
     epochs: int = 15
+    # Minutes of training (train + validation passes): the epochs become as many as fit, at most
+    # ``epochs``, decided from epoch 1's measured time; the saved config then says ``epochs: N`` and no
+    # budget, so a replay trains exactly those N epochs (``budget_epochs``).
+    time_budget_min: float | None = None
     batch_size: int = 32
     lr: float = 5e-4
     lr_end: float = 4e-4
@@ -116,6 +122,17 @@ class TrainConfig:
             raise ValueError(f"amp must be auto, none, bf16 or fp16, got {self.amp!r}")
         if self.epochs < 1 or self.batch_size < 1:
             raise ValueError("epochs and batch_size must be >= 1")
+        if self.time_budget_min is not None:
+            if not self.time_budget_min > 0:
+                raise ValueError(f"time_budget_min must be > 0 minutes, got {self.time_budget_min}")
+            if self.warmup_epochs < 1:
+                # The lr decay depends on the epoch count, which the budget fixes after epoch 1: with a
+                # warm-up of at least one epoch no step has used the decay yet, so the schedule is
+                # exactly that of a run given --epochs N from the start.
+                raise ValueError(
+                    f"time_budget_min needs warmup_epochs >= 1 (got {self.warmup_epochs}): the budget "
+                    "picks the epochs after epoch 1, before the lr decay starts"
+                )
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -248,11 +265,25 @@ def build_optimizer_and_scheduler(
         [{"params": decay, "weight_decay": config.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
         lr=config.lr,
     )
-    total = config.epochs * steps_per_epoch
-    warmup = round(config.warmup_epochs * steps_per_epoch)
-    end_ratio = config.lr_end / config.lr
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, warmup, total, end_ratio))
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(config, steps_per_epoch))
     return optimizer, scheduler
+
+
+def lr_lambda(config: TrainConfig, steps_per_epoch: int) -> Callable[[int], float]:
+    """``lr_factor`` for ``config.epochs`` epochs of ``steps_per_epoch`` steps (LambdaLR's lambda)."""
+    return functools.partial(
+        lr_factor,
+        warmup_steps=round(config.warmup_epochs * steps_per_epoch),
+        total_steps=config.epochs * steps_per_epoch,
+        end_ratio=config.lr_end / config.lr,
+    )
+
+
+def budget_epochs(time_budget_min: float, first_epoch_s: float, max_epochs: int) -> int:
+    """Epochs that fit in ``time_budget_min`` minutes when each takes ``first_epoch_s`` seconds
+    (epoch 1's train + validation time), between 1 and ``max_epochs``."""
+    fit = math.floor(time_budget_min * 60.0 / max(first_epoch_s, 1e-9))
+    return max(1, min(max_epochs, fit))
 
 
 class _Standardised(nn.Module):
@@ -408,6 +439,15 @@ def _gather_rng(info: DistInfo) -> list[dict[str, Any]]:
     return states
 
 
+def _max_over_ranks(value: float, info: DistInfo, device: torch.device) -> float:
+    """The largest ``value`` over the processes (every rank then makes the same budget decision)."""
+    if not info.enabled:
+        return value
+    t = torch.tensor([value], dtype=torch.float64, device=device)
+    dist.all_reduce(t, op=dist.ReduceOp.MAX)
+    return float(t.item())
+
+
 def _write_metrics(path: Path, metrics: Sequence[dict[str, Any]]) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text("".join(json.dumps(m, sort_keys=True) + "\n" for m in metrics))
@@ -476,6 +516,19 @@ def _train(config: TrainConfig, info: DistInfo) -> TrainResult:
     start_epoch, step, best = 1, 0, math.inf
     if resume_path is not None:
         ckpt = load_for_resume(resume_path)
+        if config.time_budget_min is not None:
+            # The budget was spent on the decision after epoch 1 (every checkpoint comes after it):
+            # the resumed run trains the epochs the checkpoint's config says.
+            saved_epochs = int(ckpt.get("config", {}).get("epochs", config.epochs))
+            if ckpt.get("budget") is None:
+                log.warning(
+                    "%s holds no time-budget decision; resuming to its config's %d epochs",
+                    resume_path,
+                    saved_epochs,
+                )
+            config = dataclasses.replace(config, epochs=saved_epochs, time_budget_min=None)
+            cfg_dict, chash = config.to_dict(), config_hash(config.to_dict())
+            scheduler.lr_lambdas[0] = lr_lambda(config, len(train_loader))
         _check_resume_config(ckpt.get("config", {}), cfg_dict)
         net.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
@@ -524,7 +577,10 @@ def _train(config: TrainConfig, info: DistInfo) -> TrainResult:
         for row in metrics:  # a fresh run's epoch 0 (a resumed run's rows are in its earlier events)
             _log_row(writer, row)
     last_path, best_path = out / "last.pt", out / "best.pt"
-    for epoch in range(start_epoch, config.epochs + 1):
+    budget: dict[str, Any] | None = ckpt.get("budget") if resume_path is not None else None
+    epoch = start_epoch
+    while epoch <= config.epochs:
+        t_epoch = time.perf_counter()
         sampler.set_epoch(epoch)
         data.train.set_epoch(epoch)
         tr = train_one_epoch(
@@ -533,6 +589,26 @@ def _train(config: TrainConfig, info: DistInfo) -> TrainResult:
         step += tr.pop("steps")
         va = evaluate(model, val_loader, device, amp_dtype, info, config.progress)
         row = {"epoch": epoch, "step": step, "lr": scheduler.get_last_lr()[0], **tr, **va}
+        if config.time_budget_min is not None:  # epoch 1 of a budgeted run: how many epochs fit
+            first_epoch_s = _max_over_ranks(time.perf_counter() - t_epoch, info, device)
+            chosen = budget_epochs(config.time_budget_min, first_epoch_s, config.epochs)
+            budget = {
+                "time_budget_min": config.time_budget_min,
+                "first_epoch_s": round(first_epoch_s, 3),
+                "max_epochs": config.epochs,
+                "epochs": chosen,
+            }
+            row["budget"] = budget
+            config = dataclasses.replace(config, epochs=chosen, time_budget_min=None)
+            cfg_dict, chash = config.to_dict(), config_hash(config.to_dict())
+            scheduler.lr_lambdas[0] = lr_lambda(config, len(train_loader))
+            if info.is_main:
+                (out / "config.json").write_text(json.dumps(cfg_dict, indent=2, sort_keys=True) + "\n")
+                log.info(
+                    "time budget %.1f min: epoch 1 took %.1f s, so %d epoch(s) (at most %d); config.json "
+                    "now says epochs %d",
+                    budget["time_budget_min"], first_epoch_s, chosen, budget["max_epochs"], chosen,
+                )  # fmt: skip
         metrics.append(row)
         improved = va["val_abs_rel_mean"] < best
         best = min(best, va["val_abs_rel_mean"])
@@ -551,6 +627,7 @@ def _train(config: TrainConfig, info: DistInfo) -> TrainResult:
                 "rng": rng_states,
                 "metrics": metrics,
                 "best": best,
+                "budget": budget,
             }
             atomic_save(ckpt, last_path)
             if improved:
@@ -571,6 +648,7 @@ def _train(config: TrainConfig, info: DistInfo) -> TrainResult:
                 "  (best)" if improved else "",
             )
         barrier(info)
+        epoch += 1
     if writer is not None:
         writer.close()
     return TrainResult(out, last_path, best_path, metrics, best, chash)
@@ -612,7 +690,17 @@ def build_parser(defaults: TrainConfig | None = None) -> argparse.ArgumentParser
     p.add_argument("--image-size", type=int, default=d.image_size, help="network input side, px")
     p.add_argument("--hidden-dim", type=int, default=d.hidden_dim, help="width of the head's hidden layer")
     p.add_argument("--drop-path-rate", type=float, default=d.drop_path_rate, help="stochastic depth rate")
-    p.add_argument("--epochs", type=int, default=d.epochs, help="training epochs")
+    p.add_argument(
+        "--epochs", type=int, default=d.epochs, help="training epochs (with --time-budget-min: at most)"
+    )
+    p.add_argument(
+        "--time-budget-min",
+        type=float,
+        default=d.time_budget_min,
+        help="train as many epochs as fit in this many minutes (train + validation), at most --epochs, "
+        "decided from epoch 1's time (needs --warmup-epochs >= 1); config.json then records the "
+        "epochs chosen",
+    )
     p.add_argument(
         "--batch-size", type=int, default=d.batch_size, help="global batch size (split over processes)"
     )
@@ -707,6 +795,7 @@ def parse_config(argv: list[str] | None = None) -> TrainConfig:
         hidden_dim=args.hidden_dim,
         drop_path_rate=args.drop_path_rate,
         epochs=args.epochs,
+        time_budget_min=args.time_budget_min,
         batch_size=args.batch_size,
         lr=args.lr,
         lr_end=args.lr_end,

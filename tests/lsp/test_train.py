@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from lsp.model import load_checkpoint
-from lsp.train import TrainConfig, config_hash, lr_factor, parse_config, train
+from lsp.train import TrainConfig, budget_epochs, config_hash, lr_factor, parse_config, train
 
 TIMING_KEYS = {"train_img_per_s", "train_time_s"}
 
@@ -159,3 +159,41 @@ def test_resolve_amp_keeps_cpus_in_fp32_unless_bf16_is_asked_for() -> None:
     assert resolve_amp("auto", cpu) is None and resolve_amp("fp16", cpu) is None
     assert resolve_amp("bf16", cpu) == torch.bfloat16
     assert resolve_amp("none", gpu) is None and resolve_amp("fp16", gpu) == torch.float16
+
+
+def test_time_budget_picks_epochs_after_epoch_one_and_replays_as_plain_epochs(train_dvm, tmp_path) -> None:
+    """A generous budget trains the cap, with the very schedule (and weights) of --epochs N; a tiny one
+    trains one epoch; config.json then records the epochs and no budget; a resume keeps the decision."""
+    torch.set_num_threads(1)
+    kw = dict(epochs=2, warmup_epochs=1.0, validate_at_start=False)
+    plain = train(_config(train_dvm.root, tmp_path / "plain", **kw))
+    roomy = train(_config(train_dvm.root, tmp_path / "roomy", time_budget_min=600.0, **kw))
+    assert [m["epoch"] for m in roomy.metrics] == [1, 2]
+    assert roomy.metrics[0]["budget"]["epochs"] == 2 and roomy.metrics[0]["budget"]["max_epochs"] == 2
+    assert [m["lr"] for m in roomy.metrics] == [m["lr"] for m in plain.metrics]
+    a = torch.load(plain.last_path, weights_only=False)["model"]
+    b = torch.load(roomy.last_path, weights_only=False)["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    saved = json.loads((tmp_path / "roomy" / "config.json").read_text())
+    assert saved["epochs"] == 2 and saved["time_budget_min"] is None
+    assert saved == json.loads((tmp_path / "plain" / "config.json").read_text()) | {"out": saved["out"]}
+
+    tight = train(_config(train_dvm.root, tmp_path / "tight", time_budget_min=1e-6, **{**kw, "epochs": 5}))
+    assert [m["epoch"] for m in tight.metrics] == [1]
+    assert tight.metrics[0]["budget"] == {**tight.metrics[0]["budget"], "epochs": 1, "max_epochs": 5}
+    assert json.loads((tmp_path / "tight" / "config.json").read_text())["epochs"] == 1
+    # Resumed with the same flags (budget and cap): the checkpoint's decision stands.
+    tight_kw = {**kw, "epochs": 5, "time_budget_min": 1e-6}
+    again = train(_config(train_dvm.root, tmp_path / "tight", resume="auto", **tight_kw))
+    assert [m["epoch"] for m in again.metrics] == [1]
+
+
+def test_time_budget_needs_a_full_warmup_epoch_and_a_positive_budget(tmp_path) -> None:
+    with pytest.raises(ValueError, match="warmup_epochs >= 1"):
+        _config(tmp_path, tmp_path / "o", time_budget_min=10.0, warmup_epochs=0.5)
+    with pytest.raises(ValueError, match="time_budget_min must be > 0"):
+        _config(tmp_path, tmp_path / "o", time_budget_min=0.0, warmup_epochs=1.0)
+    assert budget_epochs(10.0, 60.0, 50) == 10 and budget_epochs(10.0, 601.0, 50) == 1
+    assert budget_epochs(100.0, 1.0, 50) == 50
+    cfg = parse_config(["--data-root", "d", "--time-budget-min", "45", "--warmup-epochs", "1"])
+    assert cfg.time_budget_min == 45.0
