@@ -31,14 +31,18 @@ in ``DIR`` (an interrupted proof continues; delete a stage's folder to redo it):
 
 Presets (``PRESETS``):
 
-- ``cpu`` (default): ResNet-18 from random weights at 128 px, 5000 photos, 15 epochs, batch 32,
-  lr 1e-3 -> 1e-4 after one warm-up epoch (the paper's augmentations on). The paper's ConvNeXt V2
-  atto and its 5e-4 -> 4e-4 schedule are made for ImageNet weights; from random weights the same 15
-  epochs reached only height AbsRel 0.078 against the best constant's 0.080
-  (``reports/lsp_from_scratch.md`` measures why; the backbone and schedule were chosen there, on
-  validation photos of the training models). ResNet-18 trains at 25-27 images/s at 128 px on the 2
-  idle cores (augmentations and loading included), so the 15 epochs take ~43 minutes and the whole
-  proof 50 (2026-12-17, ``reports/lsp_proof.md``) within its 60-minute budget.
+- ``cpu`` (default): ResNet-18 from random weights at 128 px, 5000 photos, batch 32, lr 1e-3 ->
+  1e-4 after one warm-up epoch (the paper's augmentations on), for as many epochs as the proof's
+  60-minute budget allows (at most 60): ``lsp-train --time-budget-min`` gets what is left after
+  rendering, less ``RESERVE_AFTER_TRAINING_MIN`` for the later stages, and picks the epochs from its
+  first epoch's time; the report and the run's ``config.json`` record the choice (a replay with
+  ``--epochs N`` trains the same run). More epochs kept helping (15 epochs: height AbsRel (All) 0.075,
+  30: 0.065), so a fixed count either wastes a fast machine's budget or overruns a slow one's: 15
+  epochs took 43 minutes on the 2-core AVX2 EPYC of 2026-12-17, 30 took the same on the AVX-512 one
+  of 2026-12-24. The paper's ConvNeXt V2 atto and its 5e-4 -> 4e-4 schedule are made for ImageNet
+  weights; from random weights 15 epochs reached only height AbsRel 0.078 against the best
+  constant's 0.080 (``reports/lsp_from_scratch.md`` measures why; the backbone and schedule were
+  chosen there, on validation photos of the training models). ``--epochs N`` trains exactly N.
 - ``gpu``: the paper's recipe (300 px, 15 epochs, batch 32, 5 warm-up epochs) on 20000 photos;
   a first sizing, never run (no GPU was lent to the session that wrote it).
 - ``quick`` (``--quick``): toy sizes that check the plumbing in well under 2 minutes; its figures
@@ -127,10 +131,23 @@ class ProofSpec:
     int8_seconds: float = 3.0
     int8_variants: tuple[str, ...] | None = None  # lsp-export --int8-variants (None: all)
     min_cars_per_level: int = MIN_CARS_PER_LEVEL
+    # Minutes the whole proof may take (issue 10: 60 on 2 CPU cores). When set, ``lsp.epochs`` is a
+    # cap: lsp-train gets ``--time-budget-min`` = what is left after rendering the training set, less
+    # ``RESERVE_AFTER_TRAINING_MIN`` for the stages after it. None: exactly ``lsp.epochs``.
+    budget_min: float | None = None
+
+
+#: Minutes kept for the stages after training (export, evaluation set, tables, oracle): 3.3 on the
+#: slower 2-core AVX2 machine of 2026-12-17, 2.2 on the AVX-512 one of 2026-12-24, before the export
+#: tried ``qdq-conv-sensitive`` (1-3 min more); the rest is margin for epochs longer than the first.
+RESERVE_AFTER_TRAINING_MIN = 8.0
 
 
 PRESETS: dict[str, ProofSpec] = {
-    "cpu": ProofSpec(lsp=LspTrainSpec(image_size=128, epochs=15, backbone="resnet18", lr=1e-3, lr_end=1e-4)),
+    "cpu": ProofSpec(
+        lsp=LspTrainSpec(image_size=128, epochs=60, backbone="resnet18", lr=1e-3, lr_end=1e-4),
+        budget_min=60.0,
+    ),
     "gpu": ProofSpec(
         lsp=LspTrainSpec(
             images=20000, image_size=300, epochs=15, batch_size=32, warmup_epochs=5.0, train_workers=8
@@ -138,7 +155,7 @@ PRESETS: dict[str, ProofSpec] = {
         eval_frames=240,
     ),
     "quick": ProofSpec(
-        lsp=LspTrainSpec(images=32, image_size=32, epochs=1, batch_size=8, warmup_epochs=0.5),
+        lsp=LspTrainSpec(images=32, image_size=32, epochs=1, batch_size=8, warmup_epochs=1.0),
         eval_frames=2,
         eval_width=621,
         eval_height=188,
@@ -172,14 +189,28 @@ def _epochs_done(run: Path) -> int:
     return len([ln for ln in metrics.read_text().splitlines() if ln.strip()]) if metrics.is_file() else 0
 
 
-def train_lsp(dvm: Path, run: Path, spec: LspTrainSpec, device: str, logs: Path) -> Path:
-    """``lsp-train`` with the paper's augmentations; a finished run is reused, a partial one resumed."""
+def _planned_epochs(run: Path, spec: LspTrainSpec) -> int:
+    """The epochs the run trains: its config.json's (a time budget's choice) once it has one."""
+    config = run / "config.json"
+    return int(json.loads(config.read_text())["epochs"]) if config.is_file() else spec.epochs
+
+
+def train_lsp(
+    dvm: Path, run: Path, spec: LspTrainSpec, device: str, logs: Path, time_budget_min: float | None = None
+) -> Path:
+    """``lsp-train`` with the paper's augmentations; a finished run is reused, a partial one resumed.
+
+    ``time_budget_min``: ``lsp-train --time-budget-min`` (``spec.epochs`` is then the cap); a resumed
+    run keeps the epochs its first epoch chose.
+    """
     ckpt = run / "last.pt"
-    if ckpt.is_file() and _epochs_done(run) >= spec.epochs:
+    if ckpt.is_file() and _epochs_done(run) >= _planned_epochs(run, spec):
         log.info("reusing finished LSP run %s", run)
         return ckpt
     argv = ["lsp-train", "--data-root", str(dvm), "--out", str(run), "--backbone", spec.backbone]
     argv += ["--image-size", str(spec.image_size), "--epochs", str(spec.epochs)]
+    if time_budget_min is not None:
+        argv += ["--time-budget-min", f"{max(time_budget_min, 0.01):.2f}"]
     argv += ["--batch-size", str(spec.batch_size), "--lr", str(spec.lr), "--lr-end", str(spec.lr_end)]
     argv += ["--warmup-epochs", str(spec.warmup_epochs), "--workers", str(spec.train_workers)]
     argv += ["--seed", str(spec.seed), "--device", device, "--no-progress", "--no-tensorboard"]
@@ -446,8 +477,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     t_start = time.perf_counter()
     spec: ProofSpec = PRESETS["quick" if args.quick else args.preset]
     overrides = {k: v for k, v in (("images", args.images), ("epochs", args.epochs)) if v is not None}
-    if overrides:  # a smaller budget than the preset's; the report's settings say so
+    if overrides:  # the preset's sizes changed; the report's settings say so
         spec = replace(spec, lsp=replace(spec.lsp, **overrides))
+        if "epochs" in overrides:  # exactly these epochs, whatever the time
+            spec = replace(spec, budget_min=None)
+    if args.budget_min is not None:
+        spec = replace(spec, budget_min=args.budget_min)
     out: Path = args.out.resolve()
     logs = out / "logs"
     out.mkdir(parents=True, exist_ok=True)
@@ -463,7 +498,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     dvm = render_training_set(out / "dvm", spec.lsp, args.workers, logs)
     stage("lsp_synth", t0)
     t0 = time.perf_counter()
-    ckpt = train_lsp(dvm, out / "lsp_run", spec.lsp, args.device, logs)
+    train_budget = None
+    if spec.budget_min is not None:
+        train_budget = spec.budget_min - (time.perf_counter() - t_start) / 60 - RESERVE_AFTER_TRAINING_MIN
+        log.info("proof budget %.0f min: lsp-train gets %.1f min", spec.budget_min, train_budget)
+    ckpt = train_lsp(dvm, out / "lsp_run", spec.lsp, args.device, logs, train_budget)
     stage("lsp_train", t0)
     t0 = time.perf_counter()
     export = export_lsp(ckpt, out, spec.int8_seconds, logs, spec.int8_variants)
@@ -515,6 +554,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "h_star_oracle": oracle,
         "export": export,
         "training_metrics_last": _last_metrics(out / "lsp_run"),
+        "lsp_epochs": _planned_epochs(out / "lsp_run", spec.lsp),
+        "lsp_budget": _budget_decision(out / "lsp_run"),
         "plot": {"png": png.name, "coloured_by": "body type" if groups else "one colour (no body types)"},
     }
     result["targets"] = judge(result)
@@ -525,6 +566,25 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 def _last_metrics(run: Path) -> dict[str, Any] | None:
     lines = (run / "metrics.jsonl").read_text().splitlines() if (run / "metrics.jsonl").is_file() else []
     return json.loads(lines[-1]) if lines else None
+
+
+def _budget_decision(run: Path) -> dict[str, Any] | None:
+    """The time budget's choice (``lsp-train --time-budget-min``), from epoch 1's metrics row."""
+    lines = (run / "metrics.jsonl").read_text().splitlines() if (run / "metrics.jsonl").is_file() else []
+    return next((row["budget"] for row in map(json.loads, lines) if row.get("budget")), None)
+
+
+def _epochs_text(r: dict[str, Any]) -> str:
+    """'45 epoch(s)', with the time budget's arithmetic when one chose them."""
+    epochs = r.get("lsp_epochs", r["spec"]["lsp"]["epochs"])
+    b = r.get("lsp_budget")
+    if not b:
+        return f"{epochs} epoch(s)"
+    return (
+        f"{epochs} epoch(s) (chosen by the proof's {r['spec']['budget_min']:g}-min budget: "
+        f"{b['time_budget_min']:.1f} min left for training, epoch 1 took {b['first_epoch_s']:.0f} s, "
+        f"at most {b['max_epochs']})"
+    )
 
 
 def _pct(v: float | None) -> str:
@@ -563,7 +623,7 @@ def render_markdown(r: dict[str, Any]) -> str:
         f"Wall time {r['wall_s'] / 60:.1f} min (stages reused from an earlier run count 0).",
         "",
         f"Training: `lsp-synth --catalogue-part train --images {lsp['images']}`, `lsp-train` "
-        f"{lsp['backbone']} at {lsp['image_size']} px, {lsp['epochs']} epoch(s), batch {lsp['batch_size']}, "
+        f"{lsp['backbone']} at {lsp['image_size']} px, {_epochs_text(r)}, batch {lsp['batch_size']}, "
         f"lr {lsp['lr']:g} -> {lsp['lr_end']:g} after {lsp['warmup_epochs']:g} warm-up epochs, every paper "
         f"augmentation on, seed {lsp['seed']}; exported with `lsp-export --int8` "
         f"({'int8 model written' if int8 else 'int8 refused: ' + str(r['export'].get('int8_refused'))}).",
@@ -636,7 +696,20 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--report", type=Path, default=None, help="also copy the report to REPORT.md/.json + PNG")
     ap.add_argument("--images", type=int, default=None, help="override the preset's training photos")
-    ap.add_argument("--epochs", type=int, default=None, help="override the preset's training epochs")
+    ap.add_argument(
+        "--epochs",
+        type=int,
+        default=None,
+        help="train exactly this many epochs (the cpu preset otherwise trains as many as its time budget "
+        "allows, at most 60)",
+    )
+    ap.add_argument(
+        "--budget-min",
+        type=float,
+        default=None,
+        help="minutes the whole proof may take (cpu preset: 60); lsp-train gets what is left after "
+        f"rendering, less {RESERVE_AFTER_TRAINING_MIN:g} min for the later stages",
+    )
     return ap
 
 
@@ -651,6 +724,10 @@ def main(argv: list[str] | None = None) -> int:
         value = getattr(args, name)
         if value is not None and value < 1:
             raise SystemExit(f"--{name} must be >= 1, got {value}")
+    if args.budget_min is not None and not args.budget_min > RESERVE_AFTER_TRAINING_MIN:
+        raise SystemExit(
+            f"--budget-min must exceed the {RESERVE_AFTER_TRAINING_MIN:g} min kept for the later stages"
+        )
     try:
         result = run(args)
     except (FileNotFoundError, ValueError) as exc:  # missing or wrong input data: one line

@@ -12,6 +12,7 @@ from benchmarks import lsp_proof
 
 pytestmark = pytest.mark.timeout(240)
 
+BUDGET = ("--budget-min", "30")
 ROW_LABELS = ("Fixed height", "Best constant (oracle)", "LSP")
 TARGETS = (
     "height AbsRel (All) <= 0.5 x fixed prior's",
@@ -27,7 +28,9 @@ TARGETS = (
 @pytest.fixture(scope="module")
 def proof(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("lsp_proof")
-    assert lsp_proof.main(["--out", str(out), "--quick", "--report", str(out / "copy" / "lsp_proof")]) == 0
+    # With a time budget, as the cpu preset runs (the quick preset's one epoch is its cap).
+    argv = ["--out", str(out), "--quick", *BUDGET, "--report", str(out / "copy" / "lsp_proof")]
+    assert lsp_proof.main(argv) == 0
     return out
 
 
@@ -106,9 +109,19 @@ def test_quick_export_tries_only_its_int8_variants(proof: Path) -> None:
         assert report["int8_variant"] in expected
 
 
+def test_the_time_budget_chose_the_epochs_and_the_report_says_how(proof: Path) -> None:
+    data = _data(proof)
+    budget = data["lsp_budget"]
+    assert data["spec"]["budget_min"] == 30.0 and data["lsp_epochs"] == budget["epochs"] == 1
+    assert budget["max_epochs"] == 1 and 18 < budget["time_budget_min"] < 22  # 30 - rendering - 8 reserved
+    run_config = json.loads((proof / "lsp_run" / "config.json").read_text())
+    assert run_config["epochs"] == 1 and run_config["time_budget_min"] is None  # replays as --epochs 1
+    assert "1 epoch(s) (chosen by the proof's 30-min budget" in (proof / "lsp_proof.md").read_text()
+
+
 def test_a_second_run_reuses_every_stage(proof: Path) -> None:
     before = (proof / "lsp.onnx").stat().st_mtime_ns
-    assert lsp_proof.main(["--out", str(proof), "--quick"]) == 0
+    assert lsp_proof.main(["--out", str(proof), "--quick", *BUDGET]) == 0
     assert (proof / "lsp.onnx").stat().st_mtime_ns == before
     assert _data(proof)["seconds"]["lsp_train"] < 5
 
@@ -116,6 +129,8 @@ def test_a_second_run_reuses_every_stage(proof: Path) -> None:
 def test_bad_input_is_a_one_line_error(tmp_path: Path) -> None:
     with pytest.raises(SystemExit, match="--workers must be >= 1"):
         lsp_proof.main(["--out", str(tmp_path), "--quick", "--workers", "0"])
+    with pytest.raises(SystemExit, match="--budget-min must exceed the 8 min"):
+        lsp_proof.main(["--out", str(tmp_path), "--quick", "--budget-min", "5"])
     with pytest.raises(SystemExit, match="--preset gpu needs --device cuda"):
         lsp_proof.main(["--out", str(tmp_path), "--preset", "gpu"])
 
