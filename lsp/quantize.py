@@ -10,6 +10,11 @@ unsigned activations, an ONNX Runtime graph optimisation saved into the file). E
 - timed side by side with fp32 at the service's batch size (``SERVICE_MAX_BATCH``, the default
   ``max_batch`` of ``service.settings``), in interleaved rounds, as the median per-round ratio.
 
+``qdq-conv-sensitive`` chooses what stays fp32 by measurement (``sensitive_convs``): each convolution
+is quantised alone and scored by the height change it causes on the calibration crops, and the most
+harmful ones stay fp32, as few as bring the calibration crops under ``SENSITIVE_MARGIN`` x the gate.
+The gate's crop sets are never looked at in that choice.
+
 The fastest variant that passes the gate becomes ``<stem>.int8.onnx``. The export graph of an LSP has
 no MatMul: timm's ConvNeXt V2 exports its MLPs as 1x1 convolutions, so the convolutions carry the
 network's arithmetic (the head is one Gemm), and quantising only MatMul/Gemm (the former dynamic path)
@@ -76,6 +81,9 @@ class Variant:
     calibration: str = "MinMax"  # onnxruntime.quantization.CalibrationMethod name
     fp32_first_conv: bool = False  # the stem sees raw pixels: the usual first layer kept in float
     fp32_last_convs: int = 0  # the last convolutions (graph order) kept in float, next to the head
+    # Keep in float the fewest convolutions, most harmful first, that bring the calibration crops'
+    # height change under ``SENSITIVE_MARGIN`` x the gate (``sensitive_convs``); at most this many.
+    fp32_most_sensitive: int = 0
 
     @property
     def needs_vnni(self) -> bool:
@@ -94,6 +102,8 @@ class Variant:
         kept = (["first conv"] if self.fp32_first_conv else []) + (
             [f"last {self.fp32_last_convs} convs"] if self.fp32_last_convs else []
         )
+        if self.fp32_most_sensitive:
+            kept.append(f"up to {self.fp32_most_sensitive} most sensitive convs (by calibration crops)")
         if kept:
             text += f" ({' and '.join(kept)} left fp32)"
         if self.calibration != "MinMax":
@@ -116,7 +126,14 @@ DEFAULT_VARIANTS: tuple[Variant, ...] = (
     # The two that came closest to the gate on a ResNet-18 LSP (reports/lsp_int8_resnet18.md):
     Variant("qdq-conv-reduce-range-float-stem", reduce_range=True, fp32_first_conv=True),
     Variant("qdq-conv-reduce-range-percentile", reduce_range=True, calibration="Percentile"),
+    # Measured rather than guessed: the convolutions whose int8 form moves the heights most stay fp32
+    # (on the 96-px ResNet-18 of a 2026-12-24 ablation: 8 of 20, the stem, the downsampling and the
+    # early convs; 1.5-2.6 mm on three crop sets where every other variant moved 6-19 mm; 2.5x fp32).
+    Variant("qdq-conv-sensitive", fp32_most_sensitive=10),
 )
+#: ``sensitive_convs`` stops at this fraction of the gate's tolerance on the calibration crops, so
+#: that the gate's own (unseen) crop sets have room.
+SENSITIVE_MARGIN = 0.6
 
 
 def float_convs(model: onnx.ModelProto, variant: Variant) -> list[str]:
@@ -151,6 +168,7 @@ class VariantResult:
     max_abs_diff_m: float | None = None
     quantized_convs: int = 0
     total_convs: int = 0
+    sensitive_fp32: list[str] = field(default_factory=list)  # convs sensitive_convs left in fp32
     ratio_vs_fp32: float | None = None
     ratios_per_round: list[float] = field(default_factory=list)
     images_per_s: float | None = None
@@ -234,14 +252,27 @@ class _BatchReader(CalibrationDataReader):
         return next(self._items, None)
 
 
-def quantize_variant(fp32_path: Path, out_path: Path, variant: Variant, calibration: np.ndarray) -> None:
-    """Write ``variant`` of ``fp32_path`` at ``out_path``, activations calibrated on the batch."""
+def quantize_variant(
+    fp32_path: Path,
+    out_path: Path,
+    variant: Variant,
+    calibration: np.ndarray,
+    also_float: Sequence[str] = (),
+    only: Sequence[str] | None = None,
+) -> None:
+    """Write ``variant`` of ``fp32_path`` at ``out_path``, activations calibrated on the batch.
+
+    ``also_float``: more convolutions (node names) to leave in fp32; ``only``: quantise just these
+    convolutions (every other one stays fp32), as ``sensitive_convs`` measures them one at a time.
+    """
     reader = _BatchReader(calibration)
     with tempfile.TemporaryDirectory(prefix="lsp-quant-") as tmp:
         source = Path(tmp) / "inlined.onnx"
         model = inline_shared_initializers(onnx.load(str(fp32_path)))
         onnx.save(model, str(source))
-        exclude = float_convs(model, variant)
+        exclude = [*float_convs(model, variant), *also_float]
+        if only is not None:
+            exclude = [n.name for n in model.graph.node if n.op_type == "Conv" and n.name not in set(only)]
         target = Path(tmp) / "qdq.onnx" if variant.saved_optimisation else out_path
         quiet = logging.getLogger()
         level = quiet.level
@@ -267,6 +298,51 @@ def quantize_variant(fp32_path: Path, out_path: Path, variant: Variant, calibrat
             options.graph_optimization_level = OPTIMISATION_LEVELS[variant.saved_optimisation]
             options.optimized_model_filepath = str(out_path)
             ort.InferenceSession(str(target), options, providers=["CPUExecutionProvider"])
+
+
+def sensitive_convs(
+    fp32_path: Path,
+    variant: Variant,
+    calibration: np.ndarray,
+    col: int | None,
+    tolerance_m: float,
+    workdir: Path,
+    threads: int | None = None,
+) -> list[str]:
+    """The convolutions ``variant`` keeps in fp32: fewest first, most harmful first.
+
+    Each convolution is quantised alone (the rest fp32) and scored by the largest height change it
+    causes on the calibration crops; then the top 0, 1, ... ``variant.fp32_most_sensitive`` are left in
+    fp32 until the fully built model's largest change on those crops is at most ``SENSITIVE_MARGIN``
+    x ``tolerance_m``. Only calibration crops are looked at: the gate's sets stay unseen.
+    """
+    reference = predict(session(fp32_path, threads), calibration)
+
+    def change(path: Path) -> float:
+        err = np.abs(predict(session(path, threads), calibration) - reference)
+        return float((err[:, col] if col is not None else err).max())
+
+    model = onnx.load(str(fp32_path))
+    already = set(float_convs(model, variant))
+    candidates = [n.name for n in model.graph.node if n.op_type == "Conv" and n.name not in already]
+    probe = workdir / f"{variant.name}.probe.onnx"
+    score: dict[str, float] = {}
+    for name in candidates:
+        quantize_variant(fp32_path, probe, variant, calibration, only=[name])
+        score[name] = change(probe)
+    ranked = sorted(candidates, key=lambda n: -score[n])
+    keep: list[str] = []
+    for k in range(variant.fp32_most_sensitive + 1):
+        keep = ranked[:k]
+        quantize_variant(fp32_path, probe, variant, calibration, also_float=keep)
+        worst = change(probe)
+        log.info(
+            "int8 %s: %d most sensitive convs in fp32 -> %.2f mm on calibration", variant.name, k, worst * 1e3
+        )
+        if worst <= SENSITIVE_MARGIN * tolerance_m:
+            break
+    probe.unlink(missing_ok=True)
+    return keep
 
 
 def conv_coverage(path: str | Path) -> tuple[int, int]:
@@ -381,7 +457,13 @@ def build_int8(
         path = workdir / f"{variant.name}.onnx"
         try:
             t0 = time.perf_counter()
-            quantize_variant(fp32_path, path, variant, calib)
+            also_float = (
+                sensitive_convs(fp32_path, variant, calib, col, tolerance_m, workdir, threads)
+                if variant.fp32_most_sensitive
+                else []
+            )
+            res.sensitive_fp32 = list(also_float)
+            quantize_variant(fp32_path, path, variant, calib, also_float=also_float)
             sess = session(path, threads)
             res.quantized_convs, res.total_convs = conv_coverage(path)
             worst = 0.0

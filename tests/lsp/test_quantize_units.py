@@ -85,3 +85,54 @@ def test_calibration_chunks_are_equal_so_histogram_calibration_takes_any_count(t
     out = tmp_path / "conv.int8.onnx"
     quantize_variant(fp32, out, Variant("pct", calibration="Percentile"), calib)  # 13 crops: chunks of 1
     assert any(n.op_type in ("QuantizeLinear", "QLinearConv") for n in onnx.load(str(out)).graph.node)
+
+
+def _two_conv_model(path, input_name: str) -> None:
+    """conv "even" (3 -> 4, 3x3, evenly spread weights) -> conv "spiky" (4 -> 4, 1x1, one huge weight
+    per output channel, on an all-zero input channel, beside small ones that int8 rounds to almost
+    nothing) -> mean over space: (N, 4)."""
+    import numpy as np
+    from onnx import numpy_helper
+
+    rng = np.random.default_rng(0)
+    w_even = rng.normal(size=(4, 3, 3, 3)).astype(np.float32)
+    w_spiky = rng.uniform(0.2, 1.0, size=(4, 4, 1, 1)).astype(np.float32)
+    w_even[0] = 0.0  # channel 0 of "a" is zero, so the spike sets the int8 scale but adds nothing
+    w_spiky[:, 0] = 200.0
+    nodes = [
+        helper.make_node("Conv", [input_name, "we"], ["a"], name="even", pads=[1, 1, 1, 1]),
+        helper.make_node("Conv", ["a", "ws"], ["b"], name="spiky"),
+        helper.make_node("ReduceMean", ["b"], ["y"], axes=[2, 3], keepdims=0),
+    ]
+    graph = helper.make_graph(
+        nodes,
+        "g",
+        [helper.make_tensor_value_info(input_name, onnx.TensorProto.FLOAT, ["N", 3, 8, 8])],
+        [helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, ["N", 4])],
+        [numpy_helper.from_array(w_even, "we"), numpy_helper.from_array(w_spiky, "ws")],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.save(model, str(path))
+
+
+def test_sensitive_convs_keeps_the_most_harmful_conv_in_float_and_only_as_many_as_needed(tmp_path) -> None:
+    import numpy as np
+
+    from lsp.quantize import INPUT_NAME, conv_coverage, quantize_variant, sensitive_convs
+
+    fp32 = tmp_path / "two.onnx"
+    _two_conv_model(fp32, INPUT_NAME)
+    calib = np.random.default_rng(1).random((8, 3, 8, 8), dtype=np.float32)
+    variant = Variant("s", fp32_most_sensitive=1)
+    # A tolerance nothing meets: the one allowed float conv is the spiky one, not the first in order.
+    assert sensitive_convs(fp32, variant, calib, 0, 1e-9, tmp_path) == ["spiky"]
+    # A tolerance everything meets: nothing is kept in float.
+    assert sensitive_convs(fp32, variant, calib, 0, 1e9, tmp_path) == []
+    assert not list(tmp_path.glob("*.probe.onnx"))
+    out = tmp_path / "two.int8.onnx"
+    quantize_variant(fp32, out, variant, calib, also_float=["spiky"])
+    assert conv_coverage(out) == (1, 2)
+    quantize_variant(fp32, out, variant, calib, only=["spiky"])
+    assert conv_coverage(out) == (1, 2)
+    assert "up to 1 most sensitive convs" in variant.describe()
