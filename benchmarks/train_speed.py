@@ -51,14 +51,21 @@ FUMET_VARIANTS: dict[str, dict[str, bool]] = {
 }
 
 
-def _lsp_setup(data_root: Path, image_size: int, batch_size: int, workers: int) -> tuple[Any, Any]:
-    """The ``lsp-train`` datasets and train loader for ``data_root`` (one process)."""
+def _lsp_setup(
+    data_root: Path, image_size: int, batch_size: int, workers: int, backbone: str = "resnet18"
+) -> tuple[Any, Any, Any]:
+    """The ``lsp-train`` config, datasets and train loader for ``data_root`` (one process)."""
     from lsp.model import create_model
     from lsp.train import TrainConfig, build_datasets, build_loaders
     from lsp.utils.distributed import DistInfo
 
     config = TrainConfig(
-        data_root=str(data_root), image_size=image_size, batch_size=batch_size, workers=workers, out="-"
+        data_root=str(data_root),
+        image_size=image_size,
+        batch_size=batch_size,
+        workers=workers,
+        out="-",
+        backbone=backbone,
     )
     spec = create_model(config.backbone, input_size=image_size).crop_spec
     data = build_datasets(config, (spec.mean, spec.std))
@@ -77,12 +84,15 @@ def loader_images_per_s(loader: Any, batches: int) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def lsp_step_speed(data_root: Path, image_size: int, batch_size: int, steps: int, rounds: int) -> dict:
-    """Images/s of the ``lsp-train`` step per variant (interleaved rounds) and of its loader."""
+def lsp_step_speed(
+    data_root: Path, image_size: int, batch_size: int, steps: int, rounds: int, backbone: str = "resnet18"
+) -> dict:
+    """Images/s of the ``lsp-train`` step of ``backbone`` per variant (interleaved rounds) and of its
+    loader."""
     from lsp.model import ModelConfig, SizePriorNet
     from lsp.train import _Standardised, l1_per_dim
 
-    config, data, loader = _lsp_setup(data_root, image_size, batch_size, workers=0)
+    config, data, loader = _lsp_setup(data_root, image_size, batch_size, 0, backbone)
     batches = []
     for x, y in loader:
         batches.append((x, y))
@@ -126,7 +136,7 @@ def lsp_step_speed(data_root: Path, image_size: int, batch_size: int, steps: int
         for name, v in per_round.items()
     }
     workers = max(1, min(4, (os.cpu_count() or 2) - 1))
-    _, _, worker_loader = _lsp_setup(data_root, image_size, batch_size, workers=workers)
+    _, _, worker_loader = _lsp_setup(data_root, image_size, batch_size, workers, backbone)
     return {
         "backbone": config.backbone,
         "image_size": image_size,
@@ -136,7 +146,7 @@ def lsp_step_speed(data_root: Path, image_size: int, batch_size: int, steps: int
         "variants": rows,
         "loader": {
             "workers_0_images_per_s": loader_images_per_s(
-                _lsp_setup(data_root, image_size, batch_size, 0)[2], steps
+                _lsp_setup(data_root, image_size, batch_size, 0, backbone)[2], steps
             ),
             f"workers_{workers}_images_per_s": loader_images_per_s(worker_loader, steps),
         },
@@ -282,6 +292,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workdir", type=Path, default=None, help="scratch folder (default: a temporary one)")
     p.add_argument("--quick", action="store_true", help="toy sizes (seconds; for tests)")
     p.add_argument("--lsp-images", type=int, default=160, help="lsp-synth photos to load batches from")
+    p.add_argument(
+        "--lsp-backbone",
+        default="resnet18",
+        help="lsp-train --backbone (resnet18: the CPU proof's; convnextv2_atto: the paper's)",
+    )
     p.add_argument("--lsp-image-size", type=int, default=128, help="lsp-train --image-size")
     p.add_argument("--lsp-batch-size", type=int, default=32, help="lsp-train --batch-size")
     p.add_argument("--lsp-steps", type=int, default=4, help="timed lsp steps per variant and round")
@@ -319,7 +334,7 @@ def main(argv: list[str] | None = None) -> int:
                 )
             log.info("timing lsp-train steps")
             result["lsp"] = lsp_step_speed(
-                root, args.lsp_image_size, args.lsp_batch_size, args.lsp_steps, args.rounds
+                root, args.lsp_image_size, args.lsp_batch_size, args.lsp_steps, args.rounds, args.lsp_backbone
             )
         if "fumet" not in args.skip:
             world = make_world(
