@@ -311,10 +311,12 @@ def sensitive_convs(
 ) -> list[str]:
     """The convolutions ``variant`` keeps in fp32: fewest first, most harmful first.
 
-    Each convolution is quantised alone (the rest fp32) and scored by the largest height change it
-    causes on the calibration crops; then the top 0, 1, ... ``variant.fp32_most_sensitive`` are left in
-    fp32 until the fully built model's largest change on those crops is at most ``SENSITIVE_MARGIN``
-    x ``tolerance_m``. Only calibration crops are looked at: the gate's sets stay unseen.
+    None when the whole model in int8 already changes the calibration crops' heights by at most
+    ``SENSITIVE_MARGIN`` x ``tolerance_m``. Otherwise each convolution is quantised alone (the rest
+    fp32) and scored by the largest height change it causes on the calibration crops, and the top 1,
+    2, ... ``variant.fp32_most_sensitive`` are left in fp32 until the fully built model is within that
+    margin (or the most allowed are kept). Only calibration crops are looked at: the gate's sets stay
+    unseen.
     """
     reference = predict(session(fp32_path, threads), calibration)
 
@@ -322,27 +324,37 @@ def sensitive_convs(
         err = np.abs(predict(session(path, threads), calibration) - reference)
         return float((err[:, col] if col is not None else err).max())
 
-    model = onnx.load(str(fp32_path))
-    already = set(float_convs(model, variant))
-    candidates = [n.name for n in model.graph.node if n.op_type == "Conv" and n.name not in already]
     probe = workdir / f"{variant.name}.probe.onnx"
-    score: dict[str, float] = {}
-    for name in candidates:
-        quantize_variant(fp32_path, probe, variant, calibration, only=[name])
-        score[name] = change(probe)
-    ranked = sorted(candidates, key=lambda n: -score[n])
-    keep: list[str] = []
-    for k in range(variant.fp32_most_sensitive + 1):
-        keep = ranked[:k]
-        quantize_variant(fp32_path, probe, variant, calibration, also_float=keep)
+    try:
+        quantize_variant(fp32_path, probe, variant, calibration)
         worst = change(probe)
-        log.info(
-            "int8 %s: %d most sensitive convs in fp32 -> %.2f mm on calibration", variant.name, k, worst * 1e3
-        )
-        if worst <= SENSITIVE_MARGIN * tolerance_m:
-            break
-    probe.unlink(missing_ok=True)
-    return keep
+        log.info("int8 %s: every conv int8: %.2f mm on calibration", variant.name, worst * 1e3)
+        if worst <= SENSITIVE_MARGIN * tolerance_m:  # nothing to keep: no need to score the convs
+            return []
+        model = onnx.load(str(fp32_path))
+        already = set(float_convs(model, variant))
+        candidates = [n.name for n in model.graph.node if n.op_type == "Conv" and n.name not in already]
+        score: dict[str, float] = {}
+        for name in candidates:
+            quantize_variant(fp32_path, probe, variant, calibration, only=[name])
+            score[name] = change(probe)
+        ranked = sorted(candidates, key=lambda n: -score[n])
+        keep: list[str] = []
+        for k in range(1, variant.fp32_most_sensitive + 1):
+            keep = ranked[:k]
+            quantize_variant(fp32_path, probe, variant, calibration, also_float=keep)
+            worst = change(probe)
+            log.info(
+                "int8 %s: %d most sensitive conv(s) fp32: %.2f mm on calibration",
+                variant.name,
+                k,
+                worst * 1e3,
+            )
+            if worst <= SENSITIVE_MARGIN * tolerance_m:
+                break
+        return keep
+    finally:
+        probe.unlink(missing_ok=True)
 
 
 def conv_coverage(path: str | Path) -> tuple[int, int]:
