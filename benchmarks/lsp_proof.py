@@ -43,6 +43,9 @@ Presets (``PRESETS``):
   weights; from random weights 15 epochs reached only height AbsRel 0.078 against the best
   constant's 0.080 (``reports/lsp_from_scratch.md`` measures why; the backbone and schedule were
   chosen there, on validation photos of the training models). ``--epochs N`` trains exactly N.
+  On a CPU with bf16 matrix instructions (AMX or AVX-512 BF16) it trains with bf16 autocast
+  (``amp="native-bf16"``): 1.78x the fp32 step for this ResNet-18 on the AVX-512 EPYC
+  (``benchmarks.train_speed``, 2026-12-24), so more epochs fit the budget; elsewhere fp32.
 - ``gpu``: the paper's recipe (300 px, 15 epochs, batch 32, 5 warm-up epochs) on 20000 photos;
   a first sizing, never run (no GPU was lent to the session that wrote it).
 - ``quick`` (``--quick``): toy sizes that check the plumbing in well under 2 minutes; its figures
@@ -112,6 +115,9 @@ class LspTrainSpec:
     warmup_epochs: float = 1.0
     train_workers: int = 0
     seed: int = 0
+    # lsp-train --amp; "native-bf16": bf16 autocast on a CPU with bf16 matrix instructions (AMX or
+    # AVX-512 BF16), where it measured 1.8x fp32 for this ResNet-18 (elsewhere it is emulated, ~0.1x)
+    amp: str = "auto"
 
 
 @dataclass
@@ -145,7 +151,9 @@ RESERVE_AFTER_TRAINING_MIN = 8.0
 
 PRESETS: dict[str, ProofSpec] = {
     "cpu": ProofSpec(
-        lsp=LspTrainSpec(image_size=128, epochs=60, backbone="resnet18", lr=1e-3, lr_end=1e-4),
+        lsp=LspTrainSpec(
+            image_size=128, epochs=60, backbone="resnet18", lr=1e-3, lr_end=1e-4, amp="native-bf16"
+        ),
         budget_min=60.0,
     ),
     "gpu": ProofSpec(
@@ -195,6 +203,15 @@ def _planned_epochs(run: Path, spec: LspTrainSpec) -> int:
     return int(json.loads(config.read_text())["epochs"]) if config.is_file() else spec.epochs
 
 
+def resolve_amp(spec: LspTrainSpec, device: str) -> str:
+    """The ``lsp-train --amp`` value of ``spec`` on ``device`` (``native-bf16`` resolved here)."""
+    if spec.amp != "native-bf16":
+        return spec.amp
+    from fumet.train import cpu_has_native_bf16
+
+    return "bf16" if device == "cpu" and cpu_has_native_bf16() else "auto"
+
+
 def train_lsp(
     dvm: Path, run: Path, spec: LspTrainSpec, device: str, logs: Path, time_budget_min: float | None = None
 ) -> Path:
@@ -213,7 +230,8 @@ def train_lsp(
         argv += ["--time-budget-min", f"{max(time_budget_min, 0.01):.2f}"]
     argv += ["--batch-size", str(spec.batch_size), "--lr", str(spec.lr), "--lr-end", str(spec.lr_end)]
     argv += ["--warmup-epochs", str(spec.warmup_epochs), "--workers", str(spec.train_workers)]
-    argv += ["--seed", str(spec.seed), "--device", device, "--no-progress", "--no-tensorboard"]
+    argv += ["--seed", str(spec.seed), "--device", device, "--amp", resolve_amp(spec, device)]
+    argv += ["--no-progress", "--no-tensorboard"]
     if ckpt.is_file():
         argv += ["--resume", "auto"]
     elif any((run / m).exists() for m in RUN_MARKERS):
@@ -555,6 +573,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "export": export,
         "training_metrics_last": _last_metrics(out / "lsp_run"),
         "lsp_epochs": _planned_epochs(out / "lsp_run", spec.lsp),
+        "lsp_amp": resolve_amp(spec.lsp, args.device),
         "lsp_budget": _budget_decision(out / "lsp_run"),
         "plot": {"png": png.name, "coloured_by": "body type" if groups else "one colour (no body types)"},
     }
@@ -585,6 +604,12 @@ def _epochs_text(r: dict[str, Any]) -> str:
         f"{b['time_budget_min']:.1f} min left for training, epoch 1 took {b['first_epoch_s']:.0f} s, "
         f"at most {b['max_epochs']})"
     )
+
+
+def _amp_text(amp: str, device: str) -> str:
+    if amp == "bf16":
+        return "bf16 (`--amp bf16`)"
+    return "fp32" if amp in ("auto", "none") and not str(device).startswith("cuda") else f"`--amp {amp}`"
 
 
 def _pct(v: float | None) -> str:
@@ -624,7 +649,8 @@ def render_markdown(r: dict[str, Any]) -> str:
         "",
         f"Training: `lsp-synth --catalogue-part train --images {lsp['images']}`, `lsp-train` "
         f"{lsp['backbone']} at {lsp['image_size']} px, {_epochs_text(r)}, batch {lsp['batch_size']}, "
-        f"lr {lsp['lr']:g} -> {lsp['lr_end']:g} after {lsp['warmup_epochs']:g} warm-up epochs, every paper "
+        f"lr {lsp['lr']:g} -> {lsp['lr_end']:g} after {lsp['warmup_epochs']:g} warm-up epochs, "
+        f"autocast {_amp_text(r.get('lsp_amp', lsp.get('amp', 'auto')), r['device'])}, every paper "
         f"augmentation on, seed {lsp['seed']}; exported with `lsp-export --int8` "
         f"({'int8 model written' if int8 else 'int8 refused: ' + str(r['export'].get('int8_refused'))}).",
         *(

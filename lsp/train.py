@@ -158,8 +158,9 @@ class TrainResult:
 
 def resolve_amp(amp: str, device: torch.device) -> torch.dtype | None:
     """Autocast dtype. CUDA: bf16 where supported, else fp16 (``auto``), or as asked. A CPU: bf16 only
-    when asked (``amp='bf16'``): ``auto`` stays fp32 there, since ConvNeXt V2 atto trained slower in
-    bf16 than in fp32 even with AMX (``benchmarks.train_speed``). None: full precision."""
+    when asked (``amp='bf16'``): ``auto`` stays fp32 there, since whether bf16 pays depends on the
+    backbone and the CPU (``benchmarks.train_speed``: ConvNeXt V2 atto 0.89x fp32 with AMX; ResNet-18
+    1.78x with AVX-512 BF16; anything ~0.1x where bf16 is emulated). None: full precision."""
     if amp == "none":
         return None
     if device.type != "cuda":
@@ -726,7 +727,8 @@ def build_parser(defaults: TrainConfig | None = None) -> argparse.ArgumentParser
         default=d.amp,
         choices=["auto", "none", "bf16", "fp16"],
         help="autocast: auto = bf16 (fp16 where bf16 is missing) on CUDA, fp32 on a CPU; bf16 is honoured "
-        "on a CPU too (measured slower there for ConvNeXt V2 atto: reports/train_speed.md)",
+        "on a CPU too (with AMX or AVX-512 BF16: ResNet-18 1.8x fp32, ConvNeXt V2 atto 0.9x; "
+        "python -m benchmarks.train_speed measures yours)",
     )
     add_run_folder_args(p)
     p.add_argument(

@@ -144,3 +144,15 @@ def test_missing_real_frames_are_a_one_line_error(tmp_path: Path, monkeypatch: p
     monkeypatch.setattr(lsp_proof, "REPO", tmp_path)
     with pytest.raises(SystemExit, match="real KITTI frames missing"):
         lsp_proof.main(["--out", str(tmp_path / "out"), "--quick"])
+
+
+def test_cpu_preset_trains_in_bf16_only_where_the_cpu_has_bf16_instructions(monkeypatch) -> None:
+    import fumet.train
+
+    spec = lsp_proof.PRESETS["cpu"].lsp
+    assert spec.amp == "native-bf16" and lsp_proof.PRESETS["quick"].lsp.amp == "auto"
+    monkeypatch.setattr(fumet.train, "cpu_has_native_bf16", lambda: True)
+    assert lsp_proof.resolve_amp(spec, "cpu") == "bf16"
+    assert lsp_proof.resolve_amp(spec, "cuda") == "auto"  # CUDA: lsp-train's own bf16/fp16 choice
+    monkeypatch.setattr(fumet.train, "cpu_has_native_bf16", lambda: False)
+    assert lsp_proof.resolve_amp(spec, "cpu") == "auto"  # emulated bf16 would be ~10x slower: fp32
