@@ -9,9 +9,9 @@ in ``DIR`` (an interrupted proof continues; delete a stage's folder to redo it):
 
 1. ``lsp-synth --catalogue-part train`` renders the DVM-CAR-layout training set: each advert one
    model of the catalogue's train part in one paint colour of its palette, photographed from 2-6
-   viewpoints (azimuth anywhere, elevation 0-30 degrees, 1.1-3 car lengths away) under the
-   renderer's fixed sun, on white as in DVM-CAR. ``lsp-synth`` has no background or lighting
-   switches; the variation of light and colour comes from ``lsp-train``'s augmentations.
+   viewpoints (azimuth anywhere, elevation 0-30 degrees, 1.1-3 car lengths away), each under its
+   own daylight (``lsp-synth``'s default ``--lighting varied``), on white as in DVM-CAR; more
+   variation of light and colour comes from ``lsp-train``'s augmentations.
 2. ``lsp-train`` trains the LSP with the paper's augmentations (colour jitter, blur, beam
    occlusion, instance occlusion, truncation: all on, ``lsp-train``'s defaults) and the paper's
    loss and optimiser (L1 on standardised targets, AdamW, weight decay 0.05) at the preset's
