@@ -118,6 +118,10 @@ class LspTrainSpec:
     # lsp-train --amp; "native-bf16": bf16 autocast on a CPU with bf16 matrix instructions (AMX or
     # AVX-512 BF16), where it measured 1.8x fp32 for this ResNet-18 (elsewhere it is emulated, ~0.1x)
     amp: str = "auto"
+    # lsp-synth --road-views: the share of photos seen as a driving car's camera sees cars
+    road_views: float = 0.0
+    # lsp-train --lowres: down- then up-sampling, so the LSP also sees small, blurred cars
+    lowres: bool = False
 
 
 @dataclass
@@ -152,7 +156,13 @@ RESERVE_AFTER_TRAINING_MIN = 8.0
 PRESETS: dict[str, ProofSpec] = {
     "cpu": ProofSpec(
         lsp=LspTrainSpec(
-            image_size=128, epochs=60, backbone="resnet18", lr=1e-3, lr_end=1e-4, amp="native-bf16"
+            image_size=128,
+            epochs=60,
+            backbone="resnet18",
+            lr=1e-3,
+            lr_end=1e-4,
+            amp="native-bf16",
+            road_views=0.5,
         ),
         budget_min=60.0,
     ),
@@ -163,7 +173,9 @@ PRESETS: dict[str, ProofSpec] = {
         eval_frames=240,
     ),
     "quick": ProofSpec(
-        lsp=LspTrainSpec(images=32, image_size=32, epochs=1, batch_size=8, warmup_epochs=1.0),
+        lsp=LspTrainSpec(
+            images=32, image_size=32, epochs=1, batch_size=8, warmup_epochs=1.0, road_views=0.5, lowres=True
+        ),
         eval_frames=2,
         eval_width=621,
         eval_height=188,
@@ -181,13 +193,17 @@ PRESETS: dict[str, ProofSpec] = {
 # --- stages --------------------------------------------------------------------------------------
 
 
+def _road_views_text(share: float) -> str:
+    return f" --road-views {share:g}" if share else ""
+
+
 def render_training_set(out: Path, spec: LspTrainSpec, workers: int, logs: Path) -> Path:
     """``lsp-synth`` on the catalogue's train part unless ``out`` already holds a finished set."""
     if (out / "lsp_synth_config.json").is_file():
         log.info("reusing training set %s", out)
         return out
     argv = ["lsp-synth", "--out", str(out), "--images", str(spec.images), "--seed", str(spec.seed)]
-    argv += ["--catalogue-part", "train", "--workers", str(workers)]
+    argv += ["--catalogue-part", "train", "--road-views", str(spec.road_views), "--workers", str(workers)]
     run_cli(argv, logs / "lsp-synth.log")
     return out
 
@@ -232,6 +248,8 @@ def train_lsp(
     argv += ["--warmup-epochs", str(spec.warmup_epochs), "--workers", str(spec.train_workers)]
     argv += ["--seed", str(spec.seed), "--device", device, "--amp", resolve_amp(spec, device)]
     argv += ["--no-progress", "--no-tensorboard"]
+    if spec.lowres:
+        argv.append("--lowres")
     if ckpt.is_file():
         argv += ["--resume", "auto"]
     elif any((run / m).exists() for m in RUN_MARKERS):
@@ -348,6 +366,50 @@ def body_types(eval_root: Path, samples: list[CarSample]) -> list[str] | None:
         return [get_model(by_line[(s.frame_id, s.line_index)]).body_type for s in samples]
     except KeyError:
         return None
+
+
+def body_type_table(
+    samples: list[CarSample], pred: np.ndarray, dims: list[str], groups: list[str]
+) -> list[dict[str, Any]]:
+    """Per body type (every car of the set, All): cars, the LSP's AbsRel of each of its dims and its
+    median signed height and length errors, beside a body-type oracle that knows each car's true body
+    type and predicts the mean size of the train part's models of that type (what a perfect body-type
+    classifier with no other cue would reach; it needs the ground truth, so no predictor can use it)."""
+    from synth.catalogue import catalogue_part
+
+    gt = np.array([s.dims_hwl_m for s in samples], dtype=np.float64)
+    train = catalogue_part("train")
+    type_mean = {b: np.mean([m.dims_m for m in train if m.body_type == b], axis=0) for b in set(groups)}
+    oracle = np.array([type_mean[b] for b in groups])
+    kinds = np.array(groups)
+    rows = []
+    for body in [*sorted(set(groups)), "all"]:
+        sel = np.ones(len(samples), bool) if body == "all" else kinds == body
+        row: dict[str, Any] = {"body_type": body, "n": int(sel.sum())}
+        for k, dim in enumerate(("height", "width", "length")):
+            rel = (pred[sel, dims.index(dim)] - gt[sel, k]) / gt[sel, k] if dim in dims else None
+            row[dim] = None if rel is None else float(np.mean(np.abs(rel)))
+            if dim in ("height", "length"):
+                row[f"{dim}_median_signed"] = None if rel is None else float(np.median(rel))
+            row[f"oracle_{dim}"] = float(np.mean(np.abs(oracle[sel, k] - gt[sel, k]) / gt[sel, k]))
+        rows.append(row)
+    return rows
+
+
+def body_type_markdown(rows: list[dict[str, Any]]) -> str:
+    def f(v: float | None, signed: bool = False) -> str:
+        return "–" if v is None else (f"{v * 100:+.1f} %" if signed else f"{v:.3f}")
+
+    return md_table(
+        ["body type", "cars", "LSP H", "LSP W", "LSP L", "median signed H", "median signed L",
+         "oracle H", "oracle W", "oracle L"],
+        [
+            [r["body_type"], r["n"], f(r["height"]), f(r["width"]), f(r["length"]),
+             f(r["height_median_signed"], True), f(r["length_median_signed"], True),
+             f(r["oracle_height"]), f(r["oracle_width"]), f(r["oracle_length"])]
+            for r in rows
+        ],
+    )  # fmt: skip
 
 
 def plot_heights(
@@ -551,6 +613,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         e = signed_height_errors(samples, pred, dims)
         signed[name] = {"median": float(np.median(e)), "mean": float(np.mean(e)), "n": len(e)}
     groups = body_types(eval_root, synth)
+    by_body = body_type_table(synth, synth_pred["LSP"], dims, groups) if groups else None
     png = plot_heights(
         (synth, synth_pred["LSP"][:, dims.index("height")], groups),
         (real, real_pred["LSP"][:, dims.index("height")]),
@@ -576,6 +639,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "lsp_amp": resolve_amp(spec.lsp, args.device),
         "lsp_budget": _budget_decision(out / "lsp_run"),
         "plot": {"png": png.name, "coloured_by": "body type" if groups else "one colour (no body types)"},
+        "by_body_type": by_body,
     }
     result["targets"] = judge(result)
     result["wall_s"] = round(time.perf_counter() - t_start, 2)
@@ -647,11 +711,13 @@ def render_markdown(r: dict[str, Any]) -> str:
         f"{r['load_average_before'][0]:.2f} before, {r['load_average_after'][0]:.2f} after. "
         f"Wall time {r['wall_s'] / 60:.1f} min (stages reused from an earlier run count 0).",
         "",
-        f"Training: `lsp-synth --catalogue-part train --images {lsp['images']}`, `lsp-train` "
+        f"Training: `lsp-synth --catalogue-part train --images {lsp['images']}"
+        f"{_road_views_text(lsp.get('road_views', 0.0))}`, `lsp-train` "
         f"{lsp['backbone']} at {lsp['image_size']} px, {_epochs_text(r)}, batch {lsp['batch_size']}, "
         f"lr {lsp['lr']:g} -> {lsp['lr_end']:g} after {lsp['warmup_epochs']:g} warm-up epochs, "
         f"autocast {_amp_text(r.get('lsp_amp', lsp.get('amp', 'auto')), r['device'])}, every paper "
-        f"augmentation on, seed {lsp['seed']}; exported with `lsp-export --int8` "
+        f"augmentation on{' and `--lowres`' if lsp.get('lowres') else ''}, seed {lsp['seed']}; exported "
+        "with `lsp-export --int8` "
         f"({'int8 model written' if int8 else 'int8 refused: ' + str(r['export'].get('int8_refused'))}).",
         *(
             ["", "The int8 variants `lsp-export` tried:", "", "```", r["export"]["int8_variants"], "```", ""]
@@ -686,6 +752,19 @@ def render_markdown(r: dict[str, Any]) -> str:
         f"Points coloured by {r['plot']['coloured_by']} on the synthetic panel; "
         "the real panel has one colour (KITTI labels carry no body type).",
         "",
+        *(
+            [
+                "## By body type (held-out synthetic, every car)",
+                "",
+                "AbsRel per dimension; the body-type oracle predicts, for each car, the mean size of the "
+                "train part's models of its true body type (an oracle: it needs the ground truth).",
+                "",
+                body_type_markdown(r["by_body_type"]),
+                "",
+            ]
+            if r.get("by_body_type")
+            else []
+        ),
         "## H* oracle: the LSP's heights through the FUMET scale pipeline on exact geometry",
         "",
         f"World: `fumet-synth` {s['oracle_world']['sequences']} sequences x {s['oracle_world']['frames']} "

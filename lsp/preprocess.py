@@ -119,14 +119,14 @@ def whiten_and_letterbox(image: np.ndarray, mask: np.ndarray, size: int) -> np.n
     """The DVM-CAR look: white outside the mask, cropped to its box, padded square, resized.
 
     The result is that of whitening the box outside the mask, centring it on a white square of its
-    longer side and resizing the square (bilinear) to ``size``, but the work at full resolution is one
-    resize of the box (plus a ring of a few white pixels, so edge pixels blend with white exactly as
-    on the square). Whitening and letterboxing happen at the output resolution: the resized box is
-    blended with white by the resized mask (soft alpha; the mask is taken as set outside the box, where
-    the ring is already white), then pasted on a white square. Differences from resizing the whitened
-    square are confined to pixels next to the mask's inner edges, to rounding and, for downscales by
-    more than ``2 * REDUCING_GAP``, to an integer pre-shrink (a few grey levels); the test keeps that
-    reference and bounds them.
+    longer side and resizing the square (bilinear) to ``size``, but only the whitened box (plus a ring
+    of a few white pixels, so its edge pixels blend with white exactly as on the square) is resized and
+    pasted on a white square of the output size. The box is whitened at full resolution, before the
+    resize: resizing the raw box and whitening afterwards with a resized mask would blend the
+    background (road, other cars) into the car's outline and draw grey lines along the box's edges,
+    a halo the DVM-CAR photos (shot on white) never show. Differences from resizing the whitened
+    square are rounding and, for downscales by more than ``2 * REDUCING_GAP``, an integer pre-shrink
+    (a few grey levels); the test keeps that reference and bounds them.
 
     Args:
         image: RGB uint8 (H, W, 3).
@@ -165,17 +165,12 @@ def whiten_and_letterbox(image: np.ndarray, mask: np.ndarray, size: int) -> np.n
     # Large downscales first shrink by an integer factor (box filter) while keeping 3x the output
     # resolution (Pillow's ``reducing_gap``): about twice as fast, within a grey level or two.
     gap = REDUCING_GAP if r >= 2 * REDUCING_GAP else None
-    rgb = Image.fromarray(_padded(box, pads, WHITE)).resize(
+    whitened = np.where(box_mask[..., None], box, np.uint8(WHITE))
+    rgb = Image.fromarray(_padded(whitened, pads, WHITE)).resize(
         out_wh, Image.Resampling.BILINEAR, box=window, reducing_gap=gap
     )
-    alpha = Image.fromarray(_padded(box_mask.view(np.uint8) * np.uint8(255), pads, 255)).resize(
-        out_wh, Image.Resampling.BILINEAR, box=window, reducing_gap=gap
-    )
-    # Whiten at the output resolution: alpha * rgb + (1 - alpha) * white, in integers.
-    a = np.asarray(alpha).astype(np.uint16)[..., None]
-    blended = (a * np.asarray(rgb) + (255 - a) * WHITE + 127) // 255
     square = np.full((size, size, 3), WHITE, dtype=np.uint8)
-    square[v0:v1, u0:u1] = blended.astype(np.uint8)
+    square[v0:v1, u0:u1] = np.asarray(rgb)
     return square
 
 

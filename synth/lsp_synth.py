@@ -28,6 +28,15 @@ uses every model). Each advert shows one model in one colour from several viewpo
 anywhere, elevation 0-30 degrees, distance 1.1-3 car lengths), each photo under its own daylight
 (``--lighting varied``: sun direction and height, sky share, exposure). Same ``--images`` and
 ``--seed`` give byte-identical files whatever ``--workers``.
+
+Road views (``--road-views F``, default 0): a share F of the photos after each advert's first is
+taken instead from where a driving car's camera sees other cars (``road_view``): from behind or in
+front (azimuth within 40 degrees of the rear or the front), 4-40 m away (log-uniform), from a camera
+1.2-2.0 m above the road, so a few degrees above the car. Ad photos are taken from a few metres
+and the KITTI-format scenes from tens; an LSP that has seen only the first misreads the length and
+the height of cars seen from behind in the second (``reports/lsp_road_views.md``). The road views
+are drawn from a stream of their own: with F = 0 the set is byte-identical to one made before the
+option existed, and any F keeps the adverts, colours and lighting.
 """
 
 from __future__ import annotations
@@ -109,6 +118,28 @@ def image_name(m: CarModel, year: int, colour: str, adv_index: int, k: int) -> s
     return f"{m.maker}$${m.model}$${year}$${colour}$${m.genmodel_id}$${adv_index}$$image_{k}.jpg"
 
 
+#: Road views: camera height above the road (m), ground distance to the car's centre (m, drawn
+#: log-uniform) and the largest angle (degrees) off the car's rear or front axis.
+ROAD_CAMERA_HEIGHT_M = (1.2, 2.0)
+ROAD_DISTANCE_M = (4.0, 40.0)
+ROAD_AZIMUTH_SPREAD_DEG = 40.0
+
+
+def road_view(model: CarModel, rng: np.random.Generator) -> CarView:
+    """A view of ``model`` as a driving car's camera sees it: from behind or in front (either with
+    probability 1/2, up to ``ROAD_AZIMUTH_SPREAD_DEG`` off the axis), ``ROAD_DISTANCE_M`` away on
+    the ground (log-uniform), from ``ROAD_CAMERA_HEIGHT_M`` above the road."""
+    axis_deg = 180.0 if rng.random() < 0.5 else 0.0  # the car's rear (a car ahead) or its front
+    azimuth = axis_deg + float(rng.uniform(-ROAD_AZIMUTH_SPREAD_DEG, ROAD_AZIMUTH_SPREAD_DEG))
+    ground_m = float(np.exp(rng.uniform(np.log(ROAD_DISTANCE_M[0]), np.log(ROAD_DISTANCE_M[1]))))
+    rise_m = float(rng.uniform(*ROAD_CAMERA_HEIGHT_M)) - model.height_m / 2  # above the car's mid-height
+    return CarView(
+        azimuth_deg=round(azimuth % 360.0, 3),
+        elevation_deg=round(float(np.degrees(np.arctan2(rise_m, ground_m))), 3),
+        distance_m=round(float(np.hypot(ground_m, rise_m)), 3),
+    )
+
+
 def plan_adverts(
     n_images: int,
     seed: int,
@@ -116,19 +147,25 @@ def plan_adverts(
     max_per_ad: int = 6,
     part: str = "train",
     lighting: str = "varied",
+    road_views: float = 0.0,
 ) -> list[Advert]:
     """Plan adverts until ``n_images`` photos (models in shuffled rounds, so all appear evenly).
 
     Only models of the catalogue part ``part`` (``train``, ``test`` or ``all``) are advertised.
     ``lighting``: ``varied`` draws each photo's sun, sky and exposure (``synth.render.random_lighting``)
     from a stream of its own, so the adverts and views are the same as with ``fixed`` (one sun).
+    ``road_views``: the share of photos after each advert's first that ``road_view`` replaces (its
+    own stream too: 0 gives the set of earlier versions).
     """
     if not 1 <= min_per_ad <= max_per_ad:
         raise ValueError(f"need 1 <= min_per_ad <= max_per_ad, got {min_per_ad}, {max_per_ad}")
     if lighting not in LIGHTING_MODES:
         raise ValueError(f"lighting must be one of {LIGHTING_MODES}, got {lighting!r}")
+    if not 0.0 <= road_views <= 1.0:
+        raise ValueError(f"road_views must be a share in [0, 1], got {road_views}")
     rng = np.random.default_rng([seed, 7])
     light_rng = np.random.default_rng([seed, 11])
+    road_rng = np.random.default_rng([seed, 13])
     models = catalogue_part(part)
     adverts: list[Advert] = []
     counters: dict[int, int] = {}
@@ -152,6 +189,8 @@ def plan_adverts(
                 elevation_deg=round(float(rng.uniform(0.0, 30.0)), 3),
                 distance_m=round(m.length_m * float(rng.uniform(1.1, 3.0)), 3),
             )
+            if k > 0 and road_views > 0 and road_rng.random() < road_views:
+                view = road_view(m, road_rng)
             name = image_name(m, reg_year, colour, adv_index, k)
             rel = f"{m.maker}/{m.model}/{reg_year}/{colour}/{name}"
             light = random_lighting(light_rng) if lighting == "varied" else FIXED_LIGHTING
@@ -275,6 +314,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="varied: each photo its own sun direction, sky share and exposure; "
         "fixed: the street scenes' sun",
     )
+    ap.add_argument(
+        "--road-views",
+        type=float,
+        default=0.0,
+        metavar="SHARE",
+        help="share of photos (after each advert's first) taken as a driving car's camera sees cars: "
+        "from behind or in front, 4-40 m away, from 1.2-2.0 m above the road",
+    )
     ap.add_argument("--workers", type=int, default=1, help="worker processes (output does not depend on it)")
     return ap
 
@@ -284,10 +331,18 @@ def main(argv: list[str] | None = None) -> int:
     configure_logging()
     if args.images < 1 or args.size < 16:
         raise SystemExit("--images must be >= 1 and --size >= 16")
+    if not 0.0 <= args.road_views <= 1.0:
+        raise SystemExit(f"--road-views must be a share in [0, 1], got {args.road_views}")
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     adverts = plan_adverts(
-        args.images, args.seed, args.min_per_advert, args.max_per_advert, args.catalogue_part, args.lighting
+        args.images,
+        args.seed,
+        args.min_per_advert,
+        args.max_per_advert,
+        args.catalogue_part,
+        args.lighting,
+        args.road_views,
     )
     specs = [s for a in adverts for s in a.images]
     LOG.info("rendering %d photos of %d adverts into %s", len(specs), len(adverts), out)

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
+import numpy as np
 import pytest
 
 from benchmarks import lsp_proof
@@ -156,3 +158,41 @@ def test_cpu_preset_trains_in_bf16_only_where_the_cpu_has_bf16_instructions(monk
     assert lsp_proof.resolve_amp(spec, "cuda") == "auto"  # CUDA: lsp-train's own bf16/fp16 choice
     monkeypatch.setattr(fumet.train, "cpu_has_native_bf16", lambda: False)
     assert lsp_proof.resolve_amp(spec, "cpu") == "auto"  # emulated bf16 would be ~10x slower: fp32
+
+
+def test_report_breaks_the_synthetic_errors_down_by_body_type(proof: Path) -> None:
+    data = _data(proof)
+    rows = data["by_body_type"]
+    assert rows[-1]["body_type"] == "all"
+    assert (
+        rows[-1]["n"] == data["tables"]["synthetic"]["n_by_column"]["all"] == sum(r["n"] for r in rows[:-1])
+    )
+    lsp_all = lsp_proof._row(data["tables"]["synthetic"], "LSP")["abs_rel"]["all"]
+    assert rows[-1]["height"] == pytest.approx(lsp_all["height"])
+    assert "## By body type" in (proof / "lsp_proof.md").read_text()
+
+
+def test_quick_run_rendered_road_views_and_trained_with_lowres(proof: Path) -> None:
+    synth_config = json.loads((proof / "dvm" / "lsp_synth_config.json").read_text())
+    assert synth_config["road_views"] == lsp_proof.PRESETS["quick"].lsp.road_views
+    run_config = json.loads((proof / "lsp_run" / "config.json").read_text())
+    assert run_config["augment"]["lowres"] is True
+
+
+def test_body_type_table_against_hand_computed_errors() -> None:
+    from synth.catalogue import catalogue_part
+
+    samples = [SimpleNamespace(dims_hwl_m=hwl) for hwl in ((1.5, 1.6, 3.5), (1.3, 1.8, 4.5), (1.4, 1.8, 4.6))]
+    groups = ["city car", "sports", "sports"]
+    pred = np.array([[1.65, 1.6, 3.5], [1.3, 1.8, 4.5], [1.4, 1.8, 4.6 * 0.9]])
+    rows = {
+        r["body_type"]: r
+        for r in lsp_proof.body_type_table(samples, pred, ["height", "width", "length"], groups)
+    }
+    assert rows["city car"]["n"] == 1 and rows["city car"]["height"] == pytest.approx(0.1)
+    assert rows["city car"]["height_median_signed"] == pytest.approx(0.1)
+    assert rows["sports"]["length"] == pytest.approx(0.05) and rows["sports"]["height"] == 0.0
+    assert rows["all"]["n"] == 3 and rows["all"]["height"] == pytest.approx(0.1 / 3)
+    sports_h = np.mean([m.height_m for m in catalogue_part("train") if m.body_type == "sports"])
+    want = (abs(sports_h - 1.3) / 1.3 + abs(sports_h - 1.4) / 1.4) / 2
+    assert rows["sports"]["oracle_height"] == pytest.approx(want)

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from lsp.preprocess import (
+    REDUCING_GAP,
     CropError,
     CropSpec,
     as_image_and_mask,
@@ -117,19 +118,36 @@ def _ellipse_crop(h: int, w: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
 @pytest.mark.parametrize("size", [64, 300])
 @pytest.mark.parametrize(("h", "w"), [(40, 100), (375, 1242), (2000, 1500), (31, 24), (300, 299)])
 def test_resize_first_matches_the_full_resolution_reference(size: int, h: int, w: int) -> None:
-    """Box masks (the KITTI fixture's kind) give the reference's pixels within a few grey levels (rounding,
-    and the integer pre-shrink of large downscales); other masks differ next to their edges only (the
-    whitening is a soft alpha at the output resolution)."""
+    """Any mask gives the reference's pixels within rounding (one grey level); downscales by more than
+    2 * REDUCING_GAP differ by the integer pre-shrink only (a few grey levels, on a few pixels)."""
     image, mask = _ellipse_crop(h, w, seed=h + w)
     box_mask = np.zeros((h, w), bool)
     box_mask[h // 8 : h - h // 5, w // 10 : w - w // 7] = True
-    for m, max_tol, mean_tol, edge_tol in ((box_mask, 8, 0.5, 0.02), (mask, 255, 1.5, 0.08)):
+    pre_shrunk = max(h, w) / size >= 2 * REDUCING_GAP
+    for m in (box_mask, mask):
         got = whiten_and_letterbox(image, m, size).astype(int)
         want = reference_whiten_and_letterbox(image, m, size).astype(int)
         assert got.shape == want.shape == (size, size, 3)
         diff = np.abs(got - want)
-        assert diff.max() <= max_tol and diff.mean() <= mean_tol, (diff.max(), diff.mean())
-        assert (diff > 2).mean() <= edge_tol, (diff > 2).mean()
+        if pre_shrunk:
+            assert diff.max() <= 24 and diff.mean() <= 0.25 and (diff > 2).mean() <= 0.005, (
+                diff.max(),
+                diff.mean(),
+            )
+        else:
+            assert diff.max() <= 1, diff.max()
+
+
+def test_background_does_not_bleed_into_the_car() -> None:
+    """The road around a car leaves no trace: a car on black and the same car on white prepare to
+    the same pixels (resizing before whitening drew a dark outline and grey lines along the box)."""
+    image, mask = _ellipse_crop(30, 70, seed=1)
+    on_black = np.where(mask[..., None], image, 0).astype(np.uint8)
+    on_white = np.where(mask[..., None], image, 255).astype(np.uint8)
+    for size in (64, 128, 300):
+        black = whiten_and_letterbox(on_black, mask, size).astype(int)
+        white = whiten_and_letterbox(on_white, mask, size).astype(int)
+        assert np.array_equal(black, white), (size, np.abs(black - white).max())
 
 
 def test_resize_first_on_kitti_and_synthetic_crops() -> None:
@@ -148,14 +166,17 @@ def test_resize_first_on_kitti_and_synthetic_crops() -> None:
         for im in advert.images
     ]
     for size in (64, 300):
-        for kind, crops, max_tol, tol in (("kitti", kitti, 8, 0.5), ("synthetic", synthetic, 255, 2.0)):
+        for kind, crops in (("kitti", kitti), ("synthetic", synthetic)):
             for image, mask in crops:
                 diff = np.abs(
                     whiten_and_letterbox(image, mask, size).astype(int)
                     - reference_whiten_and_letterbox(image, mask, size).astype(int)
                 )
-                assert diff.max() <= max_tol and diff.mean() <= tol, (kind, size, diff.max(), diff.mean())
-                assert (diff > 16).mean() <= 0.05, (kind, size, (diff > 16).mean())
+                y0, y1, x0, x1 = mask_bbox(mask)
+                if max(y1 - y0, x1 - x0) >= 2 * REDUCING_GAP * size:  # the integer pre-shrink
+                    assert diff.max() <= 8 and diff.mean() <= 0.5, (kind, size, diff.max(), diff.mean())
+                else:
+                    assert diff.max() <= 1, (kind, size, diff.max())
 
 
 def test_resize_first_changes_model_heights_by_at_most_5_mm() -> None:
