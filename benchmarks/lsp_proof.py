@@ -11,7 +11,11 @@ in ``DIR`` (an interrupted proof continues; delete a stage's folder to redo it):
    model of the catalogue's train part in one paint colour of its palette, photographed from 2-6
    viewpoints (azimuth anywhere, elevation 0-30 degrees, 1.1-3 car lengths away), each under its
    own daylight (``lsp-synth``'s default ``--lighting varied``), on white as in DVM-CAR; more
-   variation of light and colour comes from ``lsp-train``'s augmentations.
+   variation of light and colour comes from ``lsp-train``'s augmentations. The cpu preset's
+   ``--road-views 0.5`` takes half of each advert's later photos as a driving car's camera sees
+   cars instead (from behind or in front, 4-40 m away): an LSP trained on advert views alone read
+   the street scenes' city cars some 30 % too long and their sports cars 12 % too tall, on the
+   models it trained on as on unseen ones (``benchmarks.lsp_views`` compares the two).
 2. ``lsp-train`` trains the LSP with the paper's augmentations (colour jitter, blur, beam
    occlusion, instance occlusion, truncation: all on, ``lsp-train``'s defaults) and the paper's
    loss and optimiser (L1 on standardised targets, AdamW, weight decay 0.05) at the preset's
@@ -25,7 +29,9 @@ in ``DIR`` (an interrupted proof continues; delete a stage's folder to redo it):
 5. The LSP table (``lsp.bench_table``'s functions) on that set and on the 30 real KITTI frames of
    ``tests/data/kitti_object_dev`` and ``tests/data/kitti_object`` (58 + 6 cars, 2D box masks),
    each with the fixed prior and the best-constant oracle rows beside the LSP (fp32 and int8).
-6. The camera-height oracle of the FUMET benchmark (``benchmarks.fumet_synthetic``'s
+6. Per body type (synthetic set): the LSP's errors beside a body-type oracle (the train part's
+   mean size of each car's true body type).
+7. The camera-height oracle of the FUMET benchmark (``benchmarks.fumet_synthetic``'s
    ``load_training_frames`` and ``oracle_geometry``) on a small driving world this proof renders
    with ``fumet-synth``: H* from the exact depth and the LSP's car heights, per rig.
 
@@ -303,14 +309,14 @@ def int8_refusal(export_log: Path, exc: Exception) -> tuple[str, str | None]:
     return reason or str(exc).splitlines()[0], table
 
 
-def render_eval_set(out: Path, spec: ProofSpec, workers: int, logs: Path) -> Path:
-    """``fumet-synth --kitti-object N --catalogue-part test`` (no driving sequences); returns its root."""
+def render_eval_set(out: Path, spec: ProofSpec, workers: int, logs: Path, part: str = "test") -> Path:
+    """``fumet-synth --kitti-object N --catalogue-part PART`` (no driving sequences); returns its root."""
     if not (out / "fumet_synth_config.json").is_file():
         argv = ["fumet-synth", "--out", str(out), "--sequences", "0", "--frames", "1"]
-        argv += ["--kitti-object", str(spec.eval_frames), "--catalogue-part", "test"]
+        argv += ["--kitti-object", str(spec.eval_frames), "--catalogue-part", part]
         argv += ["--kitti-width", str(spec.eval_width), "--kitti-height", str(spec.eval_height)]
         argv += ["--seed", str(spec.eval_seed), "--workers", str(workers)]
-        run_cli(argv, logs / "fumet-synth-eval.log")
+        run_cli(argv, logs / f"fumet-synth-eval-{part}.log")
     else:
         log.info("reusing evaluation set %s", out)
     return out / "kitti_object"

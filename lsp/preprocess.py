@@ -106,12 +106,13 @@ def mask_bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
     return int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
 
 
-def _padded(array: np.ndarray, pads: tuple[int, int, int, int], fill: int) -> np.ndarray:
-    """``array`` (H, W[, C]) with (top, bottom, left, right) rows/columns of ``fill`` around it."""
+def _whitened_padded(box: np.ndarray, box_mask: np.ndarray, pads: tuple[int, int, int, int]) -> np.ndarray:
+    """``box`` (H, W, 3) white outside ``box_mask`` (H, W), with (top, bottom, left, right) white rows and
+    columns around it, written in one pass (no whitened intermediate)."""
     top, bottom, left, right = pads
-    h, w = array.shape[:2]
-    out = np.full((h + top + bottom, w + left + right, *array.shape[2:]), fill, dtype=array.dtype)
-    out[top : top + h, left : left + w] = array
+    h, w = box_mask.shape
+    out = np.full((h + top + bottom, w + left + right, 3), WHITE, dtype=np.uint8)
+    np.copyto(out[top : top + h, left : left + w], box, where=box_mask[..., None])
     return out
 
 
@@ -165,8 +166,7 @@ def whiten_and_letterbox(image: np.ndarray, mask: np.ndarray, size: int) -> np.n
     # Large downscales first shrink by an integer factor (box filter) while keeping 3x the output
     # resolution (Pillow's ``reducing_gap``): about twice as fast, within a grey level or two.
     gap = REDUCING_GAP if r >= 2 * REDUCING_GAP else None
-    whitened = np.where(box_mask[..., None], box, np.uint8(WHITE))
-    rgb = Image.fromarray(_padded(whitened, pads, WHITE)).resize(
+    rgb = Image.fromarray(_whitened_padded(box, box_mask, pads)).resize(
         out_wh, Image.Resampling.BILINEAR, box=window, reducing_gap=gap
     )
     square = np.full((size, size, 3), WHITE, dtype=np.uint8)

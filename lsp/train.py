@@ -91,8 +91,13 @@ class TrainConfig:
     epochs: int = 15
     # Minutes of training (train + validation passes): the epochs become as many as fit, at most
     # ``epochs``, decided from epoch 1's measured time; the saved config then says ``epochs: N`` and no
-    # budget, so a replay trains exactly those N epochs (``budget_epochs``).
+    # budget, so a replay trains exactly those N epochs (``budget_epochs``). When later epochs run
+    # slower than the first, the run ends sooner (``budget_cut``), recorded in ``budget_cuts``.
     time_budget_min: float | None = None
+    # [at_step, planned_epochs, epochs] per cut: from optimiser step at_step on, the lr decays
+    # linearly from its value there to lr_end at the end of the new ``epochs`` (``lr_factor_cut``).
+    # Written by a time budget that ran short; a replay of the saved config follows the same lr.
+    budget_cuts: list[list[int]] = field(default_factory=list)
     batch_size: int = 32
     lr: float = 5e-4
     lr_end: float = 4e-4
@@ -116,6 +121,18 @@ class TrainConfig:
         if isinstance(self.augment, dict):
             self.augment = AugmentConfig.from_dict(self.augment)
         self.dims = list(self.dims)
+        self.budget_cuts = [[int(v) for v in cut] for cut in self.budget_cuts]
+        if any(len(cut) != 3 for cut in self.budget_cuts):
+            raise ValueError(
+                f"budget_cuts are [at_step, planned_epochs, epochs] triples, got {self.budget_cuts}"
+            )
+        if self.budget_cuts and self.budget_cuts[-1][2] != self.epochs:
+            raise ValueError(
+                f"budget_cuts end the run at {self.budget_cuts[-1][2]} epochs but epochs is {self.epochs}: "
+                "replay the saved config as it is, or drop its budget_cuts to train another count"
+            )
+        if self.budget_cuts and self.time_budget_min is not None:
+            raise ValueError("budget_cuts replay a budgeted run; give either them or time_budget_min")
         if not self.dims or set(self.dims) - set(DIMS):
             raise ValueError(f"dims must be a non-empty subset of {DIMS}, got {self.dims}")
         if self.amp not in {"auto", "none", "bf16", "fp16"}:
@@ -270,14 +287,47 @@ def build_optimizer_and_scheduler(
     return optimizer, scheduler
 
 
+def lr_factor_cut(
+    step: int, warmup_steps: int, total_steps: int, end_ratio: float, cuts: tuple[tuple[int, int], ...]
+) -> float:
+    """``lr_factor`` of a run shortened at each of ``cuts`` = ((at_step, new_total_steps), ...), in step
+    order: from ``at_step`` on, linear from the factor there to ``end_ratio`` at ``new_total_steps``."""
+    applied = tuple(c for c in cuts if c[0] <= step)
+    if not applied:
+        return lr_factor(step, warmup_steps, total_steps, end_ratio)
+    at_step, new_total = applied[-1]
+    at = lr_factor_cut(at_step, warmup_steps, total_steps, end_ratio, applied[:-1])
+    return at + (end_ratio - at) * min(1.0, (step - at_step) / max(1, new_total - at_step))
+
+
 def lr_lambda(config: TrainConfig, steps_per_epoch: int) -> Callable[[int], float]:
-    """``lr_factor`` for ``config.epochs`` epochs of ``steps_per_epoch`` steps (LambdaLR's lambda)."""
+    """``lr_factor`` for ``config.epochs`` epochs of ``steps_per_epoch`` steps (LambdaLR's lambda), or
+    ``lr_factor_cut`` when a time budget shortened the run (``config.budget_cuts``)."""
+    warmup_steps = round(config.warmup_epochs * steps_per_epoch)
+    end_ratio = config.lr_end / config.lr
+    if not config.budget_cuts:
+        return functools.partial(
+            lr_factor,
+            warmup_steps=warmup_steps,
+            total_steps=config.epochs * steps_per_epoch,
+            end_ratio=end_ratio,
+        )
     return functools.partial(
-        lr_factor,
-        warmup_steps=round(config.warmup_epochs * steps_per_epoch),
-        total_steps=config.epochs * steps_per_epoch,
-        end_ratio=config.lr_end / config.lr,
+        lr_factor_cut,
+        warmup_steps=warmup_steps,
+        total_steps=config.budget_cuts[0][1] * steps_per_epoch,
+        end_ratio=end_ratio,
+        cuts=tuple((at, epochs * steps_per_epoch) for at, _, epochs in config.budget_cuts),
     )
+
+
+def set_lr_schedule(
+    scheduler: torch.optim.lr_scheduler.LambdaLR, config: TrainConfig, steps_per_epoch: int
+) -> None:
+    """Give every param group of ``scheduler`` the lr schedule of ``config`` (once a time budget has
+    chosen or cut the epochs). LambdaLR keeps one lambda per group: the weights' and the no-decay
+    biases' and norms' must change together."""
+    scheduler.lr_lambdas = [lr_lambda(config, steps_per_epoch) for _ in scheduler.optimizer.param_groups]
 
 
 def budget_epochs(time_budget_min: float, first_epoch_s: float, max_epochs: int) -> int:
@@ -285,6 +335,16 @@ def budget_epochs(time_budget_min: float, first_epoch_s: float, max_epochs: int)
     (epoch 1's train + validation time), between 1 and ``max_epochs``."""
     fit = math.floor(time_budget_min * 60.0 / max(first_epoch_s, 1e-9))
     return max(1, min(max_epochs, fit))
+
+
+def budget_cut(time_budget_min: float, spent_s: float, last_epoch_s: float, epoch: int, epochs: int) -> int:
+    """The epochs a budgeted run should end at after epoch ``epoch`` of ``epochs``: ``epochs`` while the
+    rest fits in what is left of the budget at the last epoch's pace, else ``epoch`` plus as many more
+    as still fit (possibly none). ``spent_s``: seconds of every epoch so far, this one included."""
+    left_s = time_budget_min * 60.0 - spent_s
+    if (epochs - epoch) * last_epoch_s <= left_s:
+        return epochs
+    return epoch + max(0, math.floor(left_s / max(last_epoch_s, 1e-9)))
 
 
 class _Standardised(nn.Module):
@@ -527,9 +587,12 @@ def _train(config: TrainConfig, info: DistInfo) -> TrainResult:
                     resume_path,
                     saved_epochs,
                 )
-            config = dataclasses.replace(config, epochs=saved_epochs, time_budget_min=None)
+            saved_cuts = ckpt.get("config", {}).get("budget_cuts", [])
+            config = dataclasses.replace(
+                config, epochs=saved_epochs, time_budget_min=None, budget_cuts=saved_cuts
+            )
             cfg_dict, chash = config.to_dict(), config_hash(config.to_dict())
-            scheduler.lr_lambdas[0] = lr_lambda(config, len(train_loader))
+            set_lr_schedule(scheduler, config, len(train_loader))
         _check_resume_config(ckpt.get("config", {}), cfg_dict)
         net.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
@@ -590,26 +653,44 @@ def _train(config: TrainConfig, info: DistInfo) -> TrainResult:
         step += tr.pop("steps")
         va = evaluate(model, val_loader, device, amp_dtype, info, config.progress)
         row = {"epoch": epoch, "step": step, "lr": scheduler.get_last_lr()[0], **tr, **va}
+        epoch_s = _max_over_ranks(time.perf_counter() - t_epoch, info, device)
         if config.time_budget_min is not None:  # epoch 1 of a budgeted run: how many epochs fit
-            first_epoch_s = _max_over_ranks(time.perf_counter() - t_epoch, info, device)
-            chosen = budget_epochs(config.time_budget_min, first_epoch_s, config.epochs)
+            chosen = budget_epochs(config.time_budget_min, epoch_s, config.epochs)
             budget = {
                 "time_budget_min": config.time_budget_min,
-                "first_epoch_s": round(first_epoch_s, 3),
+                "first_epoch_s": round(epoch_s, 3),
                 "max_epochs": config.epochs,
                 "epochs": chosen,
+                "spent_s": round(epoch_s, 3),
             }
             row["budget"] = budget
             config = dataclasses.replace(config, epochs=chosen, time_budget_min=None)
             cfg_dict, chash = config.to_dict(), config_hash(config.to_dict())
-            scheduler.lr_lambdas[0] = lr_lambda(config, len(train_loader))
+            set_lr_schedule(scheduler, config, len(train_loader))
             if info.is_main:
                 (out / "config.json").write_text(json.dumps(cfg_dict, indent=2, sort_keys=True) + "\n")
                 log.info(
                     "time budget %.1f min: epoch 1 took %.1f s, so %d epoch(s) (at most %d); config.json "
                     "now says epochs %d",
-                    budget["time_budget_min"], first_epoch_s, chosen, budget["max_epochs"], chosen,
+                    budget["time_budget_min"], epoch_s, chosen, budget["max_epochs"], chosen,
                 )  # fmt: skip
+        elif budget is not None:  # a later epoch of a budgeted run: does the rest still fit?
+            budget = {**budget, "spent_s": round(budget.get("spent_s", 0.0) + epoch_s, 3)}
+            ends = budget_cut(budget["time_budget_min"], budget["spent_s"], epoch_s, epoch, config.epochs)
+            if ends < config.epochs:
+                cuts = [*config.budget_cuts, [step, config.epochs, ends]]
+                row["budget_cut"] = {"at_step": step, "epoch_s": round(epoch_s, 3), "epochs": ends}
+                log.warning(
+                    "time budget %.1f min: epoch %d took %.1f s (epoch 1: %.1f s), %.1f min spent; the run "
+                    "now ends after epoch %d instead of %d, its lr decaying to lr_end by then",
+                    budget["time_budget_min"], epoch, epoch_s, budget["first_epoch_s"],
+                    budget["spent_s"] / 60, ends, config.epochs,
+                )  # fmt: skip
+                config = dataclasses.replace(config, epochs=ends, budget_cuts=cuts)
+                cfg_dict, chash = config.to_dict(), config_hash(config.to_dict())
+                set_lr_schedule(scheduler, config, len(train_loader))
+                if info.is_main:
+                    (out / "config.json").write_text(json.dumps(cfg_dict, indent=2, sort_keys=True) + "\n")
         metrics.append(row)
         improved = va["val_abs_rel_mean"] < best
         best = min(best, va["val_abs_rel_mean"])
@@ -700,7 +781,8 @@ def build_parser(defaults: TrainConfig | None = None) -> argparse.ArgumentParser
         default=d.time_budget_min,
         help="train as many epochs as fit in this many minutes (train + validation), at most --epochs, "
         "decided from epoch 1's time (needs --warmup-epochs >= 1); config.json then records the "
-        "epochs chosen",
+        "epochs chosen. When later epochs run slower the run ends sooner, its lr decayed to --lr-end "
+        "by then (config.json's budget_cuts replay it)",
     )
     p.add_argument(
         "--batch-size", type=int, default=d.batch_size, help="global batch size (split over processes)"
@@ -816,6 +898,7 @@ def parse_config(argv: list[str] | None = None) -> TrainConfig:
         validate_at_start=args.validate_at_start,
         tensorboard=args.tensorboard,
         augment=aug,
+        budget_cuts=base.budget_cuts if base is not None else [],
     )
 
 

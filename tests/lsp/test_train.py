@@ -7,13 +7,23 @@ import json
 import os
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 import torch
 
 from lsp.model import load_checkpoint
-from lsp.train import TrainConfig, budget_epochs, config_hash, lr_factor, parse_config, train
+from lsp.train import (
+    TrainConfig,
+    budget_cut,
+    budget_epochs,
+    config_hash,
+    lr_factor,
+    lr_factor_cut,
+    parse_config,
+    train,
+)
 
 TIMING_KEYS = {"train_img_per_s", "train_time_s"}
 
@@ -186,6 +196,104 @@ def test_time_budget_picks_epochs_after_epoch_one_and_replays_as_plain_epochs(tr
     tight_kw = {**kw, "epochs": 5, "time_budget_min": 1e-6}
     again = train(_config(train_dvm.root, tmp_path / "tight", resume="auto", **tight_kw))
     assert [m["epoch"] for m in again.metrics] == [1]
+
+
+def test_budget_cut_arithmetic_and_a_continuous_shortened_lr() -> None:
+    # 10 min, epoch 1 60 s -> 10 epochs; epoch 2 took 120 s (180 s spent): 8 more would need 960 s
+    # of the 420 left, so the run ends after epoch 2 + 3 = 5; a pace that fits changes nothing.
+    assert budget_cut(10.0, 180.0, 120.0, 2, 10) == 5
+    assert budget_cut(10.0, 120.0, 60.0, 2, 10) == 10
+    assert budget_cut(10.0, 590.0, 60.0, 9, 10) == 9  # no room for one more
+    base = dict(warmup_steps=10, total_steps=100, end_ratio=0.1)
+    assert lr_factor_cut(30, cuts=(), **base) == lr_factor(30, **base)
+    cuts = ((40, 60),)  # at step 40 of 100 the run is cut to 60 steps
+    at = lr_factor(40, **base)
+    assert lr_factor_cut(39, cuts=cuts, **base) == lr_factor(39, **base)
+    assert lr_factor_cut(40, cuts=cuts, **base) == pytest.approx(at)  # continuous
+    assert lr_factor_cut(50, cuts=cuts, **base) == pytest.approx(at + (0.1 - at) * 0.5)
+    assert lr_factor_cut(60, cuts=cuts, **base) == pytest.approx(0.1)
+    twice = ((40, 60), (50, 55))  # cut again at step 50, from the first cut's value there
+    mid = lr_factor_cut(50, cuts=cuts, **base)
+    assert lr_factor_cut(50, cuts=twice, **base) == pytest.approx(mid)
+    assert lr_factor_cut(55, cuts=twice, **base) == pytest.approx(0.1)
+    with pytest.raises(ValueError, match="budget_cuts end the run at 3 epochs but epochs is 4"):
+        TrainConfig(epochs=4, budget_cuts=[[10, 5, 3]])
+
+
+def _fake_epoch_clock(monkeypatch: pytest.MonkeyPatch, seconds_by_epoch: Callable[[int], float]) -> None:
+    """lsp.train's clock advances by ``seconds_by_epoch(epoch)`` per training epoch (and 1 ms a read)."""
+    import types
+
+    import lsp.train as lsp_train
+
+    clock = {"t": 0.0}
+
+    def perf_counter() -> float:
+        clock["t"] += 1e-3
+        return clock["t"]
+
+    real_epoch = lsp_train.train_one_epoch
+
+    def timed_epoch(*args, **kwargs):
+        out = real_epoch(*args, **kwargs)
+        clock["t"] += seconds_by_epoch(args[-2])  # (..., epoch, progress)
+        return out
+
+    monkeypatch.setattr(lsp_train, "time", types.SimpleNamespace(perf_counter=perf_counter))
+    monkeypatch.setattr(lsp_train, "train_one_epoch", timed_epoch)
+
+
+def _same_weights(a: Path, b: Path) -> bool:
+    wa, wb = (torch.load(p, weights_only=False)["model"] for p in (a, b))
+    return all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+def test_a_budget_below_the_cap_trains_the_plain_run_of_its_epochs(train_dvm, tmp_path, monkeypatch) -> None:
+    """Epoch 1 at 59 s in a 5-min budget, cap 8: 5 epochs, the very weights of --epochs 5 (every param
+    group's lr follows the chosen schedule: the no-decay group once kept the cap's)."""
+    torch.set_num_threads(1)
+    kw = dict(warmup_epochs=1.0, validate_at_start=False, lr_end=5e-5)
+    plain = train(_config(train_dvm.root, tmp_path / "plain", epochs=5, **kw))
+    _fake_epoch_clock(monkeypatch, lambda epoch: 59.0)
+    budget = train(_config(train_dvm.root, tmp_path / "budget", epochs=8, time_budget_min=5.0, **kw))
+    assert budget.metrics[0]["budget"]["epochs"] == 5 and [m["epoch"] for m in budget.metrics] == [
+        1,
+        2,
+        3,
+        4,
+        5,
+    ]
+    assert _same_weights(plain.last_path, budget.last_path)
+
+
+def test_a_budget_that_runs_short_ends_sooner_with_its_lr_decayed_and_replays(
+    train_dvm, tmp_path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Epochs that slow down after the first end the run sooner (the budget holds); the lr still reaches
+    lr_end at the new end; config.json records the cut, and replaying it trains the same weights."""
+    torch.set_num_threads(1)
+    _fake_epoch_clock(monkeypatch, lambda epoch: 59.0 if epoch == 1 else 120.0)
+    kw = dict(epochs=8, warmup_epochs=1.0, validate_at_start=False, lr_end=5e-5)
+    cut = train(_config(train_dvm.root, tmp_path / "cut", time_budget_min=5.0, **kw))
+    # 300 s: epoch 1 (59 s) plans 5 epochs; after epoch 2 (120 s, 179 s spent) only one more fits.
+    assert cut.metrics[0]["budget"]["epochs"] == 5
+    assert [m["epoch"] for m in cut.metrics] == [1, 2, 3]
+    assert cut.metrics[1]["budget_cut"]["epochs"] == 3
+    saved = json.loads((tmp_path / "cut" / "config.json").read_text())
+    steps = cut.metrics[0]["step"]
+    assert saved["epochs"] == 3 and saved["budget_cuts"] == [[2 * steps, 5, 3]]
+    assert cut.metrics[-1]["lr"] == pytest.approx(5e-5, rel=0.05)  # decayed to lr_end by the new end
+    monkeypatch.undo()
+    replay = train(TrainConfig.from_dict({**saved, "out": str(tmp_path / "replay"), "progress": False}))
+    assert [m["lr"] for m in replay.metrics] == [m["lr"] for m in cut.metrics]
+    assert _same_weights(cut.last_path, replay.last_path)
+    # Resumed from epoch 2's checkpoint with the budget flags: the cut stands, the same weights come out.
+    resumed_dir = tmp_path / "resumed"
+    resumed_dir.mkdir()
+    resume_kw = {**kw, "time_budget_min": 5.0, "resume": str(tmp_path / "cut" / "epoch_002.pt")}
+    resumed = train(_config(train_dvm.root, resumed_dir, **resume_kw))
+    assert [m["epoch"] for m in resumed.metrics] == [1, 2, 3]
+    assert _same_weights(cut.last_path, resumed.last_path)
 
 
 def test_time_budget_needs_a_full_warmup_epoch_and_a_positive_budget(tmp_path) -> None:
