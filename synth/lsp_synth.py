@@ -34,7 +34,7 @@ taken instead from where a driving car's camera sees other cars (``road_view``):
 front (azimuth within 40 degrees of the rear or the front), 4-40 m away (log-uniform), from a camera
 1.2-2.0 m above the road, so a few degrees above the car. Ad photos are taken from a few metres
 and the KITTI-format scenes from tens; an LSP that has seen only the first misreads the length and
-the height of cars seen from behind in the second (``reports/lsp_road_views.md``). The road views
+the height of cars seen from behind in the second (``benchmarks.lsp_views`` measures it). The road views
 are drawn from a stream of their own: with F = 0 the set is byte-identical to one made before the
 option existed, and any F keeps the adverts, colours and lighting.
 """
