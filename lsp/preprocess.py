@@ -106,13 +106,14 @@ def mask_bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
     return int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
 
 
-def _whitened_padded(box: np.ndarray, box_mask: np.ndarray, pads: tuple[int, int, int, int]) -> np.ndarray:
+def _whitened_padded(box: np.ndarray, box_mask: np.ndarray, pads: tuple[int, int, int, int]) -> Image.Image:
     """``box`` (H, W, 3) white outside ``box_mask`` (H, W), with (top, bottom, left, right) white rows and
-    columns around it, written in one pass (no whitened intermediate)."""
+    columns around it, as one Pillow paste through a 1-bit mask (a numpy ``where`` over the box costs
+    about ten times as much on a photo-sized crop)."""
     top, bottom, left, right = pads
     h, w = box_mask.shape
-    out = np.full((h + top + bottom, w + left + right, 3), WHITE, dtype=np.uint8)
-    np.copyto(out[top : top + h, left : left + w], box, where=box_mask[..., None])
+    out = Image.new("RGB", (w + left + right, h + top + bottom), (WHITE, WHITE, WHITE))
+    out.paste(Image.fromarray(np.ascontiguousarray(box)), (left, top), Image.fromarray(box_mask))
     return out
 
 
@@ -166,7 +167,7 @@ def whiten_and_letterbox(image: np.ndarray, mask: np.ndarray, size: int) -> np.n
     # Large downscales first shrink by an integer factor (box filter) while keeping 3x the output
     # resolution (Pillow's ``reducing_gap``): about twice as fast, within a grey level or two.
     gap = REDUCING_GAP if r >= 2 * REDUCING_GAP else None
-    rgb = Image.fromarray(_whitened_padded(box, box_mask, pads)).resize(
+    rgb = _whitened_padded(box, box_mask, pads).resize(
         out_wh, Image.Resampling.BILINEAR, box=window, reducing_gap=gap
     )
     square = np.full((size, size, 3), WHITE, dtype=np.uint8)
