@@ -135,6 +135,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
         metrics=m,
         client_load=app.state.client_limiter.in_flight,  # a flood's many requests in flight go last
         workers=settings.inference_workers,
+        light_turns=settings.light_turns,
     )
     batcher.start()
     app.state.batcher = batcher

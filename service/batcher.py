@@ -29,9 +29,9 @@ and that batch takes no heavy client's crops (its answer waits for the whole bat
 clients that keep many in flight (a flood, from one address or several) take turns with the batches
 left. A heavy client whose oldest request has waited longer than ``starvation_s`` is overdue: the
 overdue clients, all together, take turns with the light ones (one overdue request, round-robin
-over the overdue clients, per light request), so each is still served under a steady stream of
-light clients, and a light client waits behind about one overdue request however many addresses a
-flood comes from (one per overdue client, as before, put the normal client's p99 at 4x its
+over the overdue clients, per ``light_turns`` light requests), so each is still served under a
+steady stream of light clients, and a light client waits behind about one overdue request however
+many addresses a flood comes from (one per overdue client, as before, put the normal client's p99 at 4x its
 unattacked figure under an 8-address flood). With one client it is plain FIFO.
 """
 
@@ -41,7 +41,6 @@ import asyncio
 import collections
 import concurrent.futures
 import contextlib
-import itertools
 import logging
 import time
 from collections.abc import Callable
@@ -102,6 +101,8 @@ class DynamicBatcher:
             heavy ones (``_classes``). None: every client alike (plain round-robin).
         workers: most batches running at once (``run`` is then called from that many threads
             at once, so it must be thread-safe; ONNX Runtime's ``InferenceSession.run`` is).
+        light_turns: light clients' jobs served per overdue job while both are queued (1: turn
+            about). The overdue are served at least one batch in ``light_turns + 1``, so none starves.
     """
 
     def __init__(
@@ -116,7 +117,10 @@ class DynamicBatcher:
         starvation_s: float | None = None,
         client_load: Callable[[str], float] | None = None,
         workers: int = 1,
+        light_turns: int = 1,
     ) -> None:
+        if light_turns < 1:
+            raise ValueError(f"light_turns must be >= 1, got {light_turns}")
         if max_batch < 1 or queue_size < 1 or max_wait_s < 0:
             raise ValueError("need max_batch >= 1, queue_size >= 1, max_wait_s >= 0")
         if workers < 1:
@@ -139,10 +143,11 @@ class DynamicBatcher:
         self._jobs: collections.deque[_Job] = collections.deque()
         self._batches_taken = 0
         self._last_served: dict[str, int] = {}  # client -> number of the last batch it rode in
-        # Class (LIGHT, OVERDUE) -> number of the last batch that held one of its jobs, and each
-        # queued client's class when the serving order was last computed.
-        self._class_served: dict[int, int] = {}
+        # Each queued client's class when the serving order was last computed.
         self._classes_now: dict[str, int] = {}
+        self.light_turns = light_turns
+        # Light jobs served since the last overdue one (starts owed: an overdue job waited long).
+        self._light_since_overdue = light_turns
         self._pending = 0
         self._wakeup = asyncio.Event()
         self._closing = False
@@ -178,9 +183,9 @@ class DynamicBatcher:
         alone (its new crops are not overdue). For a heavy client: every light and overdue client's
         crops count in full, another heavy client's up to this client's own queued crops plus ``n``
         (they take turns). For a light client: another light client's count up to its own plus
-        ``n``, the overdue clients' together up to the light crops counted (one overdue job is
-        served per light one), a heavy client's not at all; so a client with little queued or in
-        flight waits little behind clients with much.
+        ``n``, the overdue clients' together up to the light crops counted over ``light_turns``
+        (one overdue job is served per ``light_turns`` light ones), a heavy client's not at all; so
+        a client with little queued or in flight waits little behind clients with much.
         """
         rate = self._crops_per_s
         if rate is None or rate <= 0:
@@ -201,7 +206,7 @@ class DynamicBatcher:
             ahead = sum(by_class[LIGHT]) + sum(by_class[OVERDUE]) + sum(min(q, own) for q in by_class[HEAVY])
         else:
             light = own + sum(min(q, own) for q in by_class[LIGHT])
-            ahead = light - own + min(sum(by_class[OVERDUE]), light)
+            ahead = light - own + min(sum(by_class[OVERDUE]), -(-light // self.light_turns))
         return (own + ahead) / rate
 
     def _load(self, client: str) -> float:
@@ -328,10 +333,10 @@ class DynamicBatcher:
     def _fair_order(self) -> tuple[list[_Job], set[str]]:
         """The queued jobs in serving order, and the clients of class ``HEAVY`` among them.
 
-        The light clients' jobs round-robin, alternating one for one with the overdue clients' jobs
-        round-robin (all overdue clients together take one turn, so that a flood from many
-        addresses whose requests wait long puts one of its requests before a light client's, not
-        one per address; the group served less recently goes first), then the other heavy
+        The light clients' jobs round-robin, with the overdue clients' jobs round-robin put in, one
+        after every ``light_turns`` light jobs served (``_interleave``; all overdue clients together
+        take one turn, so that a flood from many addresses whose requests wait long puts one of its
+        requests before a light client's, not one per address), then the other heavy
         clients' round-robin. Recomputed for every batch, so a light client is served before a
         heavy one until its queue is empty, and an overdue one is still served under a steady
         stream of light clients."""
@@ -345,23 +350,24 @@ class DynamicBatcher:
             c: [(client, jobs) for client, jobs in per_client.items() if classes[client] == c]
             for c in (LIGHT, OVERDUE, HEAVY)
         }
-        light, overdue = self._round_robin(groups[LIGHT]), self._round_robin(groups[OVERDUE])
-        if light and overdue and self._overdue_goes_first(groups[OVERDUE], groups[LIGHT]):
-            light, overdue = overdue, light
-        order = [job for pair in itertools.zip_longest(light, overdue) for job in pair if job is not None]
+        order = self._interleave(self._round_robin(groups[LIGHT]), self._round_robin(groups[OVERDUE]))
         order += self._round_robin(groups[HEAVY])
         return order, {client for client, c in classes.items() if c == HEAVY}
 
-    def _overdue_goes_first(
-        self, overdue: list[tuple[str, list[_Job]]], light: list[tuple[str, list[_Job]]]
-    ) -> bool:
-        """Whether the overdue group was served less recently than the light one (as groups: the
-        last batch holding a job of the class; ties, both never served: whose oldest job is older)."""
-
-        def key(group: list[tuple[str, list[_Job]]], cls: int) -> tuple[int, float]:
-            return self._class_served.get(cls, 0), min(jobs[0].enqueued for _, jobs in group)
-
-        return key(overdue, OVERDUE) < key(light, LIGHT)
+    def _interleave(self, light: list[_Job], overdue: list[_Job]) -> list[_Job]:
+        """The light jobs with one overdue job after every ``light_turns`` of them, counting the
+        light jobs served since the last overdue one (so the turns carry over from batch to batch);
+        whatever is left of either list at the end."""
+        order: list[_Job] = []
+        since, li, oi = self._light_since_overdue, 0, 0
+        while li < len(light) or oi < len(overdue):
+            if oi < len(overdue) and (since >= self.light_turns or li >= len(light)):
+                order.append(overdue[oi])
+                oi, since = oi + 1, 0
+            else:
+                order.append(light[li])
+                li, since = li + 1, since + 1
+        return order
 
     def _next_batch(self) -> list[_Job]:
         """Jobs, in serving order, that the next batch would hold: while they fit in ``max_batch``
@@ -398,7 +404,11 @@ class DynamicBatcher:
             self._last_served = {c: b for c, b in self._last_served.items() if c in queued}
         for job in taken:
             self._last_served[job.client] = self._batches_taken
-            self._class_served[self._classes_now.get(job.client, LIGHT)] = self._batches_taken
+            cls = self._classes_now.get(job.client, LIGHT)
+            if cls == OVERDUE:
+                self._light_since_overdue = 0
+            elif cls == LIGHT:
+                self._light_since_overdue += 1
         chosen = {id(job) for job in taken}
         self._jobs = collections.deque(job for job in self._jobs if id(job) not in chosen)
         self._set_pending(self._pending - sum(job.n for job in taken))

@@ -41,6 +41,7 @@ FLAGS: dict[str, str] = {  # flag -> Settings field
     "--queue-size": "queue_size",
     "--max-queue-delay-s": "max_queue_delay_s",
     "--max-client-requests": "max_client_requests",
+    "--light-turns": "light_turns",
     "--refusal-delay-s": "refusal_delay_s",
     "--forwarded-allow-ips": "forwarded_allow_ips",
     "--max-items": "max_items",

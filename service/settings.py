@@ -67,6 +67,13 @@ class Settings(BaseModel):
         description="refuse a request whose crops would wait longer than this for the network "
         "(queued crops / measured crops per s); 503",
     )
+    light_turns: int = Field(
+        3,
+        ge=1,
+        description="under a flood, requests of light clients (few in flight) served per request of "
+        "the overdue heavy clients (many in flight, oldest waiting over twice max_queue_delay_s); "
+        "1: turn about",
+    )
     max_client_requests: int = Field(
         16,
         ge=0,

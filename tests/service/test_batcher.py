@@ -125,10 +125,13 @@ def _served_after_a_blocked_batch(
     greedy_crops: int = 3,
     greedy_load: int = 3,
     greedy_clients: int = 1,
+    polite_crops: int = 1,
+    light_turns: int = 1,
 ) -> list[list[float]]:
     """Client "greedy" (``greedy_load`` requests in flight) queues ``greedy_crops`` one-crop requests
     (0, 1, ...) behind a running batch, 0.15 s later "polite" (1 in flight) queues one (100); the
-    batches that follow. With ``greedy_clients`` k > 1, clients "greedy0" ... each queue that many,
+    batches that follow (``polite_crops`` > 1: polite queues that many, 100, 101, ...). With
+    ``greedy_clients`` k > 1, clients "greedy0" ... each queue that many,
     client c's j-th crop 10 c + j, in turns (every client's first, then every second, ...)."""
     import threading
 
@@ -150,6 +153,7 @@ def _served_after_a_blocked_batch(
             queue_size=64,
             starvation_s=starvation_s,
             client_load=load,
+            light_turns=light_turns,
         )
         b.start()
         running = asyncio.ensure_future(b.submit(_crops(1, -1), "other"))
@@ -160,10 +164,10 @@ def _served_after_a_blocked_batch(
             for c, name in enumerate(names)
         ]
         await asyncio.sleep(0.15)
-        polite = asyncio.ensure_future(b.submit(_crops(1, 100), "polite"))
+        polite = [asyncio.ensure_future(b.submit(_crops(1, 100 + i), "polite")) for i in range(polite_crops)]
         await asyncio.sleep(0.01)
         hold.set()
-        await asyncio.gather(running, *greedy, polite)
+        await asyncio.gather(running, *greedy, *polite)
         await b.stop()
 
     asyncio.run(main())
@@ -187,6 +191,20 @@ def test_overdue_clients_together_take_one_turn_per_light_request() -> None:
     served = _served_after_a_blocked_batch(starvation_s=0.1, greedy_crops=2, greedy_load=16, greedy_clients=4)
     assert served[:2] == [[0], [100]]  # the longest-unserved group first, then the polite crop
     assert served[2:] == [[10], [20], [30], [1], [11], [21], [31]]  # the addresses take turns
+
+
+def test_light_turns_serves_that_many_light_requests_per_overdue_one() -> None:
+    # The overdue client's oldest goes first (it is owed a turn), then the turns repeat: with
+    # light_turns 3, three polite crops per overdue one; with 1, turn about; the rest in order.
+    served = _served_after_a_blocked_batch(starvation_s=0.1, polite_crops=6, light_turns=3)
+    assert served == [[0], [100], [101], [102], [1], [103], [104], [105], [2]]
+    served = _served_after_a_blocked_batch(starvation_s=0.1, polite_crops=6, light_turns=1)
+    assert served == [[0], [100], [1], [101], [2], [102], [103], [104], [105]]
+
+
+def test_bad_light_turns_is_refused() -> None:
+    with pytest.raises(ValueError, match="light_turns"):
+        DynamicBatcher(lambda b: b, max_batch=1, max_wait_s=0, queue_size=1, light_turns=0)
 
 
 def test_a_light_clients_batch_takes_no_heavy_clients_crops() -> None:

@@ -691,6 +691,7 @@ def test_help_lists_every_limit_with_its_default() -> None:
         "--server-timing",
         "--http",
         "--malloc-arenas",
+        "--light-turns",
     ):
         assert flag in text, flag
     assert "LSP_BODY_TIMEOUT_S; default: 30.0" in " ".join(text.split())

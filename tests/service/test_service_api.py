@@ -19,6 +19,7 @@ from PIL import Image
 from service_doubles import SlowPrior
 
 from service.settings import Settings
+from service.testing import LiveServer
 
 from .conftest import REPO
 
@@ -322,6 +323,17 @@ def test_settings_refuse_bad_values(bad: str) -> None:
     key, value = bad.split("=")
     with pytest.raises(ValueError, match=key.upper()):
         Settings.from_env({f"LSP_{key.upper()}": value})
+
+
+def test_light_turns_reaches_the_batcher(exported) -> None:
+    from service.app import create_app
+
+    app = create_app(Settings(model_path=exported["onnx"], threads=1, light_turns=2))
+    with LiveServer(app):
+        assert app.state.batcher.light_turns == 2
+    assert Settings().light_turns == 3
+    with pytest.raises(ValueError, match="light_turns"):
+        Settings(light_turns=0)
 
 
 def test_settings_env_then_flags() -> None:
