@@ -235,12 +235,20 @@ class PriorityPool:
     Jobs with ``priority >= heavy_priority`` (None: no job is heavy) run on at most ``workers - 1``
     threads at once (all of them when ``workers`` is 1), so one thread is always free for lighter jobs.
     ``nice`` > 0 adds that much niceness to the pool's threads (``lower_thread_priority``): on busy
-    cores the threads outside the pool (the network's) then run first.
+    cores the threads outside the pool (the network's) then run first. With ``light_thread`` (and
+    ``heavy_priority`` set, ``workers`` > 1) the free thread is a fixed one that runs light jobs only
+    and keeps the process's niceness: a light request's crop, small by definition, then decodes at
+    the network's priority instead of waiting for what the network and a flood leave of the cores.
     ``submit`` returns a ``concurrent.futures.Future``; cancelling it before it runs skips the job.
     """
 
     def __init__(
-        self, workers: int, name: str = "lsp-decode", heavy_priority: float | None = None, nice: int = 0
+        self,
+        workers: int,
+        name: str = "lsp-decode",
+        heavy_priority: float | None = None,
+        nice: int = 0,
+        light_thread: bool = False,
     ) -> None:
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
@@ -249,11 +257,15 @@ class PriorityPool:
         self._order = itertools.count()
         self._cv = threading.Condition()
         self._closed = False
-        self._heavy_priority = heavy_priority
+        self.heavy_priority = heavy_priority
         self._max_heavy = max(1, workers - 1)
         self.heavy_running = 0
+        light = light_thread and heavy_priority is not None and workers > 1
         self._threads = [
-            threading.Thread(target=self._work, name=f"{name}-{i}", daemon=True) for i in range(workers)
+            threading.Thread(
+                target=self._work, args=(light and i == workers - 1,), name=f"{name}-{i}", daemon=True
+            )
+            for i in range(workers)
         ]
         for t in self._threads:
             t.start()
@@ -264,27 +276,30 @@ class PriorityPool:
             if self._closed:
                 raise PoolClosedError("the decode pool is shut down")
             heapq.heappush(self._heap, (priority, next(self._order), future, lambda: fn(*args)))
-            self._cv.notify()
+            self._cv.notify_all()  # the one woken might be the light thread, with a heavy job
         return future
 
     def _is_heavy(self, priority: float) -> bool:
-        return self._heavy_priority is not None and priority >= self._heavy_priority
+        return self.heavy_priority is not None and priority >= self.heavy_priority
 
-    def _runnable(self) -> bool:
-        """A job may start now (lock held): the cheapest one is light, or a heavy slot is free. The
-        heap's top is its cheapest job, so when the top is heavy every queued job is."""
-        return bool(self._heap) and (
-            not self._is_heavy(self._heap[0][0]) or self.heavy_running < self._max_heavy
-        )
+    def _runnable(self, light_only: bool = False) -> bool:
+        """A job may start now (lock held): the cheapest one is light, or a heavy slot is free (and
+        the thread is not the light one). The heap's top is its cheapest job, so when the top is
+        heavy every queued job is."""
+        if not self._heap:
+            return False
+        if not self._is_heavy(self._heap[0][0]):
+            return True
+        return not light_only and self.heavy_running < self._max_heavy
 
-    def _work(self) -> None:
-        if self.nice:
+    def _work(self, light_only: bool = False) -> None:
+        if self.nice and not light_only:
             lower_thread_priority(self.nice)
         while True:
             with self._cv:
-                while not self._runnable() and not self._closed:
+                while not self._runnable(light_only) and not self._closed:
                     self._cv.wait()
-                if not self._runnable():  # closed: shutdown cancelled and cleared the queue
+                if not self._runnable(light_only):  # closed: shutdown cancelled and cleared the queue
                     return
                 priority, _, future, job = heapq.heappop(self._heap)
                 if not future.set_running_or_notify_cancel():
@@ -334,6 +349,7 @@ async def decode_request(
     receive: Receive,
     on_done: Callable[[], None],
     weight: int = 1,
+    heavy: bool = False,
 ) -> np.ndarray:
     """Decode and prepare a request's checked items in ``pool`` (priority: the request's pixels times
     ``weight``): float32 (N, 3, S, S) in request order. ``on_done`` runs on the event loop once no job
@@ -342,12 +358,17 @@ async def decode_request(
     The service passes as ``weight`` the requests its client has in flight, so a client's k-th
     concurrent request decodes after other clients' first ones, and a client keeping many requests
     in flight reaches the heavy lane (all threads but one) like a client sending large images.
+    ``heavy`` puts the request in the heavy lane whatever its cost (its jobs then queue behind
+    every light one): the service passes it for a client with many requests in flight, so a flood
+    of small crops leaves a decode thread free for the clients that keep few.
 
     Raises ``ProblemError`` naming every bad item, ``ClientDisconnectedError`` if the client leaves
     first (the request's queued jobs are cancelled).
     """
     loop = asyncio.get_running_loop()
     cost = float(sum(o.pixels for o in opened if o is not None)) * max(1, weight)
+    if heavy and pool.heavy_priority is not None:
+        cost = max(cost, pool.heavy_priority)
     try:
         jobs = {i: pool.submit(cost, prepare_opened, o, spec) for i, o in enumerate(opened) if o is not None}
     except PoolClosedError:

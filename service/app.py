@@ -144,6 +144,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
         name="lsp-decode",
         heavy_priority=heavy_request_pixels(settings, predictor),
         nice=settings.decode_nice,
+        light_thread=settings.decode_light_thread,
     )
     app.state.decode_limits = decode_limits(settings, predictor)
     m.model_info.labels(predictor.name, predictor.version).set(1)

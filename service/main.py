@@ -52,6 +52,7 @@ FLAGS: dict[str, str] = {  # flag -> Settings field
     "--min-crop-px": "min_crop_px",
     "--decode-queue": "decode_queue",
     "--heavy-request-pixels": "heavy_request_pixels",
+    "--heavy-client-requests": "heavy_client_requests",
     "--token": "token",
     "--retry-after-s": "retry_after_s",
     "--log-level": "log_level",
@@ -69,6 +70,7 @@ BOOL_FLAGS: dict[str, str] = {
     "--warmup": "warmup",
     "--access-log": "access_log",
     "--server-timing": "server_timing",
+    "--decode-light-thread": "decode_light_thread",
 }
 _TYPES: dict[str, type] = {
     "model_path": Path,

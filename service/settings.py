@@ -118,6 +118,18 @@ class Settings(BaseModel):
         f"decode threads, so lighter requests never wait behind it. None: {HEAVY_INPUTS_PER_REQUEST} x "
         "the model's input side squared",
     )
+    heavy_client_requests: int = Field(
+        4,
+        ge=0,
+        description="a client with at least this many requests in flight, while other clients have "
+        "some too, decodes in the heavy lane (all decode threads but one), so a flood of small crops "
+        "leaves a thread to the others (0: by pixels only)",
+    )
+    decode_light_thread: bool = Field(
+        True,
+        description="the decode thread kept free of heavy requests runs light ones only, without "
+        "--decode-nice (2 or more decode threads)",
+    )
     decode_queue: int = Field(
         32, ge=1, description="most requests opening or decoding images, or waiting to; beyond: 503"
     )

@@ -187,6 +187,8 @@ async def decode_items(
             request.receive,
             release,
             weight=limiter.in_flight(client),
+            # A client alone keeps every thread: the heavy lane protects other clients' requests.
+            heavy=0 < settings.heavy_client_requests <= limiter.in_flight(client) and limiter.clients > 1,
         )
         if timer is not None:
             timer.mark("decode")

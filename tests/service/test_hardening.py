@@ -390,6 +390,8 @@ def test_decode_priority_counts_the_clients_requests_in_flight() -> None:
     from service.decoding import open_all
 
     class RecordingPool:
+        heavy_priority = 10**6
+
         def __init__(self) -> None:
             self.priorities: list[float] = []
 
@@ -411,6 +413,9 @@ def test_decode_priority_counts_the_clients_requests_in_flight() -> None:
         out = asyncio.run(decode_request(opened, errors, spec, pool, never, lambda: None, weight=weight))
         assert out.shape == (2, 3, 32, 32)
     assert pool.priorities == [4800.0, 4800.0, 14400.0, 14400.0]  # 2 x 40 x 60 pixels, x1 then x3
+    pool.priorities.clear()
+    asyncio.run(decode_request(opened, errors, spec, pool, never, lambda: None, weight=3, heavy=True))
+    assert pool.priorities == [10**6, 10**6]  # the heavy lane: at least heavy_priority
 
 
 def test_priority_pool_keeps_a_thread_free_of_heavy_jobs() -> None:
@@ -428,6 +433,33 @@ def test_priority_pool_keeps_a_thread_free_of_heavy_jobs() -> None:
     assert all(h.result(timeout=10) for h in heavy)
     pool.shutdown()
     assert pool.heavy_running == 0
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread niceness is Linux's")
+def test_the_light_thread_runs_light_jobs_only_without_the_niceness() -> None:
+    import os
+
+    from service.admission import PriorityPool
+
+    base = os.getpriority(os.PRIO_PROCESS, 0)
+    pool = PriorityPool(2, heavy_priority=10, nice=5, light_thread=True)
+    try:
+        gate = threading.Event()
+        held = [pool.submit(10 + i, gate.wait, 10) for i in range(2)]
+        time.sleep(0.2)
+        assert pool.heavy_running == 1  # one heavy job runs, the other waits: the light thread idles
+        # The only free thread is the light one: a light job runs there, at the process's niceness.
+        assert pool.submit(1, os.getpriority, os.PRIO_PROCESS, 0).result(timeout=2) == base
+        gate.set()
+        assert all(h.result(timeout=10) for h in held)
+        heavy_threads = {
+            pool.submit(10, lambda: threading.current_thread().name).result(timeout=5) for _ in range(6)
+        }
+        assert heavy_threads == {"lsp-decode-0"}  # never the light thread (lsp-decode-1)
+        assert pool.submit(10, os.getpriority, os.PRIO_PROCESS, 0).result(timeout=5) == min(19, base + 5)
+    finally:
+        pool.shutdown()
+    assert Settings().decode_light_thread
 
 
 def test_a_one_thread_pool_still_runs_heavy_jobs() -> None:
@@ -474,6 +506,69 @@ def test_heavy_requests_leave_a_decode_thread_to_light_ones(serve, exported, mon
     times = small_beside_two_large(live.url, json_body(rgba_png(200, 200)), settle_s=0.3)
     # Without the spare thread both large decodes would hold both threads for 1.5 s.
     assert times["small"] < 1.0 and max(times["big0"], times["big1"]) > 2.5, times
+
+
+def test_a_client_with_many_requests_in_flight_decodes_in_the_heavy_lane(
+    serve, exported, monkeypatch
+) -> None:
+    """A flood of small crops (small by pixels, many in flight from one address) holds at most all
+    decode threads but one, so another client's crop decodes at once; with the rule off
+    (``heavy_client_requests`` 0) the same two requests hold both threads and it waits."""
+    real = decoding.decode_opened
+
+    def slow_when_large(opened: object, *args: object) -> object:
+        if opened.pixels >= 200 * 200:  # type: ignore[attr-defined]
+            time.sleep(1.5)
+        return real(opened, *args)
+
+    monkeypatch.setattr(decoding, "decode_opened", slow_when_large)
+    flood = {"X-Forwarded-For": "10.0.0.1"}
+    head = (
+        b"POST /predict_dims HTTP/1.1\r\nHost: x\r\nX-Forwarded-For: 10.0.0.1\r\n"
+        b"Content-Type: application/json\r\nContent-Length: 1000\r\n\r\n{"
+    )
+
+    def small_s(heavy_client_requests: int) -> float:
+        live = serve(
+            settings(
+                exported,
+                decode_threads=2,
+                heavy_request_pixels=10**6,
+                heavy_client_requests=heavy_client_requests,
+            )
+        )
+        # Two of the flood's uploads in flight, never decoding, and one of the other client's (the
+        # lane is only for a client beside others: alone, a client keeps every thread).
+        stalled = [raw_connect(live.url) for _ in range(3)]
+        for sock in stalled[:2]:
+            sock.sendall(head)
+        stalled[2].sendall(head.replace(b"X-Forwarded-For: 10.0.0.1\r\n", b""))
+        time.sleep(0.3)
+        big = json_body(rgba_png(200, 200))
+        threads = [
+            threading.Thread(
+                target=httpx.post,
+                args=(live.url + "/predict_dims",),
+                kwargs={"json": big, "headers": flood, "timeout": 30},
+            )
+            for _ in range(2)
+        ]
+        for t in threads:
+            t.start()
+        time.sleep(0.3)  # both floods' requests (3rd and 4th in flight) decoding or waiting to
+        t0 = time.perf_counter()
+        assert (
+            httpx.post(live.url + "/predict_dims", json=json_body(rgba_png()), timeout=30).status_code == 200
+        )
+        took = time.perf_counter() - t0
+        for t in threads:
+            t.join(30)
+        for sock in stalled:
+            sock.close()
+        return took
+
+    assert small_s(3) < 0.8
+    assert small_s(0) > 0.8
 
 
 def test_a_small_request_is_not_queued_behind_large_ones(serve, exported, monkeypatch) -> None:
@@ -692,6 +787,8 @@ def test_help_lists_every_limit_with_its_default() -> None:
         "--http",
         "--malloc-arenas",
         "--light-turns",
+        "--heavy-client-requests",
+        "--decode-light-thread",
     ):
         assert flag in text, flag
     assert "LSP_BODY_TIMEOUT_S; default: 30.0" in " ".join(text.split())
