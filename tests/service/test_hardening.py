@@ -17,6 +17,7 @@ import sys
 import threading
 import time
 import zlib
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import httpx
@@ -569,6 +570,51 @@ def test_a_client_with_many_requests_in_flight_decodes_in_the_heavy_lane(
 
     assert small_s(3) < 0.8
     assert small_s(0) > 0.8
+
+
+def test_a_client_alone_keeps_every_decode_thread(serve, exported, monkeypatch) -> None:
+    """The heavy lane is for a client beside others: alone, a client's two slow decodes run side by
+    side (~1.5 s); with another client's upload in flight the same two take turns (~3 s)."""
+    real = decoding.decode_opened
+
+    def slow_when_large(opened: object, *args: object) -> object:
+        if opened.pixels >= 200 * 200:  # type: ignore[attr-defined]
+            time.sleep(1.5)
+        return real(opened, *args)
+
+    monkeypatch.setattr(decoding, "decode_opened", slow_when_large)
+    head = (
+        b"POST /predict_dims HTTP/1.1\r\nHost: x\r\nX-Forwarded-For: 10.0.0.1\r\n"
+        b"Content-Type: application/json\r\nContent-Length: 1000\r\n\r\n{"
+    )
+
+    def both_s(other_client: bool) -> float:
+        live = serve(
+            settings(exported, decode_threads=2, heavy_request_pixels=10**6, heavy_client_requests=2)
+        )
+        stalled = [raw_connect(live.url) for _ in range(1 + other_client)]
+        stalled[0].sendall(head)  # the client's own upload in flight: its next two are its 2nd, 3rd
+        if other_client:
+            stalled[1].sendall(head.replace(b"X-Forwarded-For: 10.0.0.1\r\n", b""))
+        time.sleep(0.3)
+        big = json_body(rgba_png(200, 200))
+        flood = {"X-Forwarded-For": "10.0.0.1"}
+        t0 = time.perf_counter()
+        with ThreadPoolExecutor(2) as pool:
+            answers = list(
+                pool.map(
+                    lambda _: httpx.post(live.url + "/predict_dims", json=big, headers=flood, timeout=30),
+                    range(2),
+                )
+            )
+        took = time.perf_counter() - t0
+        assert [a.status_code for a in answers] == [200, 200]
+        for sock in stalled:
+            sock.close()
+        return took
+
+    assert both_s(other_client=False) < 2.5
+    assert both_s(other_client=True) > 2.7
 
 
 def test_a_small_request_is_not_queued_behind_large_ones(serve, exported, monkeypatch) -> None:
