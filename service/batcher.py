@@ -101,8 +101,9 @@ class DynamicBatcher:
             heavy ones (``_classes``). None: every client alike (plain round-robin).
         workers: most batches running at once (``run`` is then called from that many threads
             at once, so it must be thread-safe; ONNX Runtime's ``InferenceSession.run`` is).
-        light_turns: light clients' jobs served per overdue job while both are queued (1: turn
-            about). The overdue are served at least one batch in ``light_turns + 1``, so none starves.
+        light_turns: light clients' requests served per overdue request while both are queued
+            (1: turn about). The overdue get at least one request in ``light_turns + 1``, so none
+            starves.
     """
 
     def __init__(
