@@ -35,6 +35,7 @@ import concurrent.futures
 import heapq
 import itertools
 import os
+import random
 import threading
 from collections.abc import Awaitable, Callable, Sequence
 from typing import Any, TypeVar
@@ -63,7 +64,8 @@ class ClientLimitMiddleware:
     """Pure ASGI: ``limiter``'s per-client bound on the ``guarded`` routes (the prediction routes),
     checked before routing, dependencies and the body, since under a flood the refusal is most of
     the server's work: the refused request never reaches FastAPI, and its answer is held
-    ``refusal_delay_s`` (a client that retries at once sends that much less). The client is the ASGI scope's
+    ``refusal_delay_s`` x (1 +- ``refusal_jitter``) (``hold_refusal``: a client that retries at once
+    sends that much less). The client is the ASGI scope's
     (uvicorn's proxy-headers rewrite applied). Inside the metrics middleware, so 429s are counted
     under their route.
 
@@ -82,10 +84,11 @@ class ClientLimitMiddleware:
         refusal_delay_s: float = 0.0,
         door: Callable[[BaseRoute, str], str | None] | None = None,
         on_busy: Callable[[], None] | None = None,
+        refusal_jitter: float = 0.0,
     ) -> None:
         self.app, self.limiter, self.guarded = app, limiter, guarded
         self.on_refused, self.retry_after_s = on_refused, retry_after_s
-        self.refusal_delay_s = refusal_delay_s
+        self.refusal_delay_s, self.refusal_jitter = refusal_delay_s, refusal_jitter
         self.door, self.on_busy = door, on_busy
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
@@ -99,8 +102,7 @@ class ClientLimitMiddleware:
         if not self.limiter.try_enter(key):
             scope["route"] = route  # the metrics label
             self.on_refused()
-            if self.refusal_delay_s:  # the tarpit: a client retrying at once waits here, for free
-                await asyncio.sleep(self.refusal_delay_s)
+            await hold_refusal(self.refusal_delay_s, self.refusal_jitter)
             answer = problem_for_path(
                 scope["path"],
                 429,
@@ -119,14 +121,30 @@ class ClientLimitMiddleware:
             scope["route"] = route
             if self.on_busy is not None:
                 self.on_busy()
-            if self.refusal_delay_s and reason != SHUTTING_DOWN:
-                await asyncio.sleep(self.refusal_delay_s)
+            if reason != SHUTTING_DOWN:
+                await hold_refusal(self.refusal_delay_s, self.refusal_jitter)
             answer = problem_for_path(
                 scope["path"], 503, "queue-full", reason, headers={"Retry-After": str(self.retry_after_s)}
             )
             await answer(scope, receive, send)
         finally:
             self.limiter.leave(key)
+
+
+async def hold_refusal(delay_s: float, jitter: float = 0.0) -> None:
+    """The tarpit: hold a refusal about ``delay_s`` seconds before it is answered (a client that
+    retries at once cannot flood the event loop; other requests go on meanwhile).
+
+    ``jitter`` (a share in [0, 1)) draws the hold uniformly from ``delay_s * (1 +- jitter)``: with a
+    fixed hold, a flood's connections refused together come back together, one hold later, and the
+    event loop parses them in one burst that every other request waits behind; a drawn hold spreads
+    them over the period. The mean hold, and so the refusals a closed-loop flood sends, is unchanged.
+    """
+    if delay_s <= 0:
+        return
+    if jitter > 0:
+        delay_s *= random.uniform(1.0 - jitter, 1.0 + jitter)
+    await asyncio.sleep(delay_s)
 
 
 def client_address(scope: Scope) -> str:

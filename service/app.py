@@ -234,6 +234,7 @@ def create_app(settings: Settings, predictor: Predictor | None = None, warmed: b
         on_refused=app.state.metrics.client_limited.inc,
         retry_after_s=settings.retry_after_s,
         refusal_delay_s=settings.refusal_delay_s,
+        refusal_jitter=settings.refusal_jitter,
         door=lambda route, client: (
             predict.door_refusal(app.state, client) if getattr(route, "name", "") in DOOR_ROUTES else None
         ),

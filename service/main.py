@@ -43,6 +43,7 @@ FLAGS: dict[str, str] = {  # flag -> Settings field
     "--max-client-requests": "max_client_requests",
     "--light-turns": "light_turns",
     "--refusal-delay-s": "refusal_delay_s",
+    "--refusal-jitter": "refusal_jitter",
     "--forwarded-allow-ips": "forwarded_allow_ips",
     "--max-items": "max_items",
     "--max-bytes": "max_bytes",

@@ -87,6 +87,13 @@ class Settings(BaseModel):
         description="hold a 429 or an overload 503 this long before answering (a tarpit: a client "
         "that retries at once cannot flood the event loop; other requests go on meanwhile)",
     )
+    refusal_jitter: float = Field(
+        0.3,
+        ge=0,
+        lt=1,
+        description="draw each refusal's hold from refusal_delay_s x (1 +- this share), so that a "
+        "flood's refused connections do not all come back in the same instant (0: a fixed hold)",
+    )
     forwarded_allow_ips: str = Field(
         "127.0.0.1",
         description="addresses whose X-Forwarded-For names the client (uvicorn's; '*': any; a proxy "

@@ -26,6 +26,7 @@ from service.admission import (
     PoolClosedError,
     client_address,
     decode_request,
+    hold_refusal,
     until_disconnect,
 )
 from service.batcher import SHUTTING_DOWN, DynamicBatcher, QueueFullError
@@ -151,8 +152,8 @@ async def refuse_at_the_door(
     reason = door_refusal(request.app.state, client_key(request), check_decode_gate=check_decode_gate)
     if reason is not None:
         metrics.queue_full.inc()
-        if settings.refusal_delay_s and reason != SHUTTING_DOWN:  # the tarpit (see Settings)
-            await asyncio.sleep(settings.refusal_delay_s)
+        if reason != SHUTTING_DOWN:  # the tarpit (see Settings)
+            await hold_refusal(settings.refusal_delay_s, settings.refusal_jitter)
         raise busy(settings, reason)
 
 

@@ -289,7 +289,8 @@ def test_one_client_cannot_hold_every_slot(serve, exported, prior) -> None:
     refused_s = time.perf_counter() - t0
     problem = assert_problem(third, 429)
     assert third.headers["retry-after"] == "2" and "max_client_requests" in problem["detail"]
-    assert 0.3 <= refused_s < 0.8, refused_s  # held refusal_delay_s (the tarpit), then answered
+    # held refusal_delay_s x (1 +- the default refusal_jitter 0.3) (the tarpit), then answered
+    assert 0.3 * 0.7 <= refused_s < 0.8, refused_s
     with httpx.Client(transport=httpx.HTTPTransport(local_address="127.0.0.2"), timeout=30) as other:
         assert other.post(url, json=body).status_code == 200  # another address: served
     for t in threads:
@@ -835,6 +836,7 @@ def test_help_lists_every_limit_with_its_default() -> None:
         "--light-turns",
         "--heavy-client-requests",
         "--decode-light-thread",
+        "--refusal-jitter",
     ):
         assert flag in text, flag
     assert "LSP_BODY_TIMEOUT_S; default: 30.0" in " ".join(text.split())
@@ -1176,6 +1178,37 @@ def test_startup_errors_are_one_line(tmp_path, exported) -> None:
     assert "nope.onnx" in cases["missing"].stderr and "corrupt.onnx" in cases["corrupt"].stderr
     assert "LSP_LOG_LEVEL" in cases["log-level"].stderr
     assert f":{port}" in cases["port"].stderr and "startup complete" not in cases["port"].stderr
+
+
+def test_refusal_holds_are_drawn_around_the_delay(monkeypatch) -> None:
+    """``hold_refusal``: a fixed hold without jitter, none at delay 0, and with jitter holds drawn
+    over ``delay x (1 +- jitter)`` (spread, mean kept), so a flood refused together does not come back
+    together."""
+    import asyncio
+
+    from service import admission
+
+    slept: list[float] = []
+
+    async def fake_sleep(seconds: float) -> None:
+        slept.append(seconds)
+
+    monkeypatch.setattr(admission.asyncio, "sleep", fake_sleep)
+
+    async def holds(delay_s: float, jitter: float, n: int) -> list[float]:
+        slept.clear()
+        for _ in range(n):
+            await admission.hold_refusal(delay_s, jitter)
+        return list(slept)
+
+    assert asyncio.run(holds(0.5, 0.0, 5)) == [0.5] * 5
+    assert asyncio.run(holds(0.0, 0.3, 5)) == []
+    drawn = np.array(asyncio.run(holds(0.5, 0.3, 2000)))
+    assert drawn.min() >= 0.35 and drawn.max() <= 0.65
+    assert drawn.std() > 0.07 and abs(drawn.mean() - 0.5) < 0.01  # uniform: std 0.3 x 0.5 / sqrt(3)
+    assert Settings().refusal_jitter == 0.3
+    with pytest.raises(ValueError, match="refusal_jitter"):
+        Settings(refusal_jitter=1.0)
 
 
 def test_the_door_refuses_before_the_app_and_frees_the_clients_slot() -> None:
