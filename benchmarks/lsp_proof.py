@@ -128,6 +128,10 @@ class LspTrainSpec:
     road_views: float = 0.0
     # lsp-train --lowres: down- then up-sampling, so the LSP also sees small, blurred cars
     lowres: bool = False
+    # lsp-train --truncation-area / --occlusion-area: shares of the car's visible area the truncation
+    # and instance-occlusion augmentations take away (lsp-train's defaults stop at KITTI's Hard)
+    truncation_area: tuple[float, float] = (0.1, 0.5)
+    occlusion_area: tuple[float, float] = (0.1, 0.6)
 
 
 @dataclass
@@ -199,6 +203,18 @@ PRESETS: dict[str, ProofSpec] = {
 # --- stages --------------------------------------------------------------------------------------
 
 
+def _areas_text(lsp: dict[str, Any]) -> str:
+    """The truncation / occlusion ranges when they differ from lsp-train's defaults (Hard's limits)."""
+    base = LspTrainSpec()
+    parts = [
+        f"`--{name.replace('_', '-')} {lo:g} {hi:g}`"
+        for name in ("truncation_area", "occlusion_area")
+        for lo, hi in [tuple(lsp.get(name, getattr(base, name)))]
+        if (lo, hi) != tuple(getattr(base, name))
+    ]
+    return f" ({', '.join(parts)})" if parts else ""
+
+
 def _road_views_text(share: float) -> str:
     return f" --road-views {share:g}" if share else ""
 
@@ -256,6 +272,8 @@ def train_lsp(
     argv += ["--no-progress", "--no-tensorboard"]
     if spec.lowres:
         argv.append("--lowres")
+    argv += ["--truncation-area", *(f"{v:g}" for v in spec.truncation_area)]
+    argv += ["--occlusion-area", *(f"{v:g}" for v in spec.occlusion_area)]
     if ckpt.is_file():
         argv += ["--resume", "auto"]
     elif any((run / m).exists() for m in RUN_MARKERS):
@@ -562,7 +580,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     t_start = time.perf_counter()
     spec: ProofSpec = PRESETS["quick" if args.quick else args.preset]
-    overrides = {k: v for k, v in (("images", args.images), ("epochs", args.epochs)) if v is not None}
+    overrides: dict[str, Any] = {
+        k: v for k, v in (("images", args.images), ("epochs", args.epochs)) if v is not None
+    }
+    for name in ("truncation_area", "occlusion_area"):
+        if getattr(args, name) is not None:
+            overrides[name] = tuple(getattr(args, name))
     if overrides:  # the preset's sizes changed; the report's settings say so
         spec = replace(spec, lsp=replace(spec.lsp, **overrides))
         if "epochs" in overrides:  # exactly these epochs, whatever the time
@@ -722,7 +745,8 @@ def render_markdown(r: dict[str, Any]) -> str:
         f"{lsp['backbone']} at {lsp['image_size']} px, {_epochs_text(r)}, batch {lsp['batch_size']}, "
         f"lr {lsp['lr']:g} -> {lsp['lr_end']:g} after {lsp['warmup_epochs']:g} warm-up epochs, "
         f"autocast {_amp_text(r.get('lsp_amp', lsp.get('amp', 'auto')), r['device'])}, every paper "
-        f"augmentation on{' and `--lowres`' if lsp.get('lowres') else ''}, seed {lsp['seed']}; exported "
+        f"augmentation on{' and `--lowres`' if lsp.get('lowres') else ''}"
+        f"{_areas_text(lsp)}, seed {lsp['seed']}; exported "
         "with `lsp-export --int8` "
         f"({'int8 model written' if int8 else 'int8 refused: ' + str(r['export'].get('int8_refused'))}).",
         *(
@@ -814,6 +838,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="train exactly this many epochs (the cpu preset otherwise trains as many as its time budget "
         "allows, at most 60)",
     )
+    for flag, what in (("--truncation-area", "truncation"), ("--occlusion-area", "instance occlusion")):
+        ap.add_argument(
+            flag,
+            nargs=2,
+            type=float,
+            metavar=("LOW", "HIGH"),
+            default=None,
+            help=f"override the preset's share of the car's visible area that {what} takes away "
+            "(lsp-train's; the presets keep its default, which stops at KITTI's Hard)",
+        )
     ap.add_argument(
         "--budget-min",
         type=float,

@@ -361,17 +361,30 @@ class AugmentConfig:
     lowres: bool = False
     lowres_p: float = 0.5
     lowres_scale: tuple[float, float] = (0.1, 0.4)
+    # Share of the car's visible area that Truncation pushes out of the frame and InstanceOcclusion
+    # covers. The defaults stop at KITTI's Hard (truncation <= 0.5; occlusion level 2: up to 80 %
+    # hidden); a KITTI-format set also holds the cars beyond it (truncated up to ~1, level 3).
+    truncation_area: tuple[float, float] = (0.1, 0.5)
+    occlusion_area: tuple[float, float] = (0.1, 0.6)
+
+    _TUPLES = ("blur_limit", "lowres_scale", "truncation_area", "occlusion_area")
+
+    def __post_init__(self) -> None:
+        for name in ("truncation_area", "occlusion_area"):
+            lo, hi = getattr(self, name)
+            if not 0.0 <= lo <= hi < 1.0:
+                raise ValueError(f"augment {name} must be 0 <= low <= high < 1, got ({lo}, {hi})")
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
-        d["blur_limit"] = list(self.blur_limit)
-        d["lowres_scale"] = list(self.lowres_scale)
+        for key in self._TUPLES:
+            d[key] = list(d[key])
         return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> AugmentConfig:
         kw = {k: v for k, v in d.items() if k in cls.__dataclass_fields__}
-        for key in ("blur_limit", "lowres_scale"):
+        for key in cls._TUPLES:
             if key in kw:
                 kw[key] = tuple(kw[key])
         return cls(**kw)
@@ -426,9 +439,9 @@ def build_augmentations(config: AugmentConfig | None = None, seed: int | None = 
             )
         )
     if cfg.truncation:
-        transforms.append(Truncation(p=cfg.truncation_p))
+        transforms.append(Truncation(lost_area=cfg.truncation_area, p=cfg.truncation_p))
     if cfg.instance:
-        transforms.append(InstanceOcclusion(p=cfg.instance_p))
+        transforms.append(InstanceOcclusion(removed_area=cfg.occlusion_area, p=cfg.instance_p))
     if cfg.beam:
         transforms.append(BeamOcclusion(p=cfg.beam_p))
     if not transforms:

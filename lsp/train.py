@@ -841,6 +841,20 @@ def build_parser(defaults: TrainConfig | None = None) -> argparse.ArgumentParser
         help="augment with down- then up-sampling to 0.1-0.4 of the photo's size (ours; "
         "FUMET's cars are small crops)",
     )
+    for flag, name, what in (
+        ("--truncation-area", "truncation_area", "that truncation pushes out of the frame"),
+        ("--occlusion-area", "occlusion_area", "that instance occlusion covers"),
+    ):
+        p.add_argument(
+            flag,
+            dest=name,
+            nargs=2,
+            type=float,
+            metavar=("LOW", "HIGH"),
+            default=list(getattr(d.augment, name)),
+            help=f"range of the share of the car's visible area {what} (default: %(default)s, up to "
+            "KITTI's Hard; 0.1 0.9 also teaches the cars beyond it)",
+        )
     for name in _AUG_SWITCHES:
         p.add_argument(
             f"--no-{name}",
@@ -850,6 +864,10 @@ def build_parser(defaults: TrainConfig | None = None) -> argparse.ArgumentParser
             help=f"disable the {name} augmentation (default: enabled = %(default)s)",
         )
     return p
+
+
+#: Augmentation settings with a flag of their own (beside the ``--no-<name>`` switches).
+_AUG_SETTINGS = ("lowres", "truncation_area", "occlusion_area")
 
 
 def parse_config(argv: list[str] | None = None) -> TrainConfig:
@@ -863,12 +881,15 @@ def parse_config(argv: list[str] | None = None) -> TrainConfig:
             raise SystemExit(f"--config file not found: {known.config}")
         base = TrainConfig.from_dict(json.loads(known.config.read_text()))
     args = build_parser(base).parse_args(argv)
-    aug = AugmentConfig.from_dict(
-        {
-            **(base.augment.to_dict() if base else {}),
-            **{k: getattr(args, k) for k in (*_AUG_SWITCHES, "lowres")},
-        }
-    )
+    try:
+        aug = AugmentConfig.from_dict(
+            {
+                **(base.augment.to_dict() if base else {}),
+                **{k: getattr(args, k) for k in (*_AUG_SWITCHES, *_AUG_SETTINGS)},
+            }
+        )
+    except ValueError as e:
+        raise SystemExit(f"lsp-train: {e}") from None
     return TrainConfig(
         data_root=str(args.data_root),
         out=str(args.out),

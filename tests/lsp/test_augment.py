@@ -138,3 +138,39 @@ def test_lsp_train_lowres_flag() -> None:
 
     assert parse_config(["--data-root", "d", "--out", "o"]).augment.lowres is False
     assert parse_config(["--data-root", "d", "--out", "o", "--lowres"]).augment.lowres is True
+
+
+def test_truncation_and_occlusion_ranges_reach_the_transforms_and_round_trip() -> None:
+    """``truncation_area`` / ``occlusion_area`` set how much of the car the two transforms take away:
+    the defaults stop at KITTI's Hard, (0.6, 0.9) takes away more than any default draw can."""
+    only = dict(color=False, blur=False, beam=False, truncation_p=1.0, instance_p=1.0)
+    heavy = AugmentConfig(**only, instance=False, truncation_area=(0.6, 0.9))
+    lost = []
+    for seed in SEEDS:
+        image, mask = _car()
+        out = build_augmentations(heavy, seed=seed)(image=image, mask=mask)
+        lost.append(1 - out["mask"].astype(bool).sum() / mask.sum())
+    assert min(lost) >= 0.59 and max(lost) <= 0.92, lost
+    default = build_augmentations(AugmentConfig(**only))
+    trunc = next(t for t in default.transforms if isinstance(t, Truncation))
+    occl = next(t for t in default.transforms if isinstance(t, InstanceOcclusion))
+    assert trunc.lost_area == (0.1, 0.5) and occl.removed_area == (0.1, 0.6)
+    wide = AugmentConfig(truncation_area=(0.1, 0.9), occlusion_area=(0.1, 0.9))
+    occl = next(t for t in build_augmentations(wide).transforms if isinstance(t, InstanceOcclusion))
+    assert occl.removed_area == (0.1, 0.9)
+    assert AugmentConfig.from_dict(wide.to_dict()) == wide
+    old = {k: v for k, v in AugmentConfig().to_dict().items() if not k.endswith("_area")}
+    assert AugmentConfig.from_dict(old) == AugmentConfig()  # configs saved before the option replay
+    with pytest.raises(ValueError, match="truncation_area"):
+        AugmentConfig(truncation_area=(0.5, 1.0))
+
+
+def test_lsp_train_area_flags(capsys) -> None:
+    from lsp.train import parse_config
+
+    base = ["--data-root", "d", "--out", "o"]
+    cfg = parse_config([*base, "--truncation-area", "0.1", "0.9", "--occlusion-area", "0.2", "0.8"])
+    assert cfg.augment.truncation_area == (0.1, 0.9) and cfg.augment.occlusion_area == (0.2, 0.8)
+    assert parse_config(base).augment.truncation_area == (0.1, 0.5)
+    with pytest.raises(SystemExit, match="occlusion_area must be 0 <= low <= high < 1"):
+        parse_config([*base, "--occlusion-area", "0.9", "0.2"])
