@@ -7,8 +7,9 @@ ONNX Runtime's CPU provider runs ConvNeXt's depthwise convolutions, LayerNorm, G
 whatever the model's precision, which bounds its int8 gain near 1.5x (``reports/lsp_int8.md``).
 OpenVINO (``pip install '.[openvino]'``) compiles the same ONNX files for the CPU it finds: fp32, bf16
 where the CPU has bf16 matrix instructions (``INFERENCE_PRECISION_HINT``), and int8 from the QDQ model
-``lsp-export --int8`` writes. Each engine is timed at each batch in interleaved rounds in one process
-(images/s, median of the rounds, and its ratio to ONNX Runtime fp32), and checked by the export's
+``lsp-export --int8`` writes (its remaining float ops in f32, or in bf16: "int8 + bf16"). Each
+engine is timed at each batch in interleaved rounds in one process (images/s, median of the rounds,
+and its ratio to ONNX Runtime fp32), and checked by the export's
 int8 gate: the largest height change against ONNX Runtime fp32 on the parity crops (a KITTI fixture
 frame's cars plus random-masked crops), at most ``DEFAULT_INT8_TOLERANCE_M``.
 
@@ -37,7 +38,7 @@ from lsp.cli import HelpFormatter, configure_logging
 from lsp.export import DEFAULT_INT8_TOLERANCE_M, export_onnx, parity_crops
 from lsp.preprocess import prepare_batch
 from lsp.quantize import DEFAULT_VARIANTS
-from lsp.runtime import spec_from_metadata
+from lsp.runtime import OpenVinoNetwork, spec_from_metadata
 
 log = logging.getLogger("benchmarks.lsp_engines")
 REPO = Path(__file__).resolve().parents[1]
@@ -50,7 +51,8 @@ ENGINES: dict[str, tuple[str, str, str | None]] = {
     "onnxruntime int8": ("onnxruntime", "int8", None),
     "openvino fp32": ("openvino", "fp32", "f32"),
     "openvino bf16": ("openvino", "fp32", "bf16"),
-    "openvino int8": ("openvino", "int8", None),
+    "openvino int8": ("openvino", "int8", "f32"),
+    "openvino int8 + bf16": ("openvino", "int8", "bf16"),
 }
 BASELINE = "onnxruntime fp32"
 
@@ -62,24 +64,6 @@ def ort_runner(path: Path, threads: int) -> Runner:
     session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
     name = session.get_inputs()[0].name
     return lambda x: session.run(None, {name: x})[0]
-
-
-def openvino_runner(path: Path, threads: int, batch: int, size: int, precision: str | None) -> Runner:
-    """OpenVINO's CPU plugin on the ONNX file, compiled for a static (batch, 3, size, size) input
-    (static shapes let it pick its fastest kernels); ``precision`` is its inference precision hint
-    (None: the model's own, int8 for a QDQ model)."""
-    import openvino as ov
-
-    core = ov.Core()
-    model = core.read_model(str(path))
-    model.reshape({model.inputs[0].get_any_name(): [batch, 3, size, size]})
-    config: dict[str, Any] = {"INFERENCE_NUM_THREADS": threads, "PERFORMANCE_HINT": "LATENCY"}
-    if precision is not None:
-        config["INFERENCE_PRECISION_HINT"] = precision
-    compiled = core.compile_model(model, "CPU", config)
-    request = compiled.create_infer_request()
-    output = compiled.outputs[0]
-    return lambda x: np.asarray(request.infer({0: x})[output])
 
 
 def openvino_missing() -> str | None:
@@ -102,7 +86,7 @@ def images_per_s(run: Runner, x: np.ndarray, seconds: float) -> float:
 
 def max_height_change_m(run: Runner, reference: Runner, crops: np.ndarray, batch: int, col: int) -> float:
     """Largest |height - reference height| (m) over the prepared crops, run ``batch`` at a time (the
-    last batch padded by repeating its first crop, for runners compiled for a static batch)."""
+    last batch padded by repeating its first crop, so that each runner sees the timed batch size)."""
     worst = 0.0
     for i in range(0, len(crops), batch):
         x = crops[i : i + batch]
@@ -147,7 +131,7 @@ def measure(
             if runtime == "onnxruntime":
                 runners[name] = ort_runner(path, threads)
             else:
-                runners[name] = openvino_runner(path, threads, batch, spec.input_size, precision)
+                runners[name] = OpenVinoNetwork(path, spec.input_size, threads, precision or "f32")
         reference = runners[BASELINE]
         gate = {k: max_height_change_m(r, reference, crops, batch, col) for k, r in runners.items()}
         speed: dict[str, list[float]] = {k: [] for k in runners}

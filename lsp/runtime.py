@@ -11,6 +11,13 @@ A model trained on a subset of the dims (e.g. the height-only LSP of the paper) 
 ``prior.dims == ("height",)``; columns always follow ``prior.dims``, a sub-sequence of
 (height, width, length).
 
+The network runs on ONNX Runtime's CPU provider by default; ``engine="openvino"`` runs the same file on
+OpenVINO's CPU plugin instead (``pip install 'lsp-fumet[openvino]'``), optionally in bf16
+(``precision="bf16"``), which on CPUs with AVX-512 BF16 or AMX also speeds up the depthwise
+convolutions and norms that ONNX Runtime leaves in fp32 (``benchmarks.lsp_engines``). The metadata and
+the graph checks always come from ONNX Runtime's reading of the file. Keep OpenVINO out of a process
+that also trains with torch on the CPU (a torch training step after OpenVINO was loaded crashed).
+
 The serving stack (``service``) imports this module, so it must stay free of torch and timm.
 """
 
@@ -18,7 +25,8 @@ from __future__ import annotations
 
 import json
 import logging
-from collections.abc import Mapping, Sequence
+import threading
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -104,6 +112,67 @@ def check_graph(session: ort.InferenceSession, spec: CropSpec, dims: tuple[str, 
         )
 
 
+#: Engines ``SizePrior`` can run the network on, and OpenVINO's inference precisions for what a file
+#: leaves in floating point (the ops a QDQ file quantised run in int8 either way). OpenVINO's own
+#: default is bf16 on CPUs with bf16 instructions, so the precision is always set: f32 unless asked.
+ENGINES = ("onnxruntime", "openvino")
+OPENVINO_PRECISIONS = ("f32", "bf16")
+
+
+class OpenVinoNetwork:
+    """OpenVINO's CPU plugin on an ``lsp-export`` ONNX file: float32 (N, 3, S, S) -> float32 (N, D).
+
+    Compiled for a static input shape per batch size, on first use of that size (static shapes get
+    OpenVINO's fastest kernels; a service's batches take a few sizes up to its ``max_batch``). Calls
+    of one batch size run one at a time (an infer request is not thread-safe); sizes run in parallel.
+
+    Args:
+        path: the ONNX file.
+        input_size: S, the model's input side (px).
+        threads: OpenVINO's inference threads (None: its default, one per core).
+        precision: its ``INFERENCE_PRECISION_HINT``, one of ``OPENVINO_PRECISIONS``.
+    """
+
+    def __init__(self, path: Path, input_size: int, threads: int | None, precision: str = "f32") -> None:
+        try:
+            import openvino
+        except ImportError as e:
+            raise ValueError(
+                f"engine openvino needs the openvino package (pip install 'lsp-fumet[openvino]'): {e}"
+            ) from None
+        if precision not in OPENVINO_PRECISIONS:
+            raise ValueError(f"OpenVINO precision must be one of {OPENVINO_PRECISIONS}, got {precision!r}")
+        self._core = openvino.Core()
+        self._model = self._core.read_model(str(path))
+        self._input_name = self._model.inputs[0].get_any_name()
+        self.input_size, self.precision = input_size, precision
+        self._config: dict[str, Any] = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": precision}
+        if threads is not None:
+            self._config["INFERENCE_NUM_THREADS"] = threads
+        self._compiled: dict[int, tuple[Any, Any, threading.Lock]] = {}
+        self._compile_lock = threading.Lock()
+        self._request(1)  # fails here, at load, for a file OpenVINO cannot compile
+
+    def _request(self, batch: int) -> tuple[Any, Any, threading.Lock]:
+        with self._compile_lock:
+            if batch not in self._compiled:
+                model = self._model.clone()
+                model.reshape({self._input_name: [batch, 3, self.input_size, self.input_size]})
+                compiled = self._core.compile_model(model, "CPU", self._config)
+                request = compiled.create_infer_request()
+                self._compiled[batch] = (request, compiled.outputs[0], threading.Lock())
+            return self._compiled[batch]
+
+    def __call__(self, batch: np.ndarray) -> np.ndarray:
+        request, output, lock = self._request(int(batch.shape[0]))
+        with lock:
+            return np.array(request.infer({0: batch})[output], dtype=np.float32)
+
+    @property
+    def description(self) -> str:
+        return f"OpenVINO CPU ({self.precision})"
+
+
 class SizePrior:
     """ONNX Runtime LSP: masked car crops in, car dimensions in metres out.
 
@@ -114,6 +183,10 @@ class SizePrior:
         max_batch: ``predict`` runs the network on chunks of at most this many crops (bounds memory).
         spin_wait: let idle ONNX Runtime threads spin (lowest latency in a tight loop); a server whose
             cores are shared with decoding and HTTP work runs faster with False.
+        engine: what runs the network, one of ``ENGINES`` ("onnxruntime": ``providers``; "openvino":
+            ``OpenVinoNetwork`` with ``threads``).
+        precision: OpenVINO's inference precision, one of ``OPENVINO_PRECISIONS`` (None: f32); only
+            with the openvino engine.
     """
 
     def __init__(
@@ -123,12 +196,18 @@ class SizePrior:
         providers: Sequence[str] | None = None,
         max_batch: int = 8,
         spin_wait: bool = True,
+        engine: str = "onnxruntime",
+        precision: str | None = None,
     ) -> None:
         path = Path(onnx_path)
         if not path.is_file():
             raise FileNotFoundError(f"LSP ONNX model not found: {path}")
         if max_batch < 1:
             raise ValueError(f"max_batch must be >= 1, got {max_batch}")
+        if engine not in ENGINES:
+            raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
+        if precision is not None and engine != "openvino":
+            raise ValueError(f"precision {precision!r} is an OpenVINO setting; engine {engine!r} takes none")
         options = ort.SessionOptions()
         if threads is not None:
             if threads < 1:
@@ -161,6 +240,15 @@ class SizePrior:
             )
         inputs = self._session.get_inputs()
         self._input_name = inputs[0].name
+        self.engine = engine
+        self._openvino: OpenVinoNetwork | None = None
+        self._run: Callable[[np.ndarray], np.ndarray] = self._run_onnxruntime
+        if engine == "openvino":
+            self._openvino = OpenVinoNetwork(path, self._spec.input_size, threads, precision or "f32")
+            self._run = self._openvino
+
+    def _run_onnxruntime(self, batch: np.ndarray) -> np.ndarray:
+        return self._session.run(None, {self._input_name: batch})[0]
 
     @property
     def metadata(self) -> dict[str, str]:
@@ -188,6 +276,9 @@ class SizePrior:
 
     @property
     def providers(self) -> list[str]:
+        """What runs the network: ONNX Runtime's execution providers, or OpenVINO and its precision."""
+        if self._openvino is not None:
+            return [self._openvino.description]
         return self._session.get_providers()
 
     def describe(self) -> dict[str, Any]:
@@ -215,10 +306,7 @@ class SizePrior:
         if batch.shape[0] == 0:
             return np.zeros((0, len(self._dims)), np.float32)
         batch = np.ascontiguousarray(batch, dtype=np.float32)
-        outs = [
-            self._session.run(None, {self._input_name: batch[i : i + self.max_batch]})[0]
-            for i in range(0, batch.shape[0], self.max_batch)
-        ]
+        outs = [self._run(batch[i : i + self.max_batch]) for i in range(0, batch.shape[0], self.max_batch)]
         return np.concatenate(outs, axis=0).astype(np.float32, copy=False)
 
     def predict(self, crops: Sequence[Crop]) -> np.ndarray:

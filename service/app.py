@@ -50,6 +50,8 @@ def load_predictor(settings: Settings) -> SizePrior:
         threads=intra_op_threads(settings),
         max_batch=settings.max_batch,
         spin_wait=settings.spin_wait,
+        engine=settings.engine,
+        precision=settings.engine_precision if settings.engine == "openvino" else None,
     )
 
 

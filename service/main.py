@@ -34,6 +34,8 @@ FLAGS: dict[str, str] = {  # flag -> Settings field
     "--port": "port",
     "--threads": "threads",
     "--inference-workers": "inference_workers",
+    "--engine": "engine",
+    "--engine-precision": "engine_precision",
     "--decode-threads": "decode_threads",
     "--decode-nice": "decode_nice",
     "--max-batch": "max_batch",
@@ -81,6 +83,8 @@ _TYPES: dict[str, type] = {
     "token": str,
     "log_level": str,
     "http": str,
+    "engine": str,
+    "engine_precision": str,
 }
 
 

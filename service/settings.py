@@ -12,7 +12,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator
 
 from lsp.preprocess import MIN_CROP_PX
 
@@ -24,6 +24,8 @@ PIXELS_PER_INPUT_SIDE = 8
 HEAVY_INPUTS_PER_REQUEST = 16  # default heavy request: as many pixels as 16 network inputs
 LogLevel = Literal["critical", "error", "warning", "info", "debug", "trace"]
 HttpImpl = Literal["auto", "httptools", "h11"]
+Engine = Literal["onnxruntime", "openvino"]
+EnginePrecision = Literal["f32", "bf16"]
 
 
 class Settings(BaseModel):
@@ -57,6 +59,16 @@ class Settings(BaseModel):
     )
     spin_wait: bool = Field(
         False, description="let idle ONNX Runtime threads spin (they compete with decoding)"
+    )
+    engine: Engine = Field(
+        "onnxruntime",
+        description="what runs the network: onnxruntime (its CPU provider) or openvino (OpenVINO's CPU "
+        "plugin, the openvino extra; 2.2x ONNX Runtime on ConvNeXt in bf16 or int8 with AVX-512 BF16)",
+    )
+    engine_precision: EnginePrecision = Field(
+        "f32",
+        description="OpenVINO's precision for the float ops (an int8 file's quantised ops run in int8 "
+        "either way): f32 or bf16 (openvino engine only)",
     )
     max_batch: int = Field(2, ge=1, description="most crops in one ONNX Runtime run")
     max_wait_ms: float = Field(5.0, ge=0, description="longest a crop waits for others to fill a batch")
@@ -183,6 +195,13 @@ class Settings(BaseModel):
     def _token_not_blank(cls, value: str | None) -> str | None:
         if value is not None and not value.strip():
             raise ValueError("the token is empty: give a non-empty token or leave it unset (no auth)")
+        return value
+
+    @field_validator("engine_precision")
+    @classmethod
+    def _precision_needs_openvino(cls, value: str, info: ValidationInfo) -> str:
+        if value != "f32" and info.data.get("engine") != "openvino":
+            raise ValueError(f"precision {value} is an OpenVINO setting: give --engine openvino too")
         return value
 
     @field_validator("log_level", mode="before")

@@ -837,6 +837,8 @@ def test_help_lists_every_limit_with_its_default() -> None:
         "--heavy-client-requests",
         "--decode-light-thread",
         "--refusal-jitter",
+        "--engine",
+        "--engine-precision",
     ):
         assert flag in text, flag
     assert "LSP_BODY_TIMEOUT_S; default: 30.0" in " ".join(text.split())

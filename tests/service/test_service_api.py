@@ -325,6 +325,29 @@ def test_settings_refuse_bad_values(bad: str) -> None:
         Settings.from_env({f"LSP_{key.upper()}": value})
 
 
+def test_the_openvino_engine_serves_the_same_sizes(exported, prior, tmp_path) -> None:
+    """``lsp-serve --engine openvino --engine-precision bf16`` (a subprocess: OpenVINO is kept out of
+    the test process, see ``tests/bench/test_lsp_engines.py``): GET /v1/model names the engine, and a
+    prediction lands within the int8 gate's 5 mm of ONNX Runtime's; a precision without that engine is
+    refused."""
+    from benchmarks.common import LspService
+
+    image, mask = good_item(3)
+    args = ["--engine", "openvino", "--engine-precision", "bf16"]
+    with (
+        LspService(exported["onnx"], tmp_path / "serve.log", threads=1, extra_args=args) as svc,
+        httpx.Client(base_url=svc.url, timeout=30) as client,
+    ):
+        assert client.get("/v1/model").json()["providers"] == ["OpenVINO CPU (bf16)"]
+        resp = client.post("/predict_dims", files=multipart([png(rgba(image, mask))]))
+    assert resp.status_code == 200, resp.text
+    got = resp.json()["predictions"][0]
+    want = prior.predict([(image, mask)])[0]
+    assert abs(got["height_m"] - want[0]) < 0.005 and abs(got["length_m"] - want[2]) < 0.005
+    with pytest.raises(ValueError, match=r"ENGINE_PRECISION / --engine-precision: .*--engine openvino"):
+        Settings.from_env({"LSP_ENGINE_PRECISION": "bf16"})
+
+
 def test_light_turns_reaches_the_batcher(exported) -> None:
     from service.app import create_app
 
