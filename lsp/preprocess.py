@@ -14,6 +14,7 @@ This module depends on numpy and Pillow only: the serving path must run without 
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -175,17 +176,43 @@ def whiten_and_letterbox(image: np.ndarray, mask: np.ndarray, size: int) -> np.n
     return square
 
 
-def normalise(image: np.ndarray, spec: CropSpec) -> np.ndarray:
-    """RGB uint8 (S, S, 3) to float32 (3, S, S), scaled to [0, 1] then standardised by ``spec``."""
-    x = image.astype(np.float32) * (1.0 / 255.0)
+def _normalise_reference(image: np.ndarray, spec: CropSpec) -> np.ndarray:
+    """``normalise`` as plain float arithmetic over the image (what the lookup tables hold, per value)."""
+    x = image.astype(np.float32) * np.float32(1.0 / 255.0)
     x = (x - np.asarray(spec.mean, np.float32)) / np.asarray(spec.std, np.float32)
     return np.ascontiguousarray(x.transpose(2, 0, 1))
 
 
-def prepare_crop(image: np.ndarray, mask: np.ndarray, spec: CropSpec | None = None) -> np.ndarray:
-    """Network input for one crop: float32 (3, S, S) with S = ``spec.input_size``."""
+@functools.lru_cache(maxsize=8)
+def _normalise_tables(spec: CropSpec) -> np.ndarray:
+    """float32 (3, 256): every channel's normalised value of each uint8 level, computed with the very
+    float32 operations of ``_normalise_reference``, so a table lookup returns the same bits."""
+    levels = np.arange(256, dtype=np.uint8)[:, None].repeat(3, axis=1)[None]  # (1, 256, 3)
+    return _normalise_reference(levels, spec)[:, 0, :]
+
+
+def normalise(image: np.ndarray, spec: CropSpec, out: np.ndarray | None = None) -> np.ndarray:
+    """RGB uint8 (S, S, 3) to float32 (3, S, S), scaled to [0, 1] then standardised by ``spec``.
+
+    One table lookup per channel (about a tenth of the float arithmetic's time on a 300-px crop, and
+    bit-identical to it). ``out``: a float32 (3, S, S) array to write into (a batch's row), else a new one.
+    """
+    tables = _normalise_tables(spec)
+    if out is None:
+        out = np.empty((3, *image.shape[:2]), np.float32)
+    planes = np.ascontiguousarray(image.transpose(2, 0, 1))  # a strided index makes ``take`` 4x slower
+    for c in range(3):
+        np.take(tables[c], planes[c], out=out[c])
+    return out
+
+
+def prepare_crop(
+    image: np.ndarray, mask: np.ndarray, spec: CropSpec | None = None, out: np.ndarray | None = None
+) -> np.ndarray:
+    """Network input for one crop: float32 (3, S, S) with S = ``spec.input_size``, written into
+    ``out`` (a batch's row) when given."""
     spec = spec or CropSpec()
-    return normalise(whiten_and_letterbox(image, mask, spec.input_size), spec)
+    return normalise(whiten_and_letterbox(image, mask, spec.input_size), spec, out=out)
 
 
 def prepare_batch(crops: Sequence[Crop], spec: CropSpec | None = None) -> np.ndarray:
@@ -198,7 +225,7 @@ def prepare_batch(crops: Sequence[Crop], spec: CropSpec | None = None) -> np.nda
     for i, crop in enumerate(crops):
         try:
             image, mask = as_image_and_mask(crop)
-            out[i] = prepare_crop(image, mask, spec)
+            prepare_crop(image, mask, spec, out=out[i])
         except CropError as exc:
             exc.index = i  # type: ignore[attr-defined]
             raise

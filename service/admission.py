@@ -387,8 +387,14 @@ async def decode_request(
     cost = float(sum(o.pixels for o in opened if o is not None)) * max(1, weight)
     if heavy and pool.heavy_priority is not None:
         cost = max(cost, pool.heavy_priority)
+    # Each job writes its crop into its row: no per-crop array to allocate and copy afterwards.
+    out = np.empty((len(opened), 3, spec.input_size, spec.input_size), np.float32)
     try:
-        jobs = {i: pool.submit(cost, prepare_opened, o, spec) for i, o in enumerate(opened) if o is not None}
+        jobs = {
+            i: pool.submit(cost, prepare_opened, o, spec, out[i])
+            for i, o in enumerate(opened)
+            if o is not None
+        }
     except PoolClosedError:
         on_done()
         raise
@@ -411,15 +417,12 @@ async def decode_request(
 
     gathered = asyncio.gather(*(asyncio.wrap_future(j) for j in jobs.values()), return_exceptions=True)
     results = await until_disconnect(receive, gathered, cancel_all)
-    out = np.empty((len(opened), 3, spec.input_size, spec.input_size), np.float32)
     bad = list(errors)
     for i, result in zip(jobs, results, strict=True):
         if isinstance(result, (ItemRefusedError, CropError)):
             bad.append(item_error(i, result))
         elif isinstance(result, BaseException):
             raise result
-        else:
-            out[i] = result
     if bad:
         raise ProblemError.from_items(bad, len(opened))
     return out

@@ -271,11 +271,11 @@ def open_all(items: Sequence[RawItem], limits: DecodeLimits) -> tuple[list[Opene
     return opened, errors
 
 
-def prepare_opened(opened: Opened, spec: CropSpec) -> np.ndarray:
-    """One checked item decoded and prepared: float32 (3, S, S). Raises ``ItemRefusedError`` or
-    ``lsp.preprocess.CropError``."""
+def prepare_opened(opened: Opened, spec: CropSpec, out: np.ndarray | None = None) -> np.ndarray:
+    """One checked item decoded and prepared: float32 (3, S, S), written into ``out`` (the request
+    batch's row) when given. Raises ``ItemRefusedError`` or ``lsp.preprocess.CropError``."""
     image, mask = as_image_and_mask(decode_opened(opened, spec))
-    return prepare_crop(image, mask, spec)
+    return prepare_crop(image, mask, spec, out=out)
 
 
 def item_error(index: int, exc: Exception) -> ItemError:
@@ -299,7 +299,7 @@ def prepare_items(items: Sequence[RawItem], spec: CropSpec, limits: DecodeLimits
         if item is None:
             continue
         try:
-            out[i] = prepare_opened(item, spec)
+            prepare_opened(item, spec, out=out[i])
         except (ItemRefusedError, CropError) as exc:
             errors.append(item_error(i, exc))
     if errors:

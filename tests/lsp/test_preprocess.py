@@ -56,6 +56,24 @@ def test_normalisation_uses_spec() -> None:
     np.testing.assert_allclose(x[:, 0, 0], [2.0, 1.0, 0.5], rtol=1e-6)
 
 
+def test_normalise_looks_up_exactly_what_the_float_arithmetic_gives() -> None:
+    """The lookup tables hold ``(v / 255 - mean) / std`` in float32 for every level: every level in
+    every channel, in a batch row written in place, matches the arithmetic bit for bit."""
+    spec = CropSpec(input_size=16, mean=(0.3, 0.5, 0.7), std=(0.2, 0.25, 0.3))
+    levels = np.arange(256, dtype=np.uint8)
+    image = np.stack([levels, levels[::-1], np.roll(levels, 7)], axis=-1).reshape(16, 16, 3)
+    expected = image.astype(np.float32) * np.float32(1.0 / 255.0)
+    expected = (expected - np.asarray(spec.mean, np.float32)) / np.asarray(spec.std, np.float32)
+    expected = expected.transpose(2, 0, 1)
+    got = normalise(image, spec)
+    assert got.dtype == np.float32 and got.shape == (3, 16, 16) and got.flags.c_contiguous
+    np.testing.assert_array_equal(got.view(np.uint32), expected.view(np.uint32))
+    batch = np.zeros((3, 3, 16, 16), np.float32)
+    assert normalise(image, spec, out=batch[1]) is not None
+    np.testing.assert_array_equal(batch[1], expected)
+    assert not batch[0].any() and not batch[2].any()
+
+
 def test_bbox() -> None:
     _, mask = _crop()
     assert mask_bbox(mask) == (10, 30, 20, 80)
