@@ -177,6 +177,13 @@ class LspService:
         self.stop()
         raise TimeoutError(f"lsp-serve not ready within {self.ready_timeout_s:.0f} s; see {self.log_file}")
 
+    @property
+    def pid(self) -> int:
+        """The running ``lsp-serve`` process's id (``RuntimeError`` when it is not running)."""
+        if self._proc is None:
+            raise RuntimeError("lsp-serve is not running")
+        return self._proc.pid
+
     def model_info(self) -> dict[str, Any]:
         return httpx.get(f"{self.url}/v1/model", timeout=10.0).json()
 

@@ -125,7 +125,7 @@ def abuse_main(args: argparse.Namespace) -> int:
             extra += ["--inference-workers", str(args.inference_workers)]
         load_before = os.getloadavg()[0]
         with LspService(model, work / "serve.log", extra_args=extra) as svc:
-            pid = svc._proc.pid  # type: ignore[union-attr]  # the lsp-serve process we started
+            pid = svc.pid
             data = run_abuse(
                 svc.url,
                 pid,
@@ -177,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
         work = Path(tmp)
         model = args.model or prepare_models(work, None, args.backbone, args.input_size)[1]
         with LspService(model, work / "serve.log", extra_args=extra) as svc:
-            pid = svc._proc.pid  # type: ignore[union-attr]  # the lsp-serve process we started
+            pid = svc.pid
             rss_start = rss_mb(pid)
             warm = run_load(svc.url, crops, concurrency=args.concurrency, n_requests=args.warmup_requests)
             rss_warm = rss_mb(pid)

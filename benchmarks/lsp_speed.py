@@ -10,7 +10,15 @@
    ``--crops-per-request`` RGBA PNG crops per multipart request (closed loop). Reported as images/s, p50
    and p99 latency, and as a ratio to in-process ONNX Runtime at its best batch (network only: the
    service also decodes and prepares every crop, and shares the cores with the clients).
-3. The same server, model and clients on the Open Inference Protocol (``POST /v2/models/lsp/infer``):
+   ``--arrangements W:B ...`` runs one fresh service per inference-worker count W and max batch B,
+   ``--rounds`` times in turn (A B A B: a shift of the shared machine's load hits every arrangement),
+   and reports each row, each arrangement's median and the server's CPU time per crop.
+3. The ceiling: the service's own decoding and preparation (``service.decoding.prepare_items`` on the
+   request's PNG bytes) timed in-process on one thread. A server that did nothing but that and the
+   network on the same cores would reach ``1 / (1 + prep_s * best / cores)`` of the in-process best;
+   the report prints that bound beside the measured ratio, so a shortfall is split into what decoding
+   costs and what the HTTP path loses on top.
+4. The same server, model and clients on the Open Inference Protocol (``POST /v2/models/lsp/infer``):
    the clients prepare the crops (``lsp.preprocess``) and send FP32 tensors, as the FUMET v2 client
    does: images/s, p50, p99 beside ``/predict_dims``.
 
@@ -22,10 +30,12 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import statistics
 import tempfile
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -33,13 +43,14 @@ import numpy as np
 import torch
 
 from benchmarks.common import LspService, machine_description, md_table, write_report
-from benchmarks.http_load import run_load, run_v2_load
+from benchmarks.http_load import cpu_seconds, encode_multipart_crops, run_load, run_v2_load
 from lsp.cli import HelpFormatter, configure_logging
 from lsp.export import crops_from_kitti_frame, export_onnx, random_masked_crops
 from lsp.model import create_model, load_checkpoint
-from lsp.preprocess import Crop, prepare_batch
+from lsp.preprocess import Crop, as_image_and_mask, prepare_batch
 from lsp.quantize import SERVICE_MAX_BATCH
 from lsp.runtime import SizePrior
+from service.decoding import DecodeLimits, RawItem, prepare_items
 
 log = logging.getLogger("benchmarks.lsp_speed")
 SERVICE_RATIO_TARGET = 0.9  # service images/s over in-process fp32 at its best batch
@@ -188,15 +199,76 @@ def _measured(before: dict[str, float], after: dict[str, float], summary: dict[s
     return summary
 
 
+@dataclass(frozen=True)
+class Arrangement:
+    """How one service run is set up: ``--inference-workers`` (None: the service's default) and
+    ``--max-batch``."""
+
+    workers: int | None
+    max_batch: int
+
+    @property
+    def label(self) -> str:
+        return f"{self.workers or 'default'} x max batch {self.max_batch}"
+
+
+def parse_arrangement(text: str) -> Arrangement:
+    """``W:B`` (``default:B`` for the service's worker default) as an ``Arrangement``; a malformed one
+    raises ``argparse.ArgumentTypeError`` naming it."""
+    workers, sep, batch = text.partition(":")
+    try:
+        if not sep:
+            raise ValueError
+        arrangement = Arrangement(None if workers == "default" else int(workers), int(batch))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"arrangement {text!r}: give WORKERS:MAX_BATCH, e.g. 2:1 or default:2"
+        ) from None
+    if (arrangement.workers is not None and arrangement.workers < 1) or arrangement.max_batch < 1:
+        raise argparse.ArgumentTypeError(f"arrangement {text!r}: workers and max batch must be >= 1")
+    return arrangement
+
+
+def preparation_cost(crops: list[Crop], spec: Any, seconds: float) -> dict[str, float]:
+    """CPU milliseconds per crop of the service's decoding and preparation, on one thread: the request's
+    PNG parts (``encode_multipart_crops``, what the HTTP clients send) through
+    ``service.decoding.prepare_items``, repeated for at least ``seconds``."""
+    items = [RawItem(data, None, name) for _, (name, data, _) in encode_multipart_crops(crops)]
+    limits = DecodeLimits(max_pixels=1 << 30, max_request_pixels=1 << 34)
+    prepare_items(items, spec, limits)  # warm-up
+    n, cpu0, t0 = 0, time.thread_time(), time.perf_counter()
+    while n < 3 or time.perf_counter() - t0 < seconds:
+        prepare_items(items, spec, limits)
+        n += 1
+    crops_done = n * len(items)
+    return {
+        "cpu_ms_per_crop": round((time.thread_time() - cpu0) / crops_done * 1000, 3),
+        "wall_ms_per_crop": round((time.perf_counter() - t0) / crops_done * 1000, 3),
+        "mean_pixels": round(float(np.mean([as_image_and_mask(c)[1].size for c in crops]))),
+    }
+
+
+def ceiling_ratio(prep_cpu_ms: float, best_images_per_s: float, cores: int) -> float:
+    """The share of the in-process best a server reaches if each crop costs the network's core time
+    (``cores / best``) plus ``prep_cpu_ms`` of decoding and preparation on the same ``cores``."""
+    network_core_s = cores / best_images_per_s
+    return network_core_s / (network_core_s + prep_cpu_ms / 1000.0)
+
+
 def service_speed(
-    fp32: Path, crops: list[Crop], args: argparse.Namespace, workdir: Path, workers: int | None, v2: bool
+    fp32: Path,
+    crops: list[Crop],
+    args: argparse.Namespace,
+    workdir: Path,
+    arrangement: Arrangement,
+    v2: bool,
 ) -> tuple[dict[str, Any], dict[str, Any] | None]:
     """(``/predict_dims`` with server-side decoding, then with ``v2`` the v2 ``infer`` route with
-    client-side preprocessing): the same server, model and clients, one after the other. ``workers``:
-    the server's ``--inference-workers`` (None: its default)."""
+    client-side preprocessing): the same server, model and clients, one after the other, the server
+    set up as ``arrangement``. Each summary carries the server's CPU milliseconds per crop."""
     extra = [
         "--max-batch",
-        str(args.max_batch),
+        str(arrangement.max_batch),
         "--max-wait-ms",
         str(args.max_wait_ms),
         "--log-level",
@@ -208,23 +280,70 @@ def service_speed(
     extra += ["--max-queue-delay-s", "600"]
     if args.service_threads:
         extra += ["--threads", str(args.service_threads)]
-    if workers is not None:
-        extra += ["--inference-workers", str(workers)]
+    if arrangement.workers is not None:
+        extra += ["--inference-workers", str(arrangement.workers)]
     request_crops = crops[: args.crops_per_request]
     spec = SizePrior(fp32).spec
+
+    def cpu_per_crop(cpu_before: float, summary: dict[str, Any]) -> dict[str, Any]:
+        spent = cpu_seconds(svc.pid) - cpu_before
+        summary["server_cpu_ms_per_crop"] = round(spent / max(1, summary["crops"]) * 1000, 2)
+        return summary
+
     with LspService(fp32, workdir / "serve.log", extra_args=extra) as svc:
         run_load(svc.url, request_crops, concurrency=args.clients, duration_s=args.warmup_seconds)
-        before = parse_batch_stats(svc.metrics_text())
+        before, cpu0 = parse_batch_stats(svc.metrics_text()), cpu_seconds(svc.pid)
         result = run_load(svc.url, request_crops, concurrency=args.clients, duration_s=args.service_seconds)
         after = parse_batch_stats(svc.metrics_text())
-        v1 = _measured(before, after, result.summary())
+        v1 = cpu_per_crop(cpu0, _measured(before, after, result.summary()))
         if not v2:
             return v1, None
+        cpu0 = cpu_seconds(svc.pid)
         v2_result = run_v2_load(
             svc.url, request_crops, spec, concurrency=args.clients, duration_s=args.service_seconds
         )
-        v2_summary = _measured(after, parse_batch_stats(svc.metrics_text()), v2_result.summary())
+        v2_summary = cpu_per_crop(
+            cpu0, _measured(after, parse_batch_stats(svc.metrics_text()), v2_result.summary())
+        )
     return v1, v2_summary
+
+
+def arrangement_medians(runs: list[dict[str, Any]], best: float) -> list[dict[str, Any]]:
+    """One row per arrangement, in first-seen order: the median over its rounds of images/s, p50,
+    p99, mean batch and server CPU per crop, its requests and failures summed, and the ratio of its
+    median images/s to ``best``."""
+    out: list[dict[str, Any]] = []
+    for label in dict.fromkeys(r["arrangement"] for r in runs):
+        rows = [r for r in runs if r["arrangement"] == label]
+        median = {
+            key: round(statistics.median(r[key] for r in rows), 2)
+            for key in (
+                "crops_per_s",
+                "p50_ms",
+                "p99_ms",
+                "mean_batch",
+                "server_cpu_ms_per_crop",
+                "elapsed_s",
+            )
+        }
+        out.append(
+            {
+                "arrangement": label,
+                "inference_workers": rows[0]["inference_workers"],
+                "max_batch": rows[0]["max_batch"],
+                "rounds": len(rows),
+                "requests": sum(r["requests"] for r in rows),
+                "failures": sum(r["failures"] for r in rows),
+                **median,
+                "crops_per_s_each": [r["crops_per_s"] for r in rows],
+                "ratio": round(median["crops_per_s"] / best, 3),
+            }
+        )
+    return out
+
+
+def _each(values: list[float]) -> str:
+    return ", ".join(f"{v:.1f}" for v in values)
 
 
 def render(data: dict[str, Any]) -> str:
@@ -245,48 +364,98 @@ def render(data: dict[str, Any]) -> str:
         "",
         "## HTTP service",
         "",
-        f"`lsp-serve` on loopback (max batch {data['service_config']['max_batch']}, max wait "
-        f"{data['service_config']['max_wait_ms']} ms, ONNX Runtime threads "
-        f"{data['service_config']['threads'] or 'default'}), {data['service_config']['clients']} concurrent "
-        f"clients x {data['service_config']['crops_per_request']} crops per multipart request, "
-        f"{svc['elapsed_s']:.0f} s a row, one fresh service per row, one after the other. Clients share the "
-        "machine's cores with the server; the service also decodes PNGs and prepares crops.",
+        f"`lsp-serve` on loopback (max wait {data['service_config']['max_wait_ms']} ms, ONNX Runtime "
+        f"threads {data['service_config']['threads'] or 'default'}), {data['service_config']['clients']} "
+        f"concurrent clients x {data['service_config']['crops_per_request']} crops per multipart request, "
+        f"{svc['elapsed_s']:.0f} s a row, one fresh service per row, the arrangements in turn for "
+        f"{data['service_config'].get('rounds', 1)} round(s). Clients share the machine's cores with the "
+        "server; the service also decodes PNGs and prepares crops. Server CPU: the lsp-serve process's "
+        "CPU time (every thread) over the crops it answered.",
         "",
         md_table(
             [
-                "inference workers",
+                "round",
+                "workers x max batch",
                 "requests (failed)",
                 "images/s",
                 "p50 ms",
                 "p99 ms",
                 "mean batch",
-                "in-process best (fp32)",
+                "server CPU ms/crop",
                 "ratio",
             ],
             [
                 [
-                    row.get("inference_workers") or "default",
+                    row.get("round", 1),
+                    row.get("arrangement", "default"),
                     f"{row['requests']} ({row['failures']})",
                     row["crops_per_s"],
                     row["p50_ms"],
                     row["p99_ms"],
                     row["mean_batch"],
-                    f"{data['inprocess_best']:.1f} (batch {data['inprocess_best_batch']})",
+                    row.get("server_cpu_ms_per_crop", "-"),
                     row.get("ratio", data["ratio"]),
                 ]
-                for row in data.get("service_by_workers", [svc])
+                for row in data.get("service_runs", [svc])
             ],
             ".2f",
         ),
         "",
+        *(
+            [
+                "Median per arrangement:",
+                "",
+                md_table(
+                    [
+                        "workers x max batch",
+                        "rounds",
+                        "images/s (each)",
+                        "p50 ms",
+                        "server CPU ms/crop",
+                        "ratio",
+                    ],
+                    [
+                        [
+                            row["arrangement"],
+                            row["rounds"],
+                            f"{row['crops_per_s']:.1f} ({_each(row['crops_per_s_each'])})",
+                            row["p50_ms"],
+                            row["server_cpu_ms_per_crop"],
+                            row["ratio"],
+                        ]
+                        for row in data["service_by_arrangement"]
+                    ],
+                    ".2f",
+                ),
+                "",
+            ]
+            if len(data.get("service_runs", [])) > 1
+            else []
+        ),
         f"In-process best = mean of the fastest fp32 arrangement "
         f"({data.get('inprocess_best_engine', 'ONNX Runtime fp32')}) at batch {data['inprocess_best_batch']} "
-        f"before and right after the service run ({data['inprocess_best_before_after'][0]:.1f}, "
-        f"{data['inprocess_best_before_after'][1]:.1f} img/s). 1-min load average of the machine: "
-        f"{data['load_average_1min']['before_service']:.1f} before, "
-        f"{data['load_average_1min']['after_service']:.1f} after the service run ({os.cpu_count()} cores).",
+        f"before and right after the service runs ({data['inprocess_best_before_after'][0]:.1f}, "
+        f"{data['inprocess_best_before_after'][1]:.1f} img/s), {data['inprocess_best']:.1f} img/s. 1-min "
+        f"load average of the machine: {data['load_average_1min']['before_service']:.1f} before, "
+        f"{data['load_average_1min']['after_service']:.1f} after the service runs ({os.cpu_count()} cores).",
         "",
-        f"Target ratio >= {SERVICE_RATIO_TARGET:g} (issue 14), first row: "
+        *(
+            [
+                f"**Ceiling.** The service's own decoding and preparation of one request's crops "
+                f"(`service.decoding.prepare_items` on the same PNG bytes, {prep['mean_pixels']} px a crop "
+                f"on average) costs {prep['cpu_ms_per_crop']:.2f} ms of CPU a crop on one thread; the "
+                f"network at the in-process best costs {data['threads']} / {data['inprocess_best']:.1f} = "
+                f"{data['threads'] / data['inprocess_best'] * 1000:.2f} ms of core time a crop. A server "
+                f"that spent nothing else on the same cores would reach **{data['ceiling_ratio']:.2f}x** the "
+                f"in-process best; the first arrangement reaches {data['ratio']:.2f}x, "
+                f"{data['ratio_to_ceiling']:.2f} of that ceiling (the rest: HTTP, multipart parsing, "
+                "answers, hand-overs between threads).",
+                "",
+            ]
+            if (prep := data.get("preparation"))
+            else []
+        ),
+        f"Target ratio >= {SERVICE_RATIO_TARGET:g} (issue 14), first arrangement: "
         f"{'reached' if data['ratio'] >= SERVICE_RATIO_TARGET else 'not reached'} ({data['ratio']:.3f}).",
         "",
         *(
@@ -365,6 +534,19 @@ def build_parser() -> argparse.ArgumentParser:
         help="service --inference-workers, one service run each, side by side (default: its own); the "
         "first is the one the ratio and the v2 run use",
     )
+    p.add_argument(
+        "--arrangements",
+        type=parse_arrangement,
+        nargs="+",
+        default=None,
+        metavar="W:B",
+        help="service arrangements, one fresh service each: W inference workers ('default': the service's) "
+        "and max batch B, e.g. default:2 2:1 2:2; the first is the one the ratio and the v2 run use "
+        "(default: --service-workers at --max-batch)",
+    )
+    p.add_argument(
+        "--rounds", type=int, default=1, help="times every arrangement runs, in turn (medians reported)"
+    )
     p.add_argument("--out", type=Path, default=REPO / "reports" / "lsp_speed", help="report path stem")
     return p
 
@@ -382,22 +564,39 @@ def main(argv: list[str] | None = None) -> int:
         )
         network = network_speed(ckpt, fp32, int8, crops, args.batches, args.threads, args.seconds)
         best_engine, best_batch = fp32_best(network)
+        spec = SizePrior(fp32).spec
+        prep = preparation_cost(crops[: args.crops_per_request], spec, args.seconds)
+        log.info("decoding and preparing a crop: %.2f ms CPU on one thread", prep["cpu_ms_per_crop"])
+        arrangements = args.arrangements or [
+            Arrangement(w, args.max_batch) for w in (args.service_workers or [None])
+        ]
         load_before = os.getloadavg()[0]
-        by_workers = []
+        runs: list[dict[str, Any]] = []
         service_v2 = None
-        for i, workers in enumerate(args.service_workers or [None]):
-            run, v2 = service_speed(fp32, crops, args, work, workers, v2=i == 0)
-            by_workers.append({"inference_workers": workers, **run})
-            service_v2 = service_v2 or v2
-        service = by_workers[0]
+        for r in range(args.rounds):
+            for i, arrangement in enumerate(arrangements):
+                run, v2 = service_speed(fp32, crops, args, work, arrangement, v2=r == 0 and i == 0)
+                runs.append(
+                    {
+                        "round": r + 1,
+                        "arrangement": arrangement.label,
+                        "inference_workers": arrangement.workers,
+                        "max_batch": arrangement.max_batch,
+                        **run,
+                    }
+                )
+                log.info("round %d, %s: %.1f img/s", r + 1, arrangement.label, run["crops_per_s"])
+                service_v2 = service_v2 or v2
         load_during = os.getloadavg()[0]
         # The machine is shared: measure the in-process baseline again right after the service run
         # and compare against the mean of both, so a change of background load hits both sides.
-        spec = SizePrior(fp32).spec
         timer = inprocess_fp32(fp32, args.threads, best_batch)[best_engine]
         again = timer(prepare_batch(crops[:best_batch], spec), args.seconds)
     best_before = network[best_engine][best_batch]
     best = (best_before + again) / 2
+    by_arrangement = arrangement_medians(runs, best)
+    service = by_arrangement[0]
+    ceiling = ceiling_ratio(prep["cpu_ms_per_crop"], best, args.threads)
     data = {
         "machine": machine_description(),
         "backbone": args.backbone,
@@ -408,16 +607,20 @@ def main(argv: list[str] | None = None) -> int:
         "network": {name: {str(b): round(v, 2) for b, v in d.items()} for name, d in network.items()},
         "int8_max_abs_diff_m": int8_diff,
         "service_config": {
-            "max_batch": args.max_batch,
+            "max_batch": service["max_batch"],
             "max_wait_ms": args.max_wait_ms,
             "threads": args.service_threads,
             "inference_workers": service["inference_workers"],
             "clients": args.clients,
             "crops_per_request": args.crops_per_request,
+            "rounds": args.rounds,
         },
         "service": service,
-        "service_by_workers": by_workers,
+        "service_by_arrangement": by_arrangement,
+        "service_runs": runs,
         "service_v2": service_v2,
+        "preparation": prep,
+        "ceiling_ratio": round(ceiling, 3),
         "inprocess_best": round(best, 2),
         "inprocess_best_before_after": [round(best_before, 2), round(again, 2)],
         "load_average_1min": {
@@ -426,9 +629,10 @@ def main(argv: list[str] | None = None) -> int:
         },
         "inprocess_best_batch": best_batch,
         "inprocess_best_engine": best_engine,
-        "ratio": round(service["crops_per_s"] / best, 3),
+        "ratio": service["ratio"],
+        "ratio_to_ceiling": round(service["ratio"] / ceiling, 3),
     }
-    for row in by_workers:
+    for row in runs:
         row["ratio"] = round(row["crops_per_s"] / best, 3)
     one = network["ONNX Runtime fp32"]
     one_batch = max(one, key=one.get)
