@@ -10,7 +10,6 @@ v2 client does), so that work is part of every request's time.
 from __future__ import annotations
 
 import asyncio
-import io
 import json
 import os
 import time
@@ -21,29 +20,30 @@ from pathlib import Path
 
 import httpx
 import numpy as np
-from PIL import Image
 
-from lsp.preprocess import Crop, CropSpec, as_image_and_mask, prepare_batch
+from fumet.lsp_client import IMAGE_FORMATS, encode_rgba
+from lsp.preprocess import Crop, CropSpec, prepare_batch
 from service.timing import parse_server_timing
 
 # What one request's ``send`` returns: answered in full, and its Server-Timing stages (ms; {}: none).
 Answer = tuple[bool, dict[str, float]]
 
 
-def encode_multipart_crops(crops: list[Crop]) -> list[tuple[str, tuple[str, bytes, str]]]:
-    """Crops as ``image`` parts: RGBA PNGs whose alpha is the mask (lossless, one part per crop)."""
-    files = []
-    for i, crop in enumerate(crops):
-        image, mask = as_image_and_mask(crop)
-        buf = io.BytesIO()
-        Image.fromarray(np.dstack([image, np.where(mask, 255, 0).astype(np.uint8)])).save(buf, format="PNG")
-        files.append(("image", (f"car{i}.png", buf.getvalue(), "image/png")))
-    return files
+def encode_multipart_crops(
+    crops: list[Crop], image_format: str = "png"
+) -> list[tuple[str, tuple[str, bytes, str]]]:
+    """Crops as ``image`` parts, one per crop: lossless RGBA whose alpha is the mask, encoded as the FUMET
+    client encodes them (``fumet.lsp_client.encode_rgba``; ``png`` or ``webp``)."""
+    mime = IMAGE_FORMATS[image_format]
+    return [
+        ("image", (f"car{i}.{image_format}", encode_rgba(crop, image_format), mime))
+        for i, crop in enumerate(crops)
+    ]
 
 
-def build_request(crops: list[Crop]) -> tuple[bytes, str]:
+def build_request(crops: list[Crop], image_format: str = "png") -> tuple[bytes, str]:
     """A ready multipart body and its Content-Type for ``POST /predict_dims``."""
-    req = httpx.Request("POST", "http://x/predict_dims", files=encode_multipart_crops(crops))
+    req = httpx.Request("POST", "http://x/predict_dims", files=encode_multipart_crops(crops, image_format))
     return req.read(), req.headers["content-type"]
 
 
@@ -174,11 +174,13 @@ def run_load(
     n_requests: int | None = None,
     duration_s: float | None = None,
     token: str | None = None,
+    image_format: str = "png",
 ) -> LoadResult:
-    """Closed-loop load: each request carries all ``crops``; stops at ``n_requests`` or ``duration_s``."""
+    """Closed-loop load: each request carries all ``crops`` (encoded once, as ``image_format``); stops
+    at ``n_requests`` or ``duration_s``."""
     if n_requests is None and duration_s is None:
         raise ValueError("give n_requests or duration_s")
-    body, ctype = build_request(crops)
+    body, ctype = build_request(crops, image_format)
     headers = {"content-type": ctype, **({"authorization": f"Bearer {token}"} if token else {})}
 
     async def send(c: httpx.AsyncClient) -> Answer:

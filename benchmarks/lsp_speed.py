@@ -44,6 +44,7 @@ import torch
 
 from benchmarks.common import LspService, machine_description, md_table, write_report
 from benchmarks.http_load import cpu_seconds, encode_multipart_crops, run_load, run_v2_load
+from fumet.lsp_client import IMAGE_FORMATS
 from lsp.cli import HelpFormatter, configure_logging
 from lsp.export import crops_from_kitti_frame, export_onnx, random_masked_crops
 from lsp.model import create_model, load_checkpoint
@@ -201,39 +202,47 @@ def _measured(before: dict[str, float], after: dict[str, float], summary: dict[s
 
 @dataclass(frozen=True)
 class Arrangement:
-    """How one service run is set up: ``--inference-workers`` (None: the service's default) and
-    ``--max-batch``."""
+    """How one service run is set up: ``--inference-workers`` (None: the service's default),
+    ``--max-batch``, and how the clients encode the crops (``fumet.lsp_client.IMAGE_FORMATS``)."""
 
     workers: int | None
     max_batch: int
+    image_format: str = "webp"
 
     @property
     def label(self) -> str:
-        return f"{self.workers or 'default'} x max batch {self.max_batch}"
+        return f"{self.workers or 'default'} x max batch {self.max_batch}, {self.image_format}"
 
 
 def parse_arrangement(text: str) -> Arrangement:
-    """``W:B`` (``default:B`` for the service's worker default) as an ``Arrangement``; a malformed one
-    raises ``argparse.ArgumentTypeError`` naming it."""
-    workers, sep, batch = text.partition(":")
+    """``W:B`` or ``W:B:FORMAT`` (``default`` for the service's worker count; FORMAT ``webp``, the
+    FUMET client's, or ``png``) as an ``Arrangement``; a malformed one raises
+    ``argparse.ArgumentTypeError`` naming it."""
+    fields = text.split(":")
     try:
-        if not sep:
+        if len(fields) not in (2, 3):
             raise ValueError
-        arrangement = Arrangement(None if workers == "default" else int(workers), int(batch))
+        workers, batch, image_format = (*fields, "webp")[:3]
+        arrangement = Arrangement(None if workers == "default" else int(workers), int(batch), image_format)
     except ValueError:
         raise argparse.ArgumentTypeError(
-            f"arrangement {text!r}: give WORKERS:MAX_BATCH, e.g. 2:1 or default:2"
+            f"arrangement {text!r}: give WORKERS:MAX_BATCH[:FORMAT], e.g. 2:1, default:2 or 2:1:png"
         ) from None
     if (arrangement.workers is not None and arrangement.workers < 1) or arrangement.max_batch < 1:
         raise argparse.ArgumentTypeError(f"arrangement {text!r}: workers and max batch must be >= 1")
+    if arrangement.image_format not in IMAGE_FORMATS:
+        raise argparse.ArgumentTypeError(
+            f"arrangement {text!r}: format must be one of {', '.join(IMAGE_FORMATS)}"
+        )
     return arrangement
 
 
-def preparation_cost(crops: list[Crop], spec: Any, seconds: float) -> dict[str, float]:
+def preparation_cost(crops: list[Crop], spec: Any, seconds: float, image_format: str) -> dict[str, float]:
     """CPU milliseconds per crop of the service's decoding and preparation, on one thread: the request's
-    PNG parts (``encode_multipart_crops``, what the HTTP clients send) through
+    parts as the HTTP clients send them (``encode_multipart_crops`` in ``image_format``) through
     ``service.decoding.prepare_items``, repeated for at least ``seconds``."""
-    items = [RawItem(data, None, name) for _, (name, data, _) in encode_multipart_crops(crops)]
+    parts = encode_multipart_crops(crops, image_format)
+    items = [RawItem(data, None, name) for _, (name, data, _) in parts]
     limits = DecodeLimits(max_pixels=1 << 30, max_request_pixels=1 << 34)
     prepare_items(items, spec, limits)  # warm-up
     n, cpu0, t0 = 0, time.thread_time(), time.perf_counter()
@@ -245,6 +254,7 @@ def preparation_cost(crops: list[Crop], spec: Any, seconds: float) -> dict[str, 
         "cpu_ms_per_crop": round((time.thread_time() - cpu0) / crops_done * 1000, 3),
         "wall_ms_per_crop": round((time.perf_counter() - t0) / crops_done * 1000, 3),
         "mean_pixels": round(float(np.mean([as_image_and_mask(c)[1].size for c in crops]))),
+        "mean_bytes": round(float(np.mean([len(data) for _, (_, data, _) in parts]))),
     }
 
 
@@ -291,9 +301,10 @@ def service_speed(
         return summary
 
     with LspService(fp32, workdir / "serve.log", extra_args=extra) as svc:
-        run_load(svc.url, request_crops, concurrency=args.clients, duration_s=args.warmup_seconds)
+        load = {"concurrency": args.clients, "image_format": arrangement.image_format}
+        run_load(svc.url, request_crops, duration_s=args.warmup_seconds, **load)
         before, cpu0 = parse_batch_stats(svc.metrics_text()), cpu_seconds(svc.pid)
-        result = run_load(svc.url, request_crops, concurrency=args.clients, duration_s=args.service_seconds)
+        result = run_load(svc.url, request_crops, duration_s=args.service_seconds, **load)
         after = parse_batch_stats(svc.metrics_text())
         v1 = cpu_per_crop(cpu0, _measured(before, after, result.summary()))
         if not v2:
@@ -331,6 +342,7 @@ def arrangement_medians(runs: list[dict[str, Any]], best: float) -> list[dict[st
                 "arrangement": label,
                 "inference_workers": rows[0]["inference_workers"],
                 "max_batch": rows[0]["max_batch"],
+                "image_format": rows[0]["image_format"],
                 "rounds": len(rows),
                 "requests": sum(r["requests"] for r in rows),
                 "failures": sum(r["failures"] for r in rows),
@@ -369,13 +381,13 @@ def render(data: dict[str, Any]) -> str:
         f"concurrent clients x {data['service_config']['crops_per_request']} crops per multipart request, "
         f"{svc['elapsed_s']:.0f} s a row, one fresh service per row, the arrangements in turn for "
         f"{data['service_config'].get('rounds', 1)} round(s). Clients share the machine's cores with the "
-        "server; the service also decodes PNGs and prepares crops. Server CPU: the lsp-serve process's "
+        "server; the service also decodes and prepares the crops. Server CPU: the lsp-serve process's "
         "CPU time (every thread) over the crops it answered.",
         "",
         md_table(
             [
                 "round",
-                "workers x max batch",
+                "workers x max batch, format",
                 "requests (failed)",
                 "images/s",
                 "p50 ms",
@@ -441,14 +453,29 @@ def render(data: dict[str, Any]) -> str:
         "",
         *(
             [
-                f"**Ceiling.** The service's own decoding and preparation of one request's crops "
-                f"(`service.decoding.prepare_items` on the same PNG bytes, {prep['mean_pixels']} px a crop "
-                f"on average) costs {prep['cpu_ms_per_crop']:.2f} ms of CPU a crop on one thread; the "
-                f"network at the in-process best costs {data['threads']} / {data['inprocess_best']:.1f} = "
-                f"{data['threads'] / data['inprocess_best'] * 1000:.2f} ms of core time a crop. A server "
-                f"that spent nothing else on the same cores would reach **{data['ceiling_ratio']:.2f}x** the "
-                f"in-process best; the first arrangement reaches {data['ratio']:.2f}x, "
-                f"{data['ratio_to_ceiling']:.2f} of that ceiling (the rest: HTTP, multipart parsing, "
+                "**Ceiling.** The service's own decoding and preparation of one request's crops "
+                "(`service.decoding.prepare_items` on the bytes the clients send, timed on one thread) "
+                f"against the network's core time at the in-process best ({data['threads']} / "
+                f"{data['inprocess_best']:.1f} = {data['threads'] / data['inprocess_best'] * 1000:.2f} ms a "
+                "crop): a server that spent nothing else on the same cores would reach the ceiling below.",
+                "",
+                md_table(
+                    [
+                        "crops sent as",
+                        "bytes a crop",
+                        "px a crop",
+                        "decode + prepare, CPU ms a crop",
+                        "ceiling",
+                    ],
+                    [
+                        [fmt, c["mean_bytes"], c["mean_pixels"], c["cpu_ms_per_crop"], c["ceiling_ratio"]]
+                        for fmt, c in prep.items()
+                    ],
+                    ".2f",
+                ),
+                "",
+                f"The first arrangement reaches {data['ratio']:.2f}x, {data['ratio_to_ceiling']:.2f} of its "
+                f"format's ceiling ({data['ceiling_ratio']:.2f}x; the rest: HTTP, multipart parsing, "
                 "answers, hand-overs between threads).",
                 "",
             ]
@@ -565,11 +592,19 @@ def main(argv: list[str] | None = None) -> int:
         network = network_speed(ckpt, fp32, int8, crops, args.batches, args.threads, args.seconds)
         best_engine, best_batch = fp32_best(network)
         spec = SizePrior(fp32).spec
-        prep = preparation_cost(crops[: args.crops_per_request], spec, args.seconds)
-        log.info("decoding and preparing a crop: %.2f ms CPU on one thread", prep["cpu_ms_per_crop"])
         arrangements = args.arrangements or [
             Arrangement(w, args.max_batch) for w in (args.service_workers or [None])
         ]
+        prep = {}
+        for image_format in dict.fromkeys(a.image_format for a in arrangements):
+            prep[image_format] = preparation_cost(
+                crops[: args.crops_per_request], spec, args.seconds, image_format
+            )
+            log.info(
+                "decoding and preparing a %s crop: %.2f ms CPU",
+                image_format,
+                prep[image_format]["cpu_ms_per_crop"],
+            )
         load_before = os.getloadavg()[0]
         runs: list[dict[str, Any]] = []
         service_v2 = None
@@ -582,6 +617,7 @@ def main(argv: list[str] | None = None) -> int:
                         "arrangement": arrangement.label,
                         "inference_workers": arrangement.workers,
                         "max_batch": arrangement.max_batch,
+                        "image_format": arrangement.image_format,
                         **run,
                     }
                 )
@@ -596,7 +632,9 @@ def main(argv: list[str] | None = None) -> int:
     best = (best_before + again) / 2
     by_arrangement = arrangement_medians(runs, best)
     service = by_arrangement[0]
-    ceiling = ceiling_ratio(prep["cpu_ms_per_crop"], best, args.threads)
+    for cost in prep.values():
+        cost["ceiling_ratio"] = round(ceiling_ratio(cost["cpu_ms_per_crop"], best, args.threads), 3)
+    ceiling = prep[service["image_format"]]["ceiling_ratio"]
     data = {
         "machine": machine_description(),
         "backbone": args.backbone,
@@ -620,7 +658,7 @@ def main(argv: list[str] | None = None) -> int:
         "service_runs": runs,
         "service_v2": service_v2,
         "preparation": prep,
-        "ceiling_ratio": round(ceiling, 3),
+        "ceiling_ratio": ceiling,
         "inprocess_best": round(best, 2),
         "inprocess_best_before_after": [round(best_before, 2), round(again, 2)],
         "load_average_1min": {

@@ -118,12 +118,28 @@ def crop_key(crop: Crop) -> str:
     return digest.hexdigest()
 
 
-def encode_png_rgba(crop: Crop) -> bytes:
-    """PNG bytes of a crop as RGBA, alpha 255 inside the mask and 0 outside."""
+#: Lossless encodings the client sends crops in, with their MIME types. WebP (the default) is about 4x
+#: faster to encode than PNG at its fastest level, 2x faster for the service to decode and 40 % smaller
+#: (``benchmarks.lsp_speed``'s ceiling rows); PNG is there for services that refuse WebP.
+IMAGE_FORMATS: dict[str, str] = {"webp": "image/webp", "png": "image/png"}
+
+
+def encode_rgba(crop: Crop, image_format: str = "webp") -> bytes:
+    """Lossless bytes of a crop as RGBA, alpha 255 inside the mask and 0 outside.
+
+    ``webp``: lossless at the fastest method; the encoder may change the colour of fully transparent
+    pixels, which the service whitens anyway, so the service prepares the very tensor it prepares from
+    the PNG (tested). ``png``: compression level 1. Raises ``ValueError`` for any other format.
+    """
+    if image_format not in IMAGE_FORMATS:
+        raise ValueError(f"image_format must be one of {', '.join(IMAGE_FORMATS)}, got {image_format!r}")
     image, mask = as_image_and_mask(crop)
-    rgba = np.dstack([image, np.where(mask, 255, 0).astype(np.uint8)])
+    rgba = Image.fromarray(np.dstack([image, np.where(mask, 255, 0).astype(np.uint8)]), "RGBA")
     buf = io.BytesIO()
-    Image.fromarray(rgba, "RGBA").save(buf, format="PNG", compress_level=1)
+    if image_format == "webp":
+        rgba.save(buf, format="WEBP", lossless=True, method=0, quality=0)
+    else:
+        rgba.save(buf, format="PNG", compress_level=1)
     return buf.getvalue()
 
 
@@ -558,7 +574,9 @@ class LSPClient(_CachedPredictor):
         cache_dir: folder of the on-disk cache (``None``: in memory for this object only).
         show_progress: tqdm bar over requests.
         transport: an ``httpx.AsyncBaseTransport`` (tests), else real networking.
-        request_format: ``multipart`` (repeated PNG RGBA ``image`` parts) or ``json`` (base64 PNG RGBA).
+        request_format: ``multipart`` (repeated RGBA ``image`` parts) or ``json`` (base64 RGBA images).
+        image_format: how each crop is encoded, ``webp`` (lossless; the default) or ``png``
+            (``IMAGE_FORMATS``).
     """
 
     def __init__(
@@ -575,9 +593,12 @@ class LSPClient(_CachedPredictor):
         transport: httpx.AsyncBaseTransport | None = None,
         request_format: str = "multipart",
         overload_patience_s: float = 300.0,
+        image_format: str = "webp",
     ) -> None:
         if request_format not in ("multipart", "json"):
             raise ValueError(f"request_format must be multipart or json, got {request_format!r}")
+        if image_format not in IMAGE_FORMATS:
+            raise ValueError(f"image_format must be one of {', '.join(IMAGE_FORMATS)}, got {image_format!r}")
         if batch_size < 1 or max_concurrency < 1 or retries < 0 or overload_patience_s < 0:
             raise ValueError(
                 "batch_size and max_concurrency must be >= 1, retries and overload_patience_s >= 0"
@@ -595,6 +616,7 @@ class LSPClient(_CachedPredictor):
         self.stats = ClientStats(cache_rebuilds=self.cache.rebuilds)
         self._transport = transport
         self.request_format = request_format
+        self.image_format = image_format
         self._model_info: dict[str, Any] | None = None
         self._backoff = tenacity.wait_exponential(multiplier=backoff_s, max=MAX_DELAY_S)
         self._window = _AdaptiveWindow(max_concurrency)
@@ -729,9 +751,14 @@ class LSPClient(_CachedPredictor):
     ) -> tuple[np.ndarray, str]:
         """Dimensions (n, 3) in metres of one request's crops, and the model version that answered."""
         if self.request_format == "json":
-            response = await self._send(client, "POST", "/v1/predict_dims", json=encode_json_instances(crops))
+            body = encode_json_instances(crops, self.image_format)
+            response = await self._send(client, "POST", "/v1/predict_dims", json=body)
         else:
-            files = [("image", (f"{i}.png", encode_png_rgba(c), "image/png")) for i, c in enumerate(crops)]
+            mime = IMAGE_FORMATS[self.image_format]
+            files = [
+                ("image", (f"{i}.{self.image_format}", encode_rgba(c, self.image_format), mime))
+                for i, c in enumerate(crops)
+            ]
             response = await self._send(client, "POST", "/v1/predict_dims", files=files)
         body = _json_body(response, "POST /v1/predict_dims")
         version = (body.get("model") or {}).get("version") if isinstance(body.get("model"), dict) else None
@@ -1199,11 +1226,11 @@ def official_car_heights(dataset: Any, indices: Iterable[int] | None = None) -> 
     return {dataset.records[i].key: dataset.official_heights_table(dataset.records[i]) for i in order}
 
 
-def encode_json_instances(crops: Sequence[Crop]) -> dict[str, Any]:
-    """The JSON form of a request body (``{"instances": [{"image": base64 PNG RGBA, "id"}]}``)."""
+def encode_json_instances(crops: Sequence[Crop], image_format: str = "webp") -> dict[str, Any]:
+    """The JSON form of a request body (``{"instances": [{"image": base64 RGBA image, "id"}]}``)."""
     return {
         "instances": [
-            {"image": base64.b64encode(encode_png_rgba(c)).decode("ascii"), "id": str(i)}
+            {"image": base64.b64encode(encode_rgba(c, image_format)).decode("ascii"), "id": str(i)}
             for i, c in enumerate(crops)
         ]
     }

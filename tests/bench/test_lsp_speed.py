@@ -36,9 +36,10 @@ def test_arrangements_parse_and_name_what_is_wrong() -> None:
 
     from benchmarks.lsp_speed import Arrangement, parse_arrangement
 
-    assert parse_arrangement("2:1") == Arrangement(2, 1)
+    assert parse_arrangement("2:1") == Arrangement(2, 1, "webp")
     assert parse_arrangement("default:2") == Arrangement(None, 2)
-    for bad in ("2", "two:1", "2:0", "0:2", "2:1.5"):
+    assert parse_arrangement("2:1:png") == Arrangement(2, 1, "png")
+    for bad in ("2", "two:1", "2:0", "0:2", "2:1.5", "2:1:gif", "2:1:png:x"):
         with pytest.raises(argparse.ArgumentTypeError, match=repr(bad)):
             parse_arrangement(bad)
 
@@ -55,7 +56,8 @@ def test_medians_per_arrangement_keep_the_first_seen_order() -> None:
     from benchmarks.lsp_speed import arrangement_medians
 
     def run(label: str, rate: float) -> dict[str, object]:
-        return {"arrangement": label, "inference_workers": 1, "max_batch": 2, "requests": 10, "failures": 0,
+        return {"arrangement": label, "inference_workers": 1, "max_batch": 2, "image_format": "webp",
+                "requests": 10, "failures": 0,
                 "crops_per_s": rate, "p50_ms": 1.0, "p99_ms": 2.0, "mean_batch": 2.0,
                 "server_cpu_ms_per_crop": 30.0, "elapsed_s": 20.0}  # fmt: skip
 

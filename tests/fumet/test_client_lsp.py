@@ -37,6 +37,7 @@ from fumet.lsp_client import (
     V2Client,
     collect_car_heights,
     crop_key,
+    encode_rgba,
     frame_car_crops,
     make_predictor,
 )
@@ -135,16 +136,38 @@ def test_batches_then_cache_hits(service: tuple[LiveServer, FaultInjector], tmp_
     assert again.stats.cache_hits == 10 and again.stats.predict_requests == 0
 
 
+@pytest.mark.parametrize("image_format", ["webp", "png"])
 @pytest.mark.parametrize("request_format", ["multipart", "json"])
 def test_service_and_local_model_agree(
-    service: tuple[LiveServer, FaultInjector], onnx_model: Path, request_format: str
+    service: tuple[LiveServer, FaultInjector], onnx_model: Path, request_format: str, image_format: str
 ) -> None:
     live, _ = service
     items = crops(3, seed=5)
     local = LocalLSP(onnx_model)
-    remote = LSPClient(live.url, request_format=request_format)
+    remote = LSPClient(live.url, request_format=request_format, image_format=image_format)
     assert remote.model_version == local.model_version
     np.testing.assert_allclose(remote.predict(items), local.predict(items), rtol=1e-4, atol=1e-4)
+
+
+def test_webp_and_png_crops_prepare_to_the_same_tensor() -> None:
+    """Lossless WebP (the client's default) may recolour fully transparent pixels; the service whitens
+    them, so it prepares exactly the tensor it prepares from the PNG."""
+    from lsp.preprocess import CropSpec
+    from service.decoding import DecodeLimits, RawItem, prepare_items
+
+    items = crops(4, seed=8)
+    limits, spec = DecodeLimits(max_pixels=1 << 24, max_request_pixels=1 << 26), CropSpec(input_size=48)
+    prepared = {
+        fmt: prepare_items(
+            [RawItem(encode_rgba(c, fmt), None, str(i)) for i, c in enumerate(items)], spec, limits
+        )
+        for fmt in ("webp", "png")
+    }
+    np.testing.assert_array_equal(prepared["webp"], prepared["png"])
+    with pytest.raises(ValueError, match="image_format must be one of webp, png, got 'gif'"):
+        encode_rgba(items[0], "gif")
+    with pytest.raises(ValueError, match="image_format must be one of webp, png, got 'jpeg'"):
+        LSPClient("http://127.0.0.1:9", image_format="jpeg")
 
 
 @pytest.mark.parametrize("status", [503, 429])  # 429: this client had too many requests in flight
