@@ -49,9 +49,10 @@ from lsp.runtime import INPUT_NAME
 log = logging.getLogger("lsp.quantize")
 
 #: The service's default batch (``service.settings.Settings.max_batch``; a test keeps them equal).
-# The service default max_batch: on 2 cores ONNX Runtime is no faster at 8 or 32 than at 2, and a small
-# batch keeps a client's wait behind others' crops short (README, "Serving").
-SERVICE_MAX_BATCH = 2
+# On CPU cores ConvNeXt runs fastest one crop at a time, one worker per core (2 cores: 1.2-1.3x the
+# images/s of batches of 2, ``reports/lsp_speed.md``), and a small batch keeps a client's wait behind
+# others' crops short (README, "Serving").
+SERVICE_MAX_BATCH = 1
 #: The int8 gate: largest height change against fp32 accepted, metres.
 DEFAULT_INT8_TOLERANCE_M = 0.005
 DEFAULT_CALIBRATION_SYNTHETIC = 32

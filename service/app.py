@@ -55,13 +55,27 @@ def load_predictor(settings: Settings) -> SizePrior:
     )
 
 
+def available_cores() -> int:
+    """Cores this process may run on (its affinity mask where the OS has one)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def inference_workers(settings: Settings) -> int:
+    """Batches run at once: ``settings.inference_workers``, else one per core on ONNX Runtime (each on one
+    thread: on 2 cores 1.3x the images/s of one two-thread worker, ``reports/lsp_speed.md``) and one on
+    OpenVINO (its CPU plugin spreads a batch over the cores itself)."""
+    if settings.inference_workers is not None:
+        return settings.inference_workers
+    return 1 if settings.engine == "openvino" else available_cores()
+
+
 def intra_op_threads(settings: Settings) -> int | None:
-    """ONNX Runtime threads of each inference worker: ``settings.threads``, else the cores shared out
-    among the workers (None with one worker: ONNX Runtime's own default, one per core)."""
-    if settings.threads is not None or settings.inference_workers == 1:
+    """Threads of each inference worker: ``settings.threads``, else the cores shared out among the
+    workers (None with one worker: the engine's own default, one per core)."""
+    workers = inference_workers(settings)
+    if settings.threads is not None or workers == 1:
         return settings.threads
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-    return max(1, cores // settings.inference_workers)
+    return max(1, available_cores() // workers)
 
 
 def decode_limits(settings: Settings, predictor: Predictor) -> DecodeLimits:
@@ -136,7 +150,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
         max_queue_delay_s=settings.max_queue_delay_s,
         metrics=m,
         client_load=app.state.client_limiter.in_flight,  # a flood's many requests in flight go last
-        workers=settings.inference_workers,
+        workers=inference_workers(settings),
         light_turns=settings.light_turns,
     )
     batcher.start()

@@ -44,10 +44,12 @@ class Settings(BaseModel):
     threads: int | None = Field(
         None, ge=1, description="ONNX Runtime threads of each inference worker (None: cores / workers)"
     )
-    inference_workers: int = Field(
-        1,
+    inference_workers: int | None = Field(
+        None,
         ge=1,
-        description="batches the network runs at once, each in its own thread, on one ONNX Runtime session",
+        description="batches the network runs at once, each in its own thread, on one session (None: "
+        "one per core with onnxruntime, each on one thread, the fastest split measured on 2 cores; 1 "
+        "with openvino, which spreads one batch over the cores itself)",
     )
     decode_threads: int = Field(2, ge=1, description="threads decoding and preparing crops")
     decode_nice: int = Field(
@@ -70,7 +72,9 @@ class Settings(BaseModel):
         description="OpenVINO's precision for the float ops (an int8 file's quantised ops run in int8 "
         "either way): f32 or bf16 (openvino engine only)",
     )
-    max_batch: int = Field(2, ge=1, description="most crops in one ONNX Runtime run")
+    max_batch: int = Field(
+        1, ge=1, description="most crops in one network run (1: fastest on CPU cores; raise it on a GPU)"
+    )
     max_wait_ms: float = Field(5.0, ge=0, description="longest a crop waits for others to fill a batch")
     queue_size: int = Field(512, ge=1, description="most crops waiting for the network; beyond: 503")
     max_queue_delay_s: float = Field(

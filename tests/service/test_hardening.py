@@ -84,6 +84,8 @@ def metric(text: str, name: str, **labels: str) -> float:
 
 
 def settings(exported: dict, **kw: object) -> Settings:
+    # One inference worker: these tests reason about one batch on the network while others queue.
+    kw.setdefault("inference_workers", 1)
     return Settings(model_path=exported["onnx"], threads=1, max_wait_ms=0, **kw)
 
 

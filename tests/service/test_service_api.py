@@ -399,6 +399,15 @@ def test_two_inference_workers_answer_each_request_its_own_rows(serve, exported,
     assert intra_op_threads(settings) == max(1, len(os.sched_getaffinity(0)) // 2)
     assert intra_op_threads(settings.model_copy(update={"threads": 3})) == 3
     assert intra_op_threads(settings.model_copy(update={"inference_workers": 1})) is None
+    # The default: one worker per core on ONNX Runtime, each on one thread; one on OpenVINO.
+    from service.app import inference_workers
+
+    default = Settings(model_path=exported["onnx"])
+    cores = len(os.sched_getaffinity(0))
+    assert inference_workers(default) == cores and default.max_batch == 1
+    assert intra_op_threads(default) == (None if cores == 1 else 1)
+    openvino = default.model_copy(update={"engine": "openvino"})
+    assert inference_workers(openvino) == 1 and intra_op_threads(openvino) is None
     live = serve(settings)
     crops = [good_item(s) for s in range(10)]
     np.testing.assert_allclose(ask_concurrently(live.url, crops, 6), prior.predict(crops), atol=1e-5, rtol=0)
