@@ -510,7 +510,7 @@ def render(data: dict[str, Any]) -> str:
                 ["path", "images/s", "p50 ms", "p99 ms", "mean batch"],
                 [
                     [
-                        "/predict_dims (server decodes PNG)",
+                        "/predict_dims (server decodes the crops)",
                         svc["crops_per_s"],
                         svc["p50_ms"],
                         svc["p99_ms"],
