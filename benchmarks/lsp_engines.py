@@ -37,7 +37,7 @@ from benchmarks.lsp_int8 import DEFAULT_KITTI, cpu_description
 from lsp.cli import HelpFormatter, configure_logging
 from lsp.export import DEFAULT_INT8_TOLERANCE_M, export_onnx, parity_crops
 from lsp.preprocess import prepare_batch
-from lsp.quantize import DEFAULT_VARIANTS
+from lsp.quantize import DEFAULT_VARIANTS, SERVICE_MAX_BATCH
 from lsp.runtime import OpenVinoNetwork, spec_from_metadata
 
 log = logging.getLogger("benchmarks.lsp_engines")
@@ -215,7 +215,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--backbone", default="convnextv2_atto", help="model of the default export")
     ap.add_argument("--input-size", type=int, default=300, help="input side of the default export (px)")
-    ap.add_argument("--batches", type=int, nargs="+", default=[2, 8], help="batch sizes to time")
+    ap.add_argument(
+        "--batches",
+        type=int,
+        nargs="+",
+        default=sorted({SERVICE_MAX_BATCH, 2, 8}),
+        help="batch sizes to time (default: the service's, 2 and 8)",
+    )
     ap.add_argument("--threads", type=int, default=min(2, os.cpu_count() or 1), help="threads per engine")
     ap.add_argument("--seconds", type=float, default=2.0, help="seconds per engine per round")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds")
