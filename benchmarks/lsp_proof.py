@@ -25,7 +25,9 @@ in ``DIR`` (an interrupted proof continues; delete a stage's folder to redo it):
    ``--parity-kitti``, so no real evaluation frame touches the model).
 4. ``fumet-synth --kitti-object N --catalogue-part test`` renders the held-out synthetic
    KITTI-format evaluation set: street scenes whose cars are the catalogue's test models, which
-   the training set never shows (unseen models), with exact labels and instance masks.
+   the training set never shows (unseen models), with exact labels and instance masks. Both sets
+   come from the same catalogue edition (``--catalogue-edition``, default the latest: 339 train and
+   123 test models; 1 replays the proofs made on the first 154).
 5. The LSP table (``lsp.bench_table``'s functions) on that set and on the 30 real KITTI frames of
    ``tests/data/kitti_object_dev`` and ``tests/data/kitti_object`` (58 + 6 cars, 2D box masks),
    each with the fixed prior and the best-constant oracle rows beside the LSP (fp32 and int8).
@@ -88,6 +90,7 @@ from lsp.cli import HelpFormatter, configure_logging
 from lsp.data import kitti_object
 from lsp.data.kitti_object import CarSample
 from lsp.utils.state import RUN_MARKERS
+from synth.catalogue import EDITIONS, LATEST_EDITION
 
 log = logging.getLogger("benchmarks.lsp_proof")
 
@@ -139,6 +142,9 @@ class ProofSpec:
     """One proof configuration."""
 
     lsp: LspTrainSpec = field(default_factory=LspTrainSpec)
+    # synth.catalogue edition of the training photos and of the held-out evaluation cars (1: the 154
+    # models of the proofs before 2026-12-25; 2: 462, three times the models per body type)
+    catalogue_edition: int = LATEST_EDITION
     eval_frames: int = 120
     eval_width: int = 1242
     eval_height: int = 375
@@ -215,17 +221,26 @@ def _areas_text(lsp: dict[str, Any]) -> str:
     return f" ({', '.join(parts)})" if parts else ""
 
 
+def _edition(spec: dict[str, Any]) -> int:
+    """The catalogue edition of a report's spec (reports written before editions existed used 1)."""
+    return int(spec.get("catalogue_edition", 1))
+
+
 def _road_views_text(share: float) -> str:
     return f" --road-views {share:g}" if share else ""
 
 
-def render_training_set(out: Path, spec: LspTrainSpec, workers: int, logs: Path) -> Path:
-    """``lsp-synth`` on the catalogue's train part unless ``out`` already holds a finished set."""
+def render_training_set(
+    out: Path, spec: LspTrainSpec, workers: int, logs: Path, edition: int = LATEST_EDITION
+) -> Path:
+    """``lsp-synth`` on the train part of catalogue ``edition`` unless ``out`` already holds a finished
+    set."""
     if (out / "lsp_synth_config.json").is_file():
         log.info("reusing training set %s", out)
         return out
     argv = ["lsp-synth", "--out", str(out), "--images", str(spec.images), "--seed", str(spec.seed)]
-    argv += ["--catalogue-part", "train", "--road-views", str(spec.road_views), "--workers", str(workers)]
+    argv += ["--catalogue-part", "train", "--catalogue-edition", str(edition)]
+    argv += ["--road-views", str(spec.road_views), "--workers", str(workers)]
     run_cli(argv, logs / "lsp-synth.log")
     return out
 
@@ -332,6 +347,7 @@ def render_eval_set(out: Path, spec: ProofSpec, workers: int, logs: Path, part: 
     if not (out / "fumet_synth_config.json").is_file():
         argv = ["fumet-synth", "--out", str(out), "--sequences", "0", "--frames", "1"]
         argv += ["--kitti-object", str(spec.eval_frames), "--catalogue-part", part]
+        argv += ["--catalogue-edition", str(spec.catalogue_edition)]
         argv += ["--kitti-width", str(spec.eval_width), "--kitti-height", str(spec.eval_height)]
         argv += ["--seed", str(spec.eval_seed), "--workers", str(workers)]
         run_cli(argv, logs / f"fumet-synth-eval-{part}.log")
@@ -393,16 +409,21 @@ def body_types(eval_root: Path, samples: list[CarSample]) -> list[str] | None:
 
 
 def body_type_table(
-    samples: list[CarSample], pred: np.ndarray, dims: list[str], groups: list[str]
+    samples: list[CarSample],
+    pred: np.ndarray,
+    dims: list[str],
+    groups: list[str],
+    edition: int = LATEST_EDITION,
 ) -> list[dict[str, Any]]:
     """Per body type (every car of the set, All): cars, the LSP's AbsRel of each of its dims and its
     median signed height and length errors, beside a body-type oracle that knows each car's true body
-    type and predicts the mean size of the train part's models of that type (what a perfect body-type
-    classifier with no other cue would reach; it needs the ground truth, so no predictor can use it)."""
+    type and predicts the mean size of the train part's models of that type in catalogue ``edition``
+    (what a perfect body-type classifier with no other cue would reach; it needs the ground truth, so
+    no predictor can use it)."""
     from synth.catalogue import catalogue_part
 
     gt = np.array([s.dims_hwl_m for s in samples], dtype=np.float64)
-    train = catalogue_part("train")
+    train = catalogue_part("train", edition)
     type_mean = {b: np.mean([m.dims_m for m in train if m.body_type == b], axis=0) for b in set(groups)}
     oracle = np.array([type_mean[b] for b in groups])
     kinds = np.array(groups)
@@ -592,6 +613,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             spec = replace(spec, budget_min=None)
     if args.budget_min is not None:
         spec = replace(spec, budget_min=args.budget_min)
+    if args.catalogue_edition is not None:
+        spec = replace(spec, catalogue_edition=args.catalogue_edition)
     out: Path = args.out.resolve()
     logs = out / "logs"
     out.mkdir(parents=True, exist_ok=True)
@@ -604,7 +627,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     check_same_spec(out, spec)
     real_root, real = real_samples(REPO)  # fail early, before any rendering, when the frames are missing
     t0 = time.perf_counter()
-    dvm = render_training_set(out / "dvm", spec.lsp, args.workers, logs)
+    dvm = render_training_set(out / "dvm", spec.lsp, args.workers, logs, spec.catalogue_edition)
     stage("lsp_synth", t0)
     t0 = time.perf_counter()
     train_budget = None
@@ -642,7 +665,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         e = signed_height_errors(samples, pred, dims)
         signed[name] = {"median": float(np.median(e)), "mean": float(np.mean(e)), "n": len(e)}
     groups = body_types(eval_root, synth)
-    by_body = body_type_table(synth, synth_pred["LSP"], dims, groups) if groups else None
+    by_body = None
+    if groups:
+        by_body = body_type_table(synth, synth_pred["LSP"], dims, groups, spec.catalogue_edition)
     png = plot_heights(
         (synth, synth_pred["LSP"][:, dims.index("height")], groups),
         (real, real_pred["LSP"][:, dims.index("height")]),
@@ -740,7 +765,8 @@ def render_markdown(r: dict[str, Any]) -> str:
         f"{r['load_average_before'][0]:.2f} before, {r['load_average_after'][0]:.2f} after. "
         f"Wall time {r['wall_s'] / 60:.1f} min (stages reused from an earlier run count 0).",
         "",
-        f"Training: `lsp-synth --catalogue-part train --images {lsp['images']}"
+        f"Training: `lsp-synth --catalogue-part train --catalogue-edition {_edition(s)} "
+        f"--images {lsp['images']}"
         f"{_road_views_text(lsp.get('road_views', 0.0))}`, `lsp-train` "
         f"{lsp['backbone']} at {lsp['image_size']} px, {_epochs_text(r)}, batch {lsp['batch_size']}, "
         f"lr {lsp['lr']:g} -> {lsp['lr_end']:g} after {lsp['warmup_epochs']:g} warm-up epochs, "
@@ -754,7 +780,8 @@ def render_markdown(r: dict[str, Any]) -> str:
             if not int8 and r["export"].get("int8_variants")
             else []
         ),
-        f"Evaluation: `fumet-synth --kitti-object {s['eval_frames']} --catalogue-part test` at "
+        f"Evaluation: `fumet-synth --kitti-object {s['eval_frames']} --catalogue-part test "
+        f"--catalogue-edition {_edition(s)}` at "
         f"{s['eval_width']} x {s['eval_height']} (car models the training set never shows), and the real "
         "KITTI frames of the repository.",
         "",
@@ -854,6 +881,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="minutes the whole proof may take (cpu preset: 60); lsp-train gets what is left after "
         f"rendering, less {RESERVE_AFTER_TRAINING_MIN:g} min for the later stages",
+    )
+    ap.add_argument(
+        "--catalogue-edition",
+        type=int,
+        choices=EDITIONS,
+        default=None,
+        help=f"catalogue edition of the training and evaluation cars (default {LATEST_EDITION}; 1 replays "
+        "the proofs made before the catalogue grew)",
     )
     return ap
 

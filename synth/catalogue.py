@@ -15,6 +15,14 @@ test), so that an LSP trained on the train part can be evaluated on car models i
 rule depends on the model's name only: adding models never moves an existing one between parts.
 Every body type has models in both parts.
 
+Editions: edition 1 is the 154 hand-named models of the first release; edition 2 (the default,
+``LATEST_EDITION``) adds two later generations of each (``"<model> II"``, ``"<model> III"``: the same
+body type, dimensions and shape drawn afresh from that body type's ranges, as successive generations
+of a real model differ), 462 models. Nine to fifteen models per body type let a network remember each
+one; three times as many make it read size from the shape. Every edition is a prefix of the next
+(ids, dimensions and parts of earlier models never change), so ``catalogue(1)`` replays what earlier
+versions rendered; the FUMET driving sequences keep drawing their traffic from edition 1.
+
 Ids: ``model_id`` is a stable integer (1..N, catalogue order); ``maker_id`` is the maker's stable
 integer; ``genmodel_id`` is the DVM-CAR style string ``"<maker_id>_<k>"`` (k-th model of that
 maker), which is what ``Genmodel_ID`` looks like in the real release.
@@ -407,13 +415,37 @@ def _build_model(model_id: int, maker: str, maker_id: int, k: int, name: str, bo
     )
 
 
-@lru_cache(maxsize=1)
-def catalogue() -> tuple[CarModel, ...]:
-    """All models, in ``model_id`` order (ids 1..N). Same on every call and machine."""
+#: The catalogue's editions (module docstring); each is a prefix of the next.
+EDITIONS: tuple[int, ...] = (1, 2)
+LATEST_EDITION = EDITIONS[-1]
+#: Edition 2's later generations of every first-edition model, in this order.
+_GENERATIONS: tuple[str, ...] = ("II", "III")
+
+
+def check_edition(edition: int) -> int:
+    """``edition`` if it is one of ``EDITIONS``; raises ValueError naming the valid ones otherwise."""
+    if edition not in EDITIONS:
+        raise ValueError(f"catalogue edition must be one of {', '.join(map(str, EDITIONS))}, got {edition!r}")
+    return edition
+
+
+@lru_cache(maxsize=len(EDITIONS))
+def catalogue(edition: int = LATEST_EDITION) -> tuple[CarModel, ...]:
+    """All models of ``edition``, in ``model_id`` order (ids 1..N). Same on every call and machine."""
+    check_edition(edition)
     models: list[CarModel] = []
     for maker_id, (maker, entries) in enumerate(_MAKERS, start=1):
         for k, (name, body) in enumerate(entries, start=1):
             models.append(_build_model(len(models) + 1, maker, maker_id, k, name, body))
+    if edition >= 2:
+        # Appended after every first-edition model, so that no earlier id moves.
+        for maker_id, (maker, entries) in enumerate(_MAKERS, start=1):
+            k = len(entries)
+            for generation in _GENERATIONS:
+                for name, body in entries:
+                    k += 1
+                    name_k = f"{name} {generation}"
+                    models.append(_build_model(len(models) + 1, maker, maker_id, k, name_k, body))
     return tuple(models)
 
 
@@ -428,22 +460,23 @@ def model_part(maker: str, model: str) -> str:
     return "test" if _unit(f"heldout/{maker}/{model}") < TEST_FRACTION else "train"
 
 
-@lru_cache(maxsize=len(PARTS))
-def catalogue_part(part: str) -> tuple[CarModel, ...]:
-    """The models of one part (``train``, ``test`` or ``all``), in ``model_id`` order.
+@lru_cache(maxsize=len(PARTS) * len(EDITIONS))
+def catalogue_part(part: str, edition: int = LATEST_EDITION) -> tuple[CarModel, ...]:
+    """The models of one part (``train``, ``test`` or ``all``) of ``edition``, in ``model_id`` order.
 
-    Raises ValueError naming the valid parts for any other value.
+    Raises ValueError naming the valid parts (or editions) for any other value.
     """
     if part not in PARTS:
         raise ValueError(f"catalogue part must be one of {', '.join(PARTS)}, got {part!r}")
-    models = catalogue()
+    models = catalogue(edition)
     if part == "all":
         return models
     return tuple(m for m in models if model_part(m.maker, m.model) == part)
 
 
 def get_model(model_id: int) -> CarModel:
-    """The model with this ``model_id``; raises KeyError naming the valid range."""
+    """The model with this ``model_id`` (the same in every edition that holds it); raises KeyError
+    naming the valid range."""
     models = catalogue()
     if not 1 <= model_id <= len(models):
         raise KeyError(f"model_id {model_id} not in the catalogue (1..{len(models)})")

@@ -40,8 +40,10 @@ them (``synth.scene.render_scene``); depth and masks are exact at the pixel cent
 
 ``--kitti-object N`` also writes N frames of a KITTI-object-format evaluation set (see
 ``synth.kitti_object_synth``) whose cars come from ``--catalogue-part`` (default ``test``: the car
-models ``lsp-synth`` holds out of its default training set). The driving sequences always use every
-catalogue model (``all``); the config JSON records both parts. Same arguments and seed give
+models ``lsp-synth`` holds out of its default training set) of ``--catalogue-edition`` (default the
+latest). The driving sequences always draw from every model of edition 1 (``SEQUENCE_EDITION``: the
+worlds of every FUMET report stay as they were when the catalogue grew); the config JSON records
+parts and editions. Same arguments and seed give
 byte-identical files.
 """
 
@@ -62,7 +64,7 @@ from tqdm import tqdm
 
 from lsp.cli import HelpFormatter, configure_logging
 from synth.camera import Camera, kitti_intrinsics
-from synth.catalogue import PARTS, catalogue, get_model
+from synth.catalogue import EDITIONS, LATEST_EDITION, PARTS, catalogue, check_edition, get_model
 from synth.io import rounded, save_jpeg, save_json, save_npz
 from synth.scene import (
     LANE_HALF_M,
@@ -128,6 +130,11 @@ def _rig_dates(heights: Sequence[float]) -> dict[float, str]:
     return {h: f"2030_01_{i + 1:02d}" for i, h in enumerate(distinct)}
 
 
+#: The catalogue edition the driving sequences' traffic comes from. Pinned to the first: a grown
+#: catalogue would redraw every world, and with it every FUMET figure measured on them.
+SEQUENCE_EDITION = 1
+
+
 def _add_track(
     tracks: list[CarTrack],
     rng: np.random.Generator,
@@ -138,7 +145,7 @@ def _add_track(
     jitter_rad: float,
 ) -> None:
     """Append a track of a random catalogue model in a random colour of its palette."""
-    models = catalogue()
+    models = catalogue(SEQUENCE_EDITION)
     m = models[int(rng.integers(len(models)))]
     colour = m.palette[int(rng.integers(len(m.palette)))]
     tracks.append(CarTrack(m.model_id, colour, z0_m, speed, lateral_m, flipped, jitter_rad, len(tracks) + 1))
@@ -445,7 +452,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--catalogue-part",
         choices=PARTS,
         default="test",
-        help="car models of the KITTI-object set (the driving sequences use all models)",
+        help="car models of the KITTI-object set (the driving sequences use all models of edition 1)",
+    )
+    ap.add_argument(
+        "--catalogue-edition",
+        type=int,
+        choices=EDITIONS,
+        default=LATEST_EDITION,
+        help="catalogue edition of the KITTI-object set's cars (1: the 154 models of the first release)",
     )
     ap.add_argument("--kitti-width", type=int, default=1242, help="KITTI-object image width")
     ap.add_argument("--kitti-height", type=int, default=375, help="KITTI-object image height")
@@ -504,6 +518,7 @@ def main(argv: list[str] | None = None) -> int:
         if k not in ("out", "workers")
     }
     config["sequences_catalogue_part"] = "all"
+    config["sequences_catalogue_edition"] = SEQUENCE_EDITION
     config["rigs"] = [{"date": p.date, "drive": p.drive, "camera_height_m": p.camera_height_m} for p in plans]
     if args.kitti_object > 0:
         from synth.kitti_object_synth import write_kitti_object
@@ -516,6 +531,7 @@ def main(argv: list[str] | None = None) -> int:
             args.kitti_height,
             args.workers,
             args.catalogue_part,
+            check_edition(args.catalogue_edition),
         )
         config["kitti_object_cars_by_level"] = counts
         LOG.info("kitti-object cars per level: %s", counts)

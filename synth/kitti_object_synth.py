@@ -21,8 +21,9 @@ Label fields (see ``lsp.data.kitti_object``), computed from the render:
   rotation_y and alpha as KITTI defines them. The camera has no pitch or roll here, so the box is
   exactly a KITTI box (a rotation about the camera y axis).
 
-Cars come from one part of the catalogue (``synth.catalogue.catalogue_part``; ``fumet-synth``
-defaults to ``test``, the models held out of ``lsp-synth``'s default training set).
+Cars come from one part of one edition of the catalogue (``synth.catalogue.catalogue_part``;
+``fumet-synth`` defaults to ``test`` of the latest edition, the models held out of ``lsp-synth``'s
+default training set).
 
 Difficulty is KITTI's rule (``lsp.data.kitti_object.difficulty_levels``, the same function the LSP
 table uses), applied to these labels: Easy needs a box of at least 40 px, occlusion level 0 and
@@ -55,7 +56,7 @@ from lsp.data.kitti_object import (
 )
 from synth.camera import Camera, kitti_intrinsics
 from synth.carshape import box_corners
-from synth.catalogue import catalogue_part
+from synth.catalogue import LATEST_EDITION, catalogue_part
 from synth.io import save_json
 from synth.scene import LANE_HALF_M, ROAD_HALF_M, PlacedCar, SceneRender, make_world, render_scene
 
@@ -125,14 +126,16 @@ def label_render(render: SceneRender, cam: Camera) -> list[LabelledCar]:
     return out
 
 
-def plan_frame(index: int, seed: int, part: str = "test") -> tuple[Any, list[PlacedCar], float, float, float]:
+def plan_frame(
+    index: int, seed: int, part: str = "test", edition: int = LATEST_EDITION
+) -> tuple[Any, list[PlacedCar], float, float, float]:
     """(world, cars, camera height m, camera lateral offset m, camera z m) of evaluation frame ``index``.
 
-    Cars are models of the catalogue part ``part`` (``train``, ``test`` or ``all``).
+    Cars are models of the catalogue part ``part`` (``train``, ``test`` or ``all``) of ``edition``.
     """
     rng = np.random.default_rng([seed, 1_000_003, index])
     world = make_world(rng, -30.0, 120.0, seed=int(rng.integers(1 << 30)))
-    models = catalogue_part(part)
+    models = catalogue_part(part, edition)
     cam_h = float(rng.uniform(1.50, 1.85))
     cam_d = LANE_HALF_M + float(rng.normal(0, 0.15))
     cars: list[PlacedCar] = []
@@ -164,8 +167,8 @@ def plan_frame(index: int, seed: int, part: str = "test") -> tuple[Any, list[Pla
 
 
 def _render_one(job: tuple[int, int, str, int, int, str]) -> dict[str, Any]:
-    index, seed, out_dir, width, height, part = job
-    world, cars, cam_h, cam_d, cam_z = plan_frame(index, seed, part)
+    index, seed, out_dir, width, height, part, edition = job
+    world, cars, cam_h, cam_d, cam_z = plan_frame(index, seed, part, edition)
     K = kitti_intrinsics(width, height)
     x, z = world.road.point(cam_z, cam_d)
     cam = Camera.on_road(K, width, height, x, z, cam_h, float(world.road.heading(cam_z)), 0.0)
@@ -210,13 +213,14 @@ def write_kitti_object(
     height: int = 375,
     workers: int = 1,
     part: str = "test",
+    edition: int = LATEST_EDITION,
 ) -> dict[str, int]:
     """Render ``n_frames`` evaluation frames of catalogue part ``part`` into ``out`` (layout in the
     module docstring); returns the cars per difficulty column (``level_counts``)."""
-    catalogue_part(part)  # a bad part fails here, before any rendering
+    catalogue_part(part, edition)  # a bad part or edition fails here, before any rendering
     for sub in ("image_2", "label_2", "calib", "instance_2"):
         (out / "training" / sub).mkdir(parents=True, exist_ok=True)
-    jobs = [(i, seed, str(out), width, height, part) for i in range(n_frames)]
+    jobs = [(i, seed, str(out), width, height, part, edition) for i in range(n_frames)]
     if workers > 1:
         with get_context("spawn").Pool(workers) as pool:
             meta = list(
@@ -227,6 +231,12 @@ def write_kitti_object(
     counts = level_counts(meta)
     save_json(
         out / "meta.json",
-        {"image_size_wh": [width, height], "catalogue_part": part, "cars_by_level": counts, "frames": meta},
+        {
+            "image_size_wh": [width, height],
+            "catalogue_part": part,
+            "catalogue_edition": edition,
+            "cars_by_level": counts,
+            "frames": meta,
+        },
     )
     return counts

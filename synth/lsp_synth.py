@@ -54,7 +54,16 @@ from tqdm import tqdm
 
 from lsp.cli import HelpFormatter, configure_logging
 from lsp.preprocess import whiten_and_letterbox
-from synth.catalogue import DVM_BODYTYPE, PARTS, CarModel, catalogue, catalogue_part, get_model
+from synth.catalogue import (
+    DVM_BODYTYPE,
+    EDITIONS,
+    LATEST_EDITION,
+    PARTS,
+    CarModel,
+    catalogue,
+    catalogue_part,
+    get_model,
+)
 from synth.io import save_jpeg
 from synth.render import FIXED_LIGHTING, CarView, Lighting, random_lighting, render_car_crop
 
@@ -148,10 +157,12 @@ def plan_adverts(
     part: str = "train",
     lighting: str = "varied",
     road_views: float = 0.0,
+    edition: int = LATEST_EDITION,
 ) -> list[Advert]:
     """Plan adverts until ``n_images`` photos (models in shuffled rounds, so all appear evenly).
 
-    Only models of the catalogue part ``part`` (``train``, ``test`` or ``all``) are advertised.
+    Only models of the catalogue part ``part`` (``train``, ``test`` or ``all``) of ``edition`` are
+    advertised.
     ``lighting``: ``varied`` draws each photo's sun, sky and exposure (``synth.render.random_lighting``)
     from a stream of its own, so the adverts and views are the same as with ``fixed`` (one sun).
     ``road_views``: the share of photos after each advert's first that ``road_view`` replaces (its
@@ -166,7 +177,7 @@ def plan_adverts(
     rng = np.random.default_rng([seed, 7])
     light_rng = np.random.default_rng([seed, 11])
     road_rng = np.random.default_rng([seed, 13])
-    models = catalogue_part(part)
+    models = catalogue_part(part, edition)
     adverts: list[Advert] = []
     counters: dict[int, int] = {}
     total = 0
@@ -231,9 +242,10 @@ def _write_csv(path: Path, header: list[str], rows: list[list[object]]) -> None:
         w.writerows(rows)
 
 
-def write_tables(out: Path, adverts: list[Advert]) -> None:
-    """The four DVM-CAR tables plus ``synth_views.csv``."""
-    models = catalogue()
+def write_tables(out: Path, adverts: list[Advert], edition: int = LATEST_EDITION) -> None:
+    """The four DVM-CAR tables plus ``synth_views.csv``; ``Basic_table.csv`` lists every model of
+    ``edition``."""
+    models = catalogue(edition)
     _write_csv(
         out / "Basic_table.csv", BASIC_HEADER, [[m.maker, m.maker_id, m.model, m.genmodel_id] for m in models]
     )
@@ -308,6 +320,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="car models the adverts show (test is held out for evaluation on unseen models)",
     )
     ap.add_argument(
+        "--catalogue-edition",
+        type=int,
+        choices=EDITIONS,
+        default=LATEST_EDITION,
+        help="catalogue edition (1: the 154 models of the first release; 2: with two later generations "
+        "of each, 462)",
+    )
+    ap.add_argument(
         "--lighting",
         choices=LIGHTING_MODES,
         default="varied",
@@ -343,10 +363,11 @@ def main(argv: list[str] | None = None) -> int:
         args.catalogue_part,
         args.lighting,
         args.road_views,
+        args.catalogue_edition,
     )
     specs = [s for a in adverts for s in a.images]
     LOG.info("rendering %d photos of %d adverts into %s", len(specs), len(adverts), out)
-    write_tables(out, adverts)
+    write_tables(out, adverts, args.catalogue_edition)
     jobs = [(s, str(out), args.size) for s in specs]
     if args.workers > 1:
         with get_context("spawn").Pool(args.workers) as pool:

@@ -43,7 +43,7 @@ AMBIENT = 0.38
 RUGGED_BODIES = frozenset({"SUV", "van", "pickup"})
 
 
-@lru_cache(maxsize=256)
+@lru_cache(maxsize=1024)
 def solids_for(model: CarModel) -> CarSolids:
     """Cached ``build_solids`` (models are frozen dataclasses, hence hashable)."""
     return build_solids(model)

@@ -92,6 +92,17 @@ def test_lsp_synth_shows_only_its_catalogue_part(lsp_dir: Path) -> None:
     adverts = lsp_synth.plan_adverts(60, seed=1, part="test")
     assert {a.model_id for a in adverts} <= test_ids and len({a.model_id for a in adverts}) > 5
     assert {a.model_id for a in lsp_synth.plan_adverts(600, seed=1, part="all")} - test_ids
+    first = {m.model_id for m in catalogue_part("train", 1)}
+    assert {a.model_id for a in lsp_synth.plan_adverts(1000, seed=1, edition=1)} == first
+
+
+def test_lsp_synth_edition_1_replays_the_first_catalogue(tmp_path: Path) -> None:
+    args = ["--out", str(tmp_path), "--images", "3", "--size", "32", "--catalogue-edition", "1"]
+    assert lsp_synth.main(args) == 0
+    assert len(_rows(tmp_path / "Basic_table.csv")) == len(catalogue(1)) == 154
+    assert json.loads((tmp_path / "lsp_synth_config.json").read_text())["catalogue_edition"] == 1
+    with pytest.raises(SystemExit):
+        lsp_synth.main(["--out", str(tmp_path / "x"), "--catalogue-edition", "9"])
 
 
 def test_lsp_synth_is_byte_reproducible(lsp_dir: Path, tmp_path: Path) -> None:
@@ -176,6 +187,8 @@ def test_kitti_object_set_uses_test_models_and_counts_levels(fumet_dir: Path) ->
     config = json.loads((fumet_dir / "fumet_synth_config.json").read_text())
     assert meta["catalogue_part"] == config["catalogue_part"] == "test"
     assert config["sequences_catalogue_part"] == "all"
+    assert meta["catalogue_edition"] == config["catalogue_edition"] == 2
+    assert config["sequences_catalogue_edition"] == fumet_synth.SEQUENCE_EDITION == 1
     test_ids = {m.model_id for m in catalogue_part("test")}
     objects = [o for f in meta["frames"] for o in f["objects"]]
     assert objects and {o["model_id"] for o in objects} <= test_ids

@@ -11,7 +11,16 @@ import pytest
 
 from synth.camera import Camera, kitti_intrinsics
 from synth.carshape import build_solids
-from synth.catalogue import BODY_TYPES, PARTS, catalogue, catalogue_part, get_model, model_part
+from synth.catalogue import (
+    BODY_TYPES,
+    EDITIONS,
+    LATEST_EDITION,
+    PARTS,
+    catalogue,
+    catalogue_part,
+    get_model,
+    model_part,
+)
 from synth.scene import LANE_HALF_M, ROAD_HALF_M, PlacedCar, make_world, render_scene
 
 
@@ -67,6 +76,27 @@ def test_catalogue_parts_hold_out_models_of_every_body_type() -> None:
     assert (get_model(46).model, get_model(46).dims_m) == ("Halo", (1.75, 1.8, 4.81))
     with pytest.raises(ValueError, match="one of train, test, all"):
         catalogue_part("val")
+
+
+def test_each_edition_extends_the_last_without_moving_a_model() -> None:
+    first, latest = catalogue(1), catalogue()
+    assert len(first) == 154 and latest == catalogue(LATEST_EDITION) and len(latest) == 3 * len(first)
+    assert latest[: len(first)] == first  # ids, dimensions, shapes and parts of edition 1 unchanged
+    for part in ("train", "test"):
+        assert catalogue_part(part, 1) == tuple(m for m in catalogue_part(part) if m.model_id <= 154)
+    later = latest[len(first) :]
+    assert {m.model.rsplit(" ", 1)[1] for m in later} == {"II", "III"}
+    for m in later:  # a later generation keeps its body type; its size is drawn afresh
+        base = next(b for b in first if (b.maker, b.model) == (m.maker, m.model.rsplit(" ", 1)[0]))
+        assert m.body_type == base.body_type and m.dims_m != base.dims_m
+    train = catalogue_part("train")
+    # Many models per body type in training, so that an LSP cannot remember them one by one.
+    assert min(sum(m.body_type == b for m in train) for b in BODY_TYPES) >= 30
+    assert EDITIONS == (1, 2)
+    with pytest.raises(ValueError, match="edition must be one of 1, 2, got 3"):
+        catalogue(3)
+    with pytest.raises(ValueError, match="edition must be one of"):
+        catalogue_part("train", 0)
 
 
 def test_solids_span_exactly_the_catalogue_box() -> None:
