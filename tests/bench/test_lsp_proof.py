@@ -64,7 +64,17 @@ def test_real_table_counts_the_64_real_cars(proof: Path) -> None:
 def test_synthetic_set_is_held_out(proof: Path) -> None:
     config = json.loads((proof / "eval" / "fumet_synth_config.json").read_text())
     assert config["catalogue_part"] == "test"
-    assert json.loads((proof / "dvm" / "lsp_synth_config.json").read_text())["catalogue_part"] == "train"
+    synth_config = json.loads((proof / "dvm" / "lsp_synth_config.json").read_text())
+    assert synth_config["catalogue_part"] == "train"
+    # Training and evaluation cars come from one catalogue edition, the latest unless asked.
+    assert (
+        synth_config["catalogue_edition"]
+        == config["catalogue_edition"]
+        == _data(proof)["spec"]["catalogue_edition"]
+    )
+    assert (
+        config["catalogue_edition"] == 2 and "--catalogue-edition 2" in (proof / "lsp_proof.md").read_text()
+    )
     assert _data(proof)["tables"]["synthetic"]["n_by_column"]["all"] > 0
 
 
@@ -135,11 +145,15 @@ def test_bad_input_is_a_one_line_error(tmp_path: Path) -> None:
         lsp_proof.main(["--out", str(tmp_path), "--quick", "--budget-min", "5"])
     with pytest.raises(SystemExit, match="--preset gpu needs --device cuda"):
         lsp_proof.main(["--out", str(tmp_path), "--preset", "gpu"])
+    with pytest.raises(SystemExit):  # argparse: invalid choice
+        lsp_proof.main(["--out", str(tmp_path), "--quick", "--catalogue-edition", "3"])
 
 
 def test_a_folder_of_another_preset_is_refused(proof: Path) -> None:
     with pytest.raises(SystemExit, match="holds a proof with other settings"):
         lsp_proof.main(["--out", str(proof)])
+    with pytest.raises(SystemExit, match="holds a proof with other settings"):  # another edition
+        lsp_proof.main(["--out", str(proof), "--quick", *BUDGET, "--catalogue-edition", "1"])
 
 
 def test_missing_real_frames_are_a_one_line_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -196,3 +210,7 @@ def test_body_type_table_against_hand_computed_errors() -> None:
     sports_h = np.mean([m.height_m for m in catalogue_part("train") if m.body_type == "sports"])
     want = (abs(sports_h - 1.3) / 1.3 + abs(sports_h - 1.4) / 1.4) / 2
     assert rows["sports"]["oracle_height"] == pytest.approx(want)
+    first = lsp_proof.body_type_table(samples, pred, ["height", "width", "length"], groups, edition=1)
+    sports_h1 = np.mean([m.height_m for m in catalogue_part("train", 1) if m.body_type == "sports"])
+    got = next(r for r in first if r["body_type"] == "sports")["oracle_height"]
+    assert got == pytest.approx((abs(sports_h1 - 1.3) / 1.3 + abs(sports_h1 - 1.4) / 1.4) / 2)
