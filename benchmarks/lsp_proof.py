@@ -602,7 +602,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     t_start = time.perf_counter()
     spec: ProofSpec = PRESETS["quick" if args.quick else args.preset]
     overrides: dict[str, Any] = {
-        k: v for k, v in (("images", args.images), ("epochs", args.epochs)) if v is not None
+        k: v
+        for k, v in (("images", args.images), ("epochs", args.epochs), ("seed", args.seed))
+        if v is not None
     }
     for name in ("truncation_area", "occlusion_area"):
         if getattr(args, name) is not None:
@@ -858,6 +860,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--report", type=Path, default=None, help="also copy the report to REPORT.md/.json + PNG")
     ap.add_argument("--images", type=int, default=None, help="override the preset's training photos")
+    ap.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help="seed of the training photos (lsp-synth) and of training (lsp-train); the presets use 0, "
+        "the evaluation sets keep theirs",
+    )
     ap.add_argument(
         "--epochs",
         type=int,

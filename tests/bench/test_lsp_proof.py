@@ -152,8 +152,9 @@ def test_bad_input_is_a_one_line_error(tmp_path: Path) -> None:
 def test_a_folder_of_another_preset_is_refused(proof: Path) -> None:
     with pytest.raises(SystemExit, match="holds a proof with other settings"):
         lsp_proof.main(["--out", str(proof)])
-    with pytest.raises(SystemExit, match="holds a proof with other settings"):  # another edition
-        lsp_proof.main(["--out", str(proof), "--quick", *BUDGET, "--catalogue-edition", "1"])
+    for other in (("--catalogue-edition", "1"), ("--seed", "1")):
+        with pytest.raises(SystemExit, match="holds a proof with other settings"):
+            lsp_proof.main(["--out", str(proof), "--quick", *BUDGET, *other])
 
 
 def test_missing_real_frames_are_a_one_line_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
