@@ -32,7 +32,8 @@ in ``DIR`` (an interrupted proof continues; delete a stage's folder to redo it):
    ``tests/data/kitti_object_dev`` and ``tests/data/kitti_object`` (58 + 6 cars, 2D box masks),
    each with the fixed prior and the best-constant oracle rows beside the LSP (fp32 and int8).
 6. Per body type (synthetic set): the LSP's errors beside a body-type oracle (the train part's
-   mean size of each car's true body type).
+   mean size of each car's true body type); and per body type and view (end-on, oblique, side-on,
+   from each label's observation angle), the LSP's median signed length and height errors.
 7. The camera-height oracle of the FUMET benchmark (``benchmarks.fumet_synthetic``'s
    ``load_training_frames`` and ``oracle_geometry``) on a small driving world this proof renders
    with ``fumet-synth``: H* from the exact depth and the LSP's car heights, per rig.
@@ -68,6 +69,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import os
 import shutil
 import time
@@ -155,6 +157,10 @@ class ProofSpec:
         )
     )
     int8_seconds: float = 3.0
+    # The resolution sweep: every held-out model rendered alone from this many road views at each of
+    # these crop sizes (longest side, px); () skips it.
+    sweep_sizes_px: tuple[int, ...] = (24, 40, 64, 128)
+    sweep_views_per_model: int = 4
     int8_variants: tuple[str, ...] | None = None  # lsp-export --int8-variants (None: all)
     min_cars_per_level: int = MIN_CARS_PER_LEVEL
     # Minutes the whole proof may take (issue 10: 60 on 2 CPU cores). When set, ``lsp.epochs`` is a
@@ -199,6 +205,8 @@ PRESETS: dict[str, ProofSpec] = {
             sequences=3, frames=12, width=128, height=64, camera_heights_m=(1.40, 1.65, 1.90), seed=7
         ),
         int8_seconds=0.3,
+        sweep_sizes_px=(24, 64),
+        sweep_views_per_model=1,
         # two, to keep the plumbing's run short: one that passes the gate on AVX2 and one that may not
         int8_variants=("qdq-conv", "qdq-conv-reduce-range-percentile"),
         min_cars_per_level=1,
@@ -457,6 +465,136 @@ def body_type_markdown(rows: list[dict[str, Any]]) -> str:
     )  # fmt: skip
 
 
+#: View bins: how end-on a car is seen, in degrees (90: from straight behind or in front, 0: side on),
+#: ``asin |sin alpha|`` of its label's observation angle. Street scenes see most cars end-on, where a
+#: car's length shows only through what its rear or front says about its body type.
+VIEW_BINS: tuple[tuple[str, float, float], ...] = (
+    ("end-on", 70.0, 90.0),
+    ("oblique", 20.0, 70.0),
+    ("side-on", 0.0, 20.0),
+)
+
+
+def view_angles_deg(eval_root: Path, samples: list[CarSample]) -> np.ndarray:
+    """float (N,) degrees: how end-on each sample's car is seen (``VIEW_BINS``), from its KITTI label."""
+    root = kitti_object.resolve_root(eval_root)
+    labels: dict[str, list[Any]] = {}
+    out = np.empty(len(samples), dtype=np.float64)
+    for k, s in enumerate(samples):
+        if s.frame_id not in labels:
+            labels[s.frame_id] = kitti_object.read_label(root / "label_2" / f"{s.frame_id}.txt")
+        alpha = labels[s.frame_id][s.line_index].alpha
+        out[k] = math.degrees(math.asin(min(1.0, abs(math.sin(alpha)))))
+    return out
+
+
+def view_table(
+    samples: list[CarSample], pred: np.ndarray, dims: list[str], groups: list[str], angles_deg: np.ndarray
+) -> list[dict[str, Any]]:
+    """Per body type (then all cars), per view bin (``VIEW_BINS``): cars, and the LSP's median signed
+    length and height errors ((pred - gt) / gt; None for an empty bin or a dimension the LSP lacks)."""
+    gt = np.array([s.dims_hwl_m for s in samples], dtype=np.float64)
+    kinds = np.array(groups)
+    rows = []
+    for body in [*sorted(set(groups)), "all"]:
+        in_body = np.ones(len(samples), bool) if body == "all" else kinds == body
+        row: dict[str, Any] = {"body_type": body}
+        for name, lo, hi in VIEW_BINS:
+            sel = in_body & (angles_deg >= lo) & ((angles_deg < hi) if hi < 90.0 else (angles_deg <= hi))
+            cell: dict[str, Any] = {"n": int(sel.sum())}
+            for k, dim in ((0, "height"), (2, "length")):
+                ok = bool(sel.any()) and dim in dims
+                rel = (pred[sel, dims.index(dim)] - gt[sel, k]) / gt[sel, k] if ok else None
+                cell[f"{dim}_median_signed"] = None if rel is None else float(np.median(rel))
+            row[name] = cell
+        rows.append(row)
+    return rows
+
+
+def view_markdown(rows: list[dict[str, Any]]) -> str:
+    def f(v: float | None) -> str:
+        return "–" if v is None else f"{v * 100:+.1f} %"
+
+    header = ["body type"]
+    for name, lo, hi in VIEW_BINS:
+        header += [f"{name} ({lo:g}-{hi:g}°) cars", "median signed L", "median signed H"]
+    body = [
+        [r["body_type"]]
+        + [
+            v
+            for name, _, _ in VIEW_BINS
+            for v in (r[name]["n"], f(r[name]["length_median_signed"]), f(r[name]["height_median_signed"]))
+        ]
+        for r in rows
+    ]
+    return md_table(header, body)
+
+
+def resolution_sweep(
+    model: SizeModel, sizes_px: tuple[int, ...], views_per_model: int, edition: int, seed: int
+) -> list[dict[str, Any]]:
+    """The LSP on held-out models rendered alone, at each crop size: per body type (then all), per
+    size, the median signed height, width and length errors ((pred - gt) / gt).
+
+    Each test-part model of catalogue ``edition`` is rendered ``views_per_model`` times from a road
+    view (``synth.lsp_synth.road_view``: from behind or in front, 4-40 m, a driving car's camera
+    height) under the street scenes' sun, tightly framed with its longest side ``size`` px, on
+    white: the street set's small crops without its scene. Where the error grows as the size falls,
+    the crops' resolution (not the view, not the scene) is what the LSP misreads.
+    """
+    from lsp.data.kitti_object import cut_to_mask
+    from synth.catalogue import catalogue_part
+    from synth.lsp_synth import road_view
+    from synth.render import FIXED_LIGHTING, render_car_crop
+
+    if not sizes_px or views_per_model < 1:
+        return []
+    models = catalogue_part("test", edition)
+    rng = np.random.default_rng([seed, 17])
+    views = [(m, road_view(m, rng)) for m in models for _ in range(views_per_model)]
+    gt = np.array([m.dims_m for m, _ in views], dtype=np.float64)
+    kinds = np.array([m.body_type for m, _ in views])
+    dims = list(model.dims)
+    by_size: dict[int, np.ndarray] = {}
+    for size in sizes_px:
+        crops = []
+        for m, view in views:
+            image, mask, _ = render_car_crop(m, m.palette[0], view, size_px=size, lighting=FIXED_LIGHTING)
+            crops.append(cut_to_mask(image, mask))
+        pred = np.asarray(model.predict(crops), dtype=np.float64)
+        rel = np.full((len(views), 3), np.nan)
+        for k, dim in enumerate(("height", "width", "length")):
+            if dim in dims:
+                rel[:, k] = (pred[:, dims.index(dim)] - gt[:, k]) / gt[:, k]
+        by_size[size] = rel
+    rows = []
+    for body in [*sorted(set(kinds.tolist())), "all"]:
+        sel = np.ones(len(views), bool) if body == "all" else kinds == body
+        row: dict[str, Any] = {"body_type": body, "n": int(sel.sum())}
+        for size, rel in by_size.items():
+            med = np.median(rel[sel], axis=0)
+            row[str(size)] = {
+                f"{dim}_median_signed": None if np.isnan(v) else float(v)
+                for dim, v in zip(("height", "width", "length"), med, strict=True)
+            }
+        rows.append(row)
+    return rows
+
+
+def sweep_markdown(rows: list[dict[str, Any]]) -> str:
+    def f(v: float | None) -> str:
+        return "–" if v is None else f"{v * 100:+.1f} %"
+
+    sizes = [k for k in rows[0] if k not in ("body_type", "n")]
+    header = ["body type", "renders", *(f"{s} px: L / H" for s in sizes)]
+    body = [
+        [r["body_type"], r["n"]]
+        + [f"{f(r[s]['length_median_signed'])} / {f(r[s]['height_median_signed'])}" for s in sizes]
+        for r in rows
+    ]
+    return md_table(header, body)
+
+
 def plot_heights(
     synth: tuple[list[CarSample], np.ndarray, list[str] | None],
     real: tuple[list[CarSample], np.ndarray],
@@ -585,12 +723,21 @@ def judge(result: dict[str, Any]) -> list[dict[str, Any]]:
 # --- the run -------------------------------------------------------------------------------------
 
 
+#: ProofSpec fields that only shape the report's analysis, never a stage a later run reuses: a
+#: folder whose proof differs only in these (or predates them) is reused.
+ANALYSIS_ONLY_FIELDS: tuple[str, ...] = ("sweep_sizes_px", "sweep_views_per_model")
+
+
 def check_same_spec(out: Path, spec: ProofSpec) -> None:
     """Record the proof's settings in ``out/lsp_proof_spec.json``; a folder that holds a proof with
     other settings is refused (its reused stages would not match this preset)."""
     path = out / "lsp_proof_spec.json"
     wanted = json.loads(json.dumps(asdict(spec)))
-    if path.is_file() and json.loads(path.read_text()) != wanted:
+
+    def staged(d: dict[str, Any]) -> dict[str, Any]:
+        return {k: v for k, v in d.items() if k not in ANALYSIS_ONLY_FIELDS}
+
+    if path.is_file() and staged(json.loads(path.read_text())) != staged(wanted):
         raise SystemExit(f"{out} holds a proof with other settings ({path}); use a new --out")
     path.write_text(json.dumps(wanted, indent=1) + "\n")
 
@@ -661,15 +808,21 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     t0 = time.perf_counter()
     oracle = h_star_oracle(world, out / "lsp.onnx", spec.oracle_world, out / "oracle_cache" / "lsp_cache")
     stage("h_star_oracle", t0)
+    t0 = time.perf_counter()
+    sweep = resolution_sweep(
+        models["LSP"], spec.sweep_sizes_px, spec.sweep_views_per_model, spec.catalogue_edition, spec.eval_seed
+    )
+    stage("resolution_sweep", t0)
 
     signed: dict[str, Any] = {}
     for name, samples, pred in (("synthetic", synth, synth_pred["LSP"]), ("real", real, real_pred["LSP"])):
         e = signed_height_errors(samples, pred, dims)
         signed[name] = {"median": float(np.median(e)), "mean": float(np.mean(e)), "n": len(e)}
     groups = body_types(eval_root, synth)
-    by_body = None
+    by_body = by_view = None
     if groups:
         by_body = body_type_table(synth, synth_pred["LSP"], dims, groups, spec.catalogue_edition)
+        by_view = view_table(synth, synth_pred["LSP"], dims, groups, view_angles_deg(eval_root, synth))
     png = plot_heights(
         (synth, synth_pred["LSP"][:, dims.index("height")], groups),
         (real, real_pred["LSP"][:, dims.index("height")]),
@@ -689,6 +842,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "tables": {"synthetic": synth_table.to_dict(), "real": real_table.to_dict()},
         "signed_height_error": signed,
         "h_star_oracle": oracle,
+        "resolution_sweep": sweep,
         "export": export,
         "training_metrics_last": _last_metrics(out / "lsp_run"),
         "lsp_epochs": _planned_epochs(out / "lsp_run", spec.lsp),
@@ -696,6 +850,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "lsp_budget": _budget_decision(out / "lsp_run"),
         "plot": {"png": png.name, "coloured_by": "body type" if groups else "one colour (no body types)"},
         "by_body_type": by_body,
+        "by_view": by_view,
     }
     result["targets"] = judge(result)
     result["wall_s"] = round(time.perf_counter() - t_start, 2)
@@ -822,6 +977,35 @@ def render_markdown(r: dict[str, Any]) -> str:
                 "",
             ]
             if r.get("by_body_type")
+            else []
+        ),
+        *(
+            [
+                "## By view (held-out synthetic, every car)",
+                "",
+                "How end-on each car is seen, from its label's observation angle alpha (asin |sin alpha|: "
+                "90° from straight behind or in front, 0° side on), and the LSP's median signed errors "
+                "there.",
+                "",
+                view_markdown(r["by_view"]),
+                "",
+            ]
+            if r.get("by_view")
+            else []
+        ),
+        *(
+            [
+                "## Resolution sweep (held-out models rendered alone)",
+                "",
+                f"Each held-out model rendered alone {s.get('sweep_views_per_model', 0)} times from a road "
+                "view (from behind or in front, 4-40 m away, a driving car's camera height, the street "
+                "scenes' sun) on white, tightly framed at each crop size (longest side); the LSP's "
+                "median signed length / height errors. The street set's small crops without its scene.",
+                "",
+                sweep_markdown(r["resolution_sweep"]),
+                "",
+            ]
+            if r.get("resolution_sweep")
             else []
         ),
         "## H* oracle: the LSP's heights through the FUMET scale pipeline on exact geometry",

@@ -166,7 +166,7 @@ def plan_frame(
     return world, kept, cam_h, cam_d, 0.0
 
 
-def _render_one(job: tuple[int, int, str, int, int, str]) -> dict[str, Any]:
+def _render_one(job: tuple[int, int, str, int, int, str, int]) -> dict[str, Any]:
     index, seed, out_dir, width, height, part, edition = job
     world, cars, cam_h, cam_d, cam_z = plan_frame(index, seed, part, edition)
     K = kitti_intrinsics(width, height)

@@ -133,6 +133,12 @@ def test_the_time_budget_chose_the_epochs_and_the_report_says_how(proof: Path) -
 
 def test_a_second_run_reuses_every_stage(proof: Path) -> None:
     before = (proof / "lsp.onnx").stat().st_mtime_ns
+    # A folder from before the analysis-only settings existed is still reused (they touch no stage).
+    spec_path = proof / "lsp_proof_spec.json"
+    saved = json.loads(spec_path.read_text())
+    spec_path.write_text(
+        json.dumps({k: v for k, v in saved.items() if k not in lsp_proof.ANALYSIS_ONLY_FIELDS})
+    )
     assert lsp_proof.main(["--out", str(proof), "--quick", *BUDGET]) == 0
     assert (proof / "lsp.onnx").stat().st_mtime_ns == before
     assert _data(proof)["seconds"]["lsp_train"] < 5
@@ -215,3 +221,69 @@ def test_body_type_table_against_hand_computed_errors() -> None:
     sports_h1 = np.mean([m.height_m for m in catalogue_part("train", 1) if m.body_type == "sports"])
     got = next(r for r in first if r["body_type"] == "sports")["oracle_height"]
     assert got == pytest.approx((abs(sports_h1 - 1.3) / 1.3 + abs(sports_h1 - 1.4) / 1.4) / 2)
+
+
+def test_view_table_against_hand_computed_errors(tmp_path: Path) -> None:
+    from lsp.data.kitti_object import KittiObject, write_label
+
+    # alpha -pi/2: seen from straight behind (90 deg end-on); 0.9 rad: 51.6 deg (oblique); pi: side on
+    # (labels keep 2 decimals, hence within 0.1 deg).
+    alphas = (-1.57, 0.9, 3.14, 1.57)
+    (tmp_path / "image_2").mkdir()
+    (tmp_path / "label_2").mkdir()
+    objs = [KittiObject("Car", 0.0, 0, a, (0, 0, 9, 9), (1.5, 1.7, 4.0), (0, 1.6, 10), 0.0) for a in alphas]
+    write_label(tmp_path / "label_2" / "000000.txt", objs)
+    samples = [SimpleNamespace(frame_id="000000", line_index=i, dims_hwl_m=(1.5, 1.7, 4.0)) for i in range(4)]
+    angles = lsp_proof.view_angles_deg(tmp_path, samples)
+    assert angles == pytest.approx([90.0, 51.57, 0.0, 90.0], abs=0.1)
+    pred = np.array([[1.5, 1.7, 5.0], [1.65, 1.7, 4.0], [1.5, 1.7, 3.6], [1.5, 1.7, 4.4]])
+    groups = ["city car", "city car", "sports", "city car"]
+    rows = {
+        r["body_type"]: r
+        for r in lsp_proof.view_table(samples, pred, ["height", "width", "length"], groups, angles)
+    }
+    end_on = rows["city car"]["end-on"]
+    assert end_on["n"] == 2 and end_on["length_median_signed"] == pytest.approx((0.25 + 0.1) / 2)
+    assert rows["city car"]["oblique"] == {
+        "n": 1,
+        "height_median_signed": pytest.approx(0.1),
+        "length_median_signed": 0.0,
+    }
+    assert rows["city car"]["side-on"] == {"n": 0, "height_median_signed": None, "length_median_signed": None}
+    assert rows["sports"]["side-on"]["length_median_signed"] == pytest.approx(-0.1)
+    assert rows["all"]["end-on"]["n"] == 2 and [r["body_type"] for r in rows.values()][-1] == "all"
+    assert "end-on (70-90°) cars" in lsp_proof.view_markdown(list(rows.values()))
+
+
+def test_report_breaks_the_synthetic_errors_down_by_view(proof: Path) -> None:
+    data = _data(proof)
+    assert data["by_view"][-1]["body_type"] == "all"
+    total = sum(data["by_view"][-1][name]["n"] for name, _, _ in lsp_proof.VIEW_BINS)
+    assert total == data["tables"]["synthetic"]["n_by_column"]["all"]
+    assert "## By view (held-out synthetic, every car)" in (proof / "lsp_proof.md").read_text()
+
+
+def test_resolution_sweep_of_a_constant_prior_is_its_closed_form_error() -> None:
+    from lsp.bench_table import FixedPrior
+    from synth.catalogue import catalogue_part
+
+    prior = FixedPrior()
+    rows = lsp_proof.resolution_sweep(prior, (16, 24), 2, 1, seed=3)
+    test = catalogue_part("test", 1)
+    assert [r["body_type"] for r in rows][-1] == "all" and rows[-1]["n"] == 2 * len(test)
+    vans = [m for m in test if m.body_type == "van"]
+    van = next(r for r in rows if r["body_type"] == "van")
+    want = np.median([(prior.length_m - m.length_m) / m.length_m for m in vans for _ in range(2)])
+    assert van["n"] == 2 * len(vans) and set(van) == {"body_type", "n", "16", "24"}
+    assert van["24"]["length_median_signed"] == pytest.approx(want)
+    assert van["16"] == van["24"]  # a constant reads every size alike
+    assert "16 px: L / H" in lsp_proof.sweep_markdown(rows)
+    assert lsp_proof.resolution_sweep(prior, (), 2, 1, seed=3) == []
+
+
+def test_report_carries_the_resolution_sweep(proof: Path) -> None:
+    data = _data(proof)
+    sizes = [str(s) for s in lsp_proof.PRESETS["quick"].sweep_sizes_px]
+    assert data["resolution_sweep"][-1]["body_type"] == "all"
+    assert all(set(r) == {"body_type", "n", *sizes} for r in data["resolution_sweep"])
+    assert "## Resolution sweep (held-out models rendered alone)" in (proof / "lsp_proof.md").read_text()
