@@ -742,11 +742,8 @@ def check_same_spec(out: Path, spec: ProofSpec) -> None:
     path.write_text(json.dumps(wanted, indent=1) + "\n")
 
 
-def run(args: argparse.Namespace) -> dict[str, Any]:
-    """Every stage; returns the report's data."""
-    from lsp.runtime import SizePrior
-
-    t_start = time.perf_counter()
+def spec_from_args(args: argparse.Namespace) -> ProofSpec:
+    """The preset (``--preset`` / ``--quick``) with the command line's overrides applied."""
     spec: ProofSpec = PRESETS["quick" if args.quick else args.preset]
     overrides: dict[str, Any] = {
         k: v
@@ -756,6 +753,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     for name in ("truncation_area", "occlusion_area"):
         if getattr(args, name) is not None:
             overrides[name] = tuple(getattr(args, name))
+    if args.lowres:
+        overrides["lowres"] = True
     if overrides:  # the preset's sizes changed; the report's settings say so
         spec = replace(spec, lsp=replace(spec.lsp, **overrides))
         if "epochs" in overrides:  # exactly these epochs, whatever the time
@@ -764,6 +763,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         spec = replace(spec, budget_min=args.budget_min)
     if args.catalogue_edition is not None:
         spec = replace(spec, catalogue_edition=args.catalogue_edition)
+    return spec
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    """Every stage; returns the report's data."""
+    from lsp.runtime import SizePrior
+
+    t_start = time.perf_counter()
+    spec = spec_from_args(args)
     out: Path = args.out.resolve()
     logs = out / "logs"
     out.mkdir(parents=True, exist_ok=True)
@@ -1044,6 +1052,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--report", type=Path, default=None, help="also copy the report to REPORT.md/.json + PNG")
     ap.add_argument("--images", type=int, default=None, help="override the preset's training photos")
+    ap.add_argument(
+        "--lowres",
+        action="store_true",
+        help="train with lsp-train --lowres (down- then up-sampling: small, blurred cars too)",
+    )
     ap.add_argument(
         "--seed",
         type=int,

@@ -287,3 +287,15 @@ def test_report_carries_the_resolution_sweep(proof: Path) -> None:
     assert data["resolution_sweep"][-1]["body_type"] == "all"
     assert all(set(r) == {"body_type", "n", *sizes} for r in data["resolution_sweep"])
     assert "## Resolution sweep (held-out models rendered alone)" in (proof / "lsp_proof.md").read_text()
+
+
+def test_command_line_overrides_reach_the_spec() -> None:
+    def spec(*argv: str) -> lsp_proof.ProofSpec:
+        return lsp_proof.spec_from_args(lsp_proof.build_parser().parse_args(["--out", "x", *argv]))
+
+    cpu = lsp_proof.PRESETS["cpu"]
+    assert spec() == cpu and not cpu.lsp.lowres and cpu.catalogue_edition == 2
+    got = spec("--lowres", "--seed", "3", "--catalogue-edition", "1", "--epochs", "7")
+    assert (got.lsp.lowres, got.lsp.seed, got.catalogue_edition, got.lsp.epochs) == (True, 3, 1, 7)
+    assert got.budget_min is None  # exactly --epochs, whatever the time
+    assert spec("--truncation-area", "0.1", "0.9").lsp.truncation_area == (0.1, 0.9)
