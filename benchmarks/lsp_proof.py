@@ -530,6 +530,65 @@ def view_markdown(rows: list[dict[str, Any]]) -> str:
     return md_table(header, body)
 
 
+#: Box-height bins in pixels (the label's 2D box): under KITTI's Moderate/Hard minimum of 25 px, under
+#: Easy's 40 px, and two larger bins. The street set's All column holds every car, Hard's only cars
+#: from 25 px up, so the first bin is where All and Hard part.
+BOX_HEIGHT_BINS_PX: tuple[tuple[float, float], ...] = (
+    (0.0, 25.0),
+    (25.0, 40.0),
+    (40.0, 80.0),
+    (80.0, math.inf),
+)
+
+
+def _bin_name(lo: float, hi: float) -> str:
+    return f"{lo:g}+ px" if math.isinf(hi) else f"{lo:g}-{hi:g} px"
+
+
+def box_height_table(samples: list[CarSample], pred: np.ndarray, dims: list[str]) -> list[dict[str, Any]]:
+    """Per box-height bin (``BOX_HEIGHT_BINS_PX``), then the cars in no KITTI level, then all cars: the
+    count, the LSP's height and length AbsRel and median signed errors ((pred - gt) / gt), and the
+    fixed prior's height and length AbsRel on the same cars (None where a bin is empty or the LSP lacks
+    a dimension). ``pred`` is float (N, len(dims)) metres, row k for ``samples[k]``."""
+    gt = np.array([s.dims_hwl_m for s in samples], dtype=np.float64).reshape(-1, 3)
+    box_px = np.array([s.box_height_px for s in samples], dtype=np.float64)
+    fixed = FixedPrior()
+    fixed_m = {"height": fixed.height_m, "length": fixed.length_m}
+    groups: list[tuple[str, np.ndarray]] = [
+        (_bin_name(lo, hi), (box_px >= lo) & (box_px < hi)) for lo, hi in BOX_HEIGHT_BINS_PX
+    ]
+    groups.append(("in no KITTI level", np.array([not s.levels for s in samples], dtype=bool)))
+    groups.append(("all", np.ones(len(samples), dtype=bool)))
+    rows = []
+    for name, sel in groups:
+        row: dict[str, Any] = {"bin": name, "n": int(sel.sum())}
+        for k, dim in ((0, "height"), (2, "length")):
+            ok = bool(sel.any()) and dim in dims
+            rel = (pred[sel, dims.index(dim)] - gt[sel, k]) / gt[sel, k] if ok else None
+            row[dim] = None if rel is None else float(np.mean(np.abs(rel)))
+            row[f"{dim}_median_signed"] = None if rel is None else float(np.median(rel))
+            row[f"fixed_{dim}"] = (
+                float(np.mean(np.abs(fixed_m[dim] - gt[sel, k]) / gt[sel, k])) if sel.any() else None
+            )
+        rows.append(row)
+    return rows
+
+
+def box_height_markdown(rows: list[dict[str, Any]]) -> str:
+    def f(v: float | None, signed: bool = False) -> str:
+        return "–" if v is None else (f"{v * 100:+.1f} %" if signed else f"{v:.3f}")
+
+    return md_table(
+        ["cars by box height", "cars", "LSP H", "fixed H", "median signed H", "LSP L", "fixed L",
+         "median signed L"],
+        [
+            [r["bin"], r["n"], f(r["height"]), f(r["fixed_height"]), f(r["height_median_signed"], True),
+             f(r["length"]), f(r["fixed_length"]), f(r["length_median_signed"], True)]
+            for r in rows
+        ],
+    )  # fmt: skip
+
+
 def resolution_sweep(
     model: SizeModel, sizes_px: tuple[int, ...], views_per_model: int, edition: int, seed: int
 ) -> list[dict[str, Any]]:
@@ -831,6 +890,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if groups:
         by_body = body_type_table(synth, synth_pred["LSP"], dims, groups, spec.catalogue_edition)
         by_view = view_table(synth, synth_pred["LSP"], dims, groups, view_angles_deg(eval_root, synth))
+    by_box = box_height_table(synth, synth_pred["LSP"], dims)
     png = plot_heights(
         (synth, synth_pred["LSP"][:, dims.index("height")], groups),
         (real, real_pred["LSP"][:, dims.index("height")]),
@@ -859,6 +919,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "plot": {"png": png.name, "coloured_by": "body type" if groups else "one colour (no body types)"},
         "by_body_type": by_body,
         "by_view": by_view,
+        "by_box_height": by_box,
     }
     result["targets"] = judge(result)
     result["wall_s"] = round(time.perf_counter() - t_start, 2)
@@ -985,6 +1046,21 @@ def render_markdown(r: dict[str, Any]) -> str:
                 "",
             ]
             if r.get("by_body_type")
+            else []
+        ),
+        *(
+            [
+                "## By box height (held-out synthetic, every car)",
+                "",
+                "AbsRel (H, L) and median signed errors of the LSP and the fixed prior's AbsRel, by the "
+                "height of each car's 2D box in the frame. Cars under 25 px (and those more occluded or "
+                "truncated than Hard allows) are in no KITTI level: they count in All, not in Hard, so "
+                "they are where the two columns part.",
+                "",
+                box_height_markdown(r["by_box_height"]),
+                "",
+            ]
+            if r.get("by_box_height")
             else []
         ),
         *(

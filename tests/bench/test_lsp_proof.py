@@ -263,6 +263,57 @@ def test_report_breaks_the_synthetic_errors_down_by_view(proof: Path) -> None:
     assert "## By view (held-out synthetic, every car)" in (proof / "lsp_proof.md").read_text()
 
 
+def test_box_height_table_against_hand_computed_errors() -> None:
+    from lsp.bench_table import FixedPrior
+
+    gt = (1.5, 1.7, 4.0)
+    # 10 px and 20 px: under Hard's 25 px, in no level; 30 px Moderate/Hard; 100 px Easy and up.
+    samples = [
+        SimpleNamespace(dims_hwl_m=gt, box_height_px=10.0, levels=()),
+        SimpleNamespace(dims_hwl_m=gt, box_height_px=20.0, levels=()),
+        SimpleNamespace(dims_hwl_m=gt, box_height_px=30.0, levels=("moderate", "hard")),
+        SimpleNamespace(dims_hwl_m=gt, box_height_px=100.0, levels=("easy", "moderate", "hard")),
+    ]
+    pred = np.array([[1.8, 1.7, 5.0], [1.5, 1.7, 4.8], [1.35, 1.7, 4.0], [1.5, 1.7, 4.0]])
+    rows = {r["bin"]: r for r in lsp_proof.box_height_table(samples, pred, ["height", "width", "length"])}
+    assert list(rows) == ["0-25 px", "25-40 px", "40-80 px", "80+ px", "in no KITTI level", "all"]
+    small = rows["0-25 px"]
+    assert (
+        small["n"] == 2 and small["height"] == pytest.approx(0.1) and small["length"] == pytest.approx(0.225)
+    )
+    assert small["length_median_signed"] == pytest.approx(0.225)
+    assert rows["in no KITTI level"] == small | {"bin": "in no KITTI level"}
+    assert rows["25-40 px"]["height_median_signed"] == pytest.approx(-0.1)
+    assert rows["40-80 px"] == {"bin": "40-80 px", "n": 0} | {
+        k: None
+        for k in (
+            "height",
+            "height_median_signed",
+            "fixed_height",
+            "length",
+            "length_median_signed",
+            "fixed_length",
+        )
+    }
+    fixed = FixedPrior()
+    assert rows["all"]["fixed_height"] == pytest.approx(abs(fixed.height_m - 1.5) / 1.5)
+    assert rows["all"]["fixed_length"] == pytest.approx(abs(fixed.length_m - 4.0) / 4.0)
+    assert rows["all"]["n"] == 4 and rows["all"]["height"] == pytest.approx(0.2 / 4 + 0.15 / 1.5 / 4)
+    assert "cars by box height" in lsp_proof.box_height_markdown(list(rows.values()))
+
+
+def test_report_breaks_the_synthetic_errors_down_by_box_height(proof: Path) -> None:
+    data = _data(proof)
+    rows = {r["bin"]: r for r in data["by_box_height"]}
+    n = data["tables"]["synthetic"]["n_by_column"]
+    assert rows["all"]["n"] == n["all"]
+    assert sum(rows[lsp_proof._bin_name(lo, hi)]["n"] for lo, hi in lsp_proof.BOX_HEIGHT_BINS_PX) == n["all"]
+    assert rows["all"]["height"] == pytest.approx(
+        lsp_proof._row(data["tables"]["synthetic"], "LSP")["abs_rel"]["all"]["height"]
+    )
+    assert "## By box height (held-out synthetic, every car)" in (proof / "lsp_proof.md").read_text()
+
+
 def test_resolution_sweep_of_a_constant_prior_is_its_closed_form_error() -> None:
     from lsp.bench_table import FixedPrior
     from synth.catalogue import catalogue_part
