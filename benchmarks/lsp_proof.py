@@ -316,21 +316,35 @@ def export_lsp(
     onnx, int8, report = out / "lsp.onnx", out / "lsp.int8.onnx", out / "lsp_export.json"
     if onnx.is_file() and report.is_file():
         log.info("reusing exported %s", onnx)
-        return json.loads(report.read_text())
+        data = json.loads(report.read_text())
+    else:
+        data = _export(ckpt, onnx, report, int8_seconds, logs, int8_variants)
+    # Set on reuse too: the int8 row and the report's export line read it.
+    data["int8_onnx"] = str(int8) if int8.is_file() else None
+    return data
+
+
+def _export(
+    ckpt: Path,
+    onnx: Path,
+    report: Path,
+    int8_seconds: float,
+    logs: Path,
+    int8_variants: tuple[str, ...] | None,
+) -> dict[str, Any]:
     argv = ["lsp-export", "--checkpoint", str(ckpt), "--out", str(onnx), "--name", "lsp"]
     argv += ["--report", str(report)]
     try:
         only = ["--int8-variants", *int8_variants] if int8_variants else []
         run_cli([*argv, "--int8", "--int8-seconds", str(int8_seconds), *only], logs / "lsp-export.log")
-        data = json.loads(report.read_text())
+        return json.loads(report.read_text())
     except RuntimeError as exc:
         reason, variants = int8_refusal(logs / "lsp-export.log", exc)
         log.warning("int8 export refused; exporting fp32 only: %s", reason)
         run_cli(argv, logs / "lsp-export-fp32.log")
         data = {**json.loads(report.read_text()), "int8_refused": reason, "int8_variants": variants}
         report.write_text(json.dumps(data, indent=2) + "\n")
-    data["int8_onnx"] = str(int8) if int8.is_file() else None
-    return data
+        return data
 
 
 def int8_refusal(export_log: Path, exc: Exception) -> tuple[str, str | None]:

@@ -350,3 +350,15 @@ def test_command_line_overrides_reach_the_spec() -> None:
     assert (got.lsp.lowres, got.lsp.seed, got.catalogue_edition, got.lsp.epochs) == (True, 3, 1, 7)
     assert got.budget_min is None  # exactly --epochs, whatever the time
     assert spec("--truncation-area", "0.1", "0.9").lsp.truncation_area == (0.1, 0.9)
+
+
+def test_a_reused_export_still_names_its_int8_model(tmp_path: Path) -> None:
+    # A rerun on a finished folder reuses lsp_export.json; the int8 row must not vanish with it.
+    (tmp_path / "lsp.onnx").write_bytes(b"fp32")
+    (tmp_path / "lsp_export.json").write_text(json.dumps({"int8_variant": "qdq-conv-sensitive"}))
+    data = lsp_proof.export_lsp(tmp_path / "missing.pt", tmp_path, 1.0, tmp_path)
+    assert data["int8_onnx"] is None and data["int8_variant"] == "qdq-conv-sensitive"
+    (tmp_path / "lsp.int8.onnx").write_bytes(b"int8")
+    assert lsp_proof.export_lsp(tmp_path / "missing.pt", tmp_path, 1.0, tmp_path)["int8_onnx"] == str(
+        tmp_path / "lsp.int8.onnx"
+    )
