@@ -49,7 +49,9 @@ from lsp.data.kitti_object import (
     DIFFICULTIES,
     KittiObject,
     difficulty_levels,
+    format_label_line,
     observation_angle,
+    parse_label_line,
     write_calib,
     write_instance_map,
     write_label,
@@ -190,11 +192,18 @@ def _render_one(job: tuple[int, int, str, int, int, str, int]) -> dict[str, Any]
                 "genmodel_id": lc.car.model.genmodel_id,
                 "track_id": lc.car.track_id,
                 "visible_px": int(lc.visible.sum()),
-                "levels": list(difficulty_levels(lc.obj)),
+                "levels": list(written_levels(lc.obj)),
             }
             for j, lc in enumerate(labels)
         ],
     }
+
+
+def written_levels(obj: KittiObject) -> tuple[str, ...]:
+    """KITTI difficulty levels of ``obj`` as its ``label_2`` line stores it (2 decimals): a truncation
+    of 0.1504 is written 0.15, which Easy allows, so judging the unrounded value would disagree with
+    every reader of the label by a car or two per set."""
+    return difficulty_levels(parse_label_line(format_label_line(obj)))
 
 
 def level_counts(meta_frames: list[dict[str, Any]]) -> dict[str, int]:

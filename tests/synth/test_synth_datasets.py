@@ -263,3 +263,13 @@ def test_clis_show_help_with_defaults(
     assert exc.value.code == 0
     out = " ".join(capsys.readouterr().out.split())
     assert "--seed" in out and "(default: 0)" in out
+
+
+def test_levels_are_judged_on_the_label_as_written() -> None:
+    from synth.kitti_object_synth import written_levels
+
+    # 39.996 px and 0.1504 are written 40.00 and 0.15: Easy's bounds, inclusive, as a reader sees them.
+    obj = KittiObject("Car", 0.1504, 0, 0.0, (10.0, 10.0, 60.0, 49.996), (1.5, 1.7, 4.0), (0, 1.6, 10), 0.0)
+    assert "easy" not in difficulty_levels(obj)
+    assert written_levels(obj) == difficulty_levels(read_back := parse_label_line(format_label_line(obj)))
+    assert "easy" in written_levels(obj) and read_back.truncated == 0.15
