@@ -588,6 +588,46 @@ def box_height_table(samples: list[CarSample], pred: np.ndarray, dims: list[str]
     return rows
 
 
+def hidden_table(
+    eval_root: Path, samples: list[CarSample], pred: np.ndarray, dims: list[str]
+) -> list[dict[str, Any]]:
+    """Per group of how hidden a car is (``HIDDEN_GROUPS``, from its KITTI label's occlusion and
+    truncation, split at Hard's 25 px): the count and the LSP's height and length AbsRel (None where
+    a group is empty or the LSP lacks a dimension). ``pred`` is float (N, len(dims)) metres."""
+    root = kitti_object.resolve_root(eval_root)
+    labels: dict[str, list[Any]] = {}
+    occ = np.empty(len(samples), dtype=np.int64)
+    trunc = np.empty(len(samples), dtype=np.float64)
+    for k, s in enumerate(samples):
+        if s.frame_id not in labels:
+            labels[s.frame_id] = kitti_object.read_label(root / "label_2" / f"{s.frame_id}.txt")
+        obj = labels[s.frame_id][s.line_index]
+        occ[k], trunc[k] = obj.occluded, obj.truncated
+    gt = np.array([s.dims_hwl_m for s in samples], dtype=np.float64).reshape(-1, 3)
+    big = np.array([s.box_height_px >= 25.0 for s in samples], dtype=bool)
+    whole = (occ == 0) & (trunc <= 0.15)
+    groups = {
+        "25 px and up, occlusion 0, truncation <= 0.15": big & whole,
+        "25 px and up, occlusion 1": big & (occ == 1) & (trunc <= 0.15),
+        "25 px and up, occlusion 2": big & (occ == 2) & (trunc <= 0.15),
+        "25 px and up, occlusion 3": big & (occ == 3) & (trunc <= 0.15),
+        "25 px and up, truncation 0.15-0.5": big & (trunc > 0.15) & (trunc <= 0.5),
+        "25 px and up, truncation over 0.5": big & (trunc > 0.5),
+        "under 25 px, occlusion 0, truncation <= 0.15": ~big & whole,
+        "under 25 px, the rest": ~big & ~whole,
+    }
+    rows = []
+    for name, sel in groups.items():
+        row: dict[str, Any] = {"group": name, "n": int(sel.sum())}
+        for k, dim in ((0, "height"), (2, "length")):
+            ok = bool(sel.any()) and dim in dims
+            row[dim] = (
+                float(np.mean(np.abs(pred[sel, dims.index(dim)] - gt[sel, k]) / gt[sel, k])) if ok else None
+            )
+        rows.append(row)
+    return rows
+
+
 def box_height_markdown(rows: list[dict[str, Any]]) -> str:
     def f(v: float | None, signed: bool = False) -> str:
         return "–" if v is None else (f"{v * 100:+.1f} %" if signed else f"{v:.3f}")
@@ -905,6 +945,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         by_body = body_type_table(synth, synth_pred["LSP"], dims, groups, spec.catalogue_edition)
         by_view = view_table(synth, synth_pred["LSP"], dims, groups, view_angles_deg(eval_root, synth))
     by_box = box_height_table(synth, synth_pred["LSP"], dims)
+    by_hidden = hidden_table(eval_root, synth, synth_pred["LSP"], dims)
     png = plot_heights(
         (synth, synth_pred["LSP"][:, dims.index("height")], groups),
         (real, real_pred["LSP"][:, dims.index("height")]),
@@ -934,6 +975,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "by_body_type": by_body,
         "by_view": by_view,
         "by_box_height": by_box,
+        "by_hidden": by_hidden,
     }
     result["targets"] = judge(result)
     result["wall_s"] = round(time.perf_counter() - t_start, 2)
@@ -972,6 +1014,10 @@ def _amp_text(amp: str, device: str) -> str:
 
 def _pct(v: float | None) -> str:
     return "–" if v is None else f"{v * 100:+.1f} %"
+
+
+def _abs(v: float | None) -> str:
+    return "–" if v is None else f"{v:.3f}"
 
 
 def render_markdown(r: dict[str, Any]) -> str:
@@ -1075,6 +1121,22 @@ def render_markdown(r: dict[str, Any]) -> str:
                 "",
             ]
             if r.get("by_box_height")
+            else []
+        ),
+        *(
+            [
+                "## By occlusion and truncation (held-out synthetic, every car)",
+                "",
+                "The LSP's height and length AbsRel by how hidden each car is, from its label's occlusion "
+                "level and truncation, for cars from Hard's 25 px up and under it.",
+                "",
+                md_table(
+                    ["cars", "n", "LSP H", "LSP L"],
+                    [[g["group"], g["n"], _abs(g["height"]), _abs(g["length"])] for g in r["by_hidden"]],
+                ),
+                "",
+            ]
+            if r.get("by_hidden")
             else []
         ),
         *(

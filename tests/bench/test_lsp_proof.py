@@ -314,6 +314,54 @@ def test_report_breaks_the_synthetic_errors_down_by_box_height(proof: Path) -> N
     assert "## By box height (held-out synthetic, every car)" in (proof / "lsp_proof.md").read_text()
 
 
+def test_hidden_table_groups_cars_by_their_labels(tmp_path: Path) -> None:
+    from lsp.data.kitti_object import KittiObject, write_label
+
+    (tmp_path / "image_2").mkdir()
+    (tmp_path / "label_2").mkdir()
+    # (truncation, occlusion, box height px): whole, occlusion 2, truncated 0.7, small and whole.
+    cases = [(0.0, 0, 60.0), (0.0, 2, 60.0), (0.7, 0, 60.0), (0.0, 0, 20.0)]
+    objs = [
+        KittiObject("Car", t, o, 0.0, (0, 0, 9, h), (1.5, 1.7, 4.0), (0, 1.6, 10), 0.0) for t, o, h in cases
+    ]
+    write_label(tmp_path / "label_2" / "000000.txt", objs)
+    samples = [
+        SimpleNamespace(frame_id="000000", line_index=i, dims_hwl_m=(1.5, 1.7, 4.0), box_height_px=h)
+        for i, (_, _, h) in enumerate(cases)
+    ]
+    pred = np.array([[1.5, 1.7, 4.0], [1.65, 1.7, 4.4], [1.2, 1.7, 4.0], [1.5, 1.7, 3.0]])
+    rows = {
+        r["group"]: r for r in lsp_proof.hidden_table(tmp_path, samples, pred, ["height", "width", "length"])
+    }
+    assert rows["25 px and up, occlusion 0, truncation <= 0.15"] == {
+        "group": "25 px and up, occlusion 0, truncation <= 0.15", "n": 1, "height": 0.0, "length": 0.0,
+    }  # fmt: skip
+    occluded = rows["25 px and up, occlusion 2"]
+    assert (
+        occluded["n"] == 1
+        and occluded["height"] == pytest.approx(0.1)
+        and occluded["length"] == pytest.approx(0.1)
+    )
+    assert rows["25 px and up, truncation over 0.5"]["height"] == pytest.approx(0.2)
+    assert rows["under 25 px, occlusion 0, truncation <= 0.15"]["length"] == pytest.approx(0.25)
+    assert rows["under 25 px, the rest"] == {
+        "group": "under 25 px, the rest",
+        "n": 0,
+        "height": None,
+        "length": None,
+    }
+    assert sum(r["n"] for r in rows.values()) == len(samples)
+
+
+def test_report_breaks_the_synthetic_errors_down_by_occlusion(proof: Path) -> None:
+    data = _data(proof)
+    assert sum(r["n"] for r in data["by_hidden"]) == data["tables"]["synthetic"]["n_by_column"]["all"]
+    assert (
+        "## By occlusion and truncation (held-out synthetic, every car)"
+        in (proof / "lsp_proof.md").read_text()
+    )
+
+
 def test_resolution_sweep_of_a_constant_prior_is_its_closed_form_error() -> None:
     from lsp.bench_table import FixedPrior
     from synth.catalogue import catalogue_part
